@@ -1,0 +1,75 @@
+"""The ``cdrloa`` command line: one entry point, one subcommand per job."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .fmu_builder import DEFAULT_OUTPUT, BuildError, BuildOptions, build_fmu
+
+
+def _build_fmu(args: argparse.Namespace) -> int:
+    out = args.out or (DEFAULT_OUTPUT if args.fmi == 2 else DEFAULT_OUTPUT.with_name("Vessel3.fmu"))
+    path = build_fmu(out, BuildOptions(fmi_version=args.fmi, sanitize=args.sanitize))
+    print(f"built FMI {args.fmi}.0 co-simulation FMU: {path}")
+    return 0
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from .plant import OUTPUTS, Plant
+
+    fmu = build_fmu(args.fmu, BuildOptions(fmi_version=args.fmi))
+    print(f"built {fmu}")
+    steps = round(args.duration / args.step)
+    gain = 1.0 if args.disturbance else 0.0
+    with Plant(fmu, step_size=args.step, parameters={"disturbance_gain": gain}) as plant:
+        plant.reset()
+        for _ in range(steps):
+            state = plant.step(args.tau_u, args.tau_r)
+        print(
+            f"open loop: tau_u = {args.tau_u} N, tau_r = {args.tau_r} N.m, "
+            f"disturbance {'on' if gain else 'off'}, {steps} steps of {args.step} s"
+        )
+        print(f"final state at t = {plant.time:.2f} s:")
+        for name, value in zip(OUTPUTS, state, strict=True):
+            print(f"  {name:>3} = {value: .6f}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="cdrloa",
+        description="Concise deep RL obstacle avoidance for underactuated marine vessels.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("build-fmu", help="build the vessel co-simulation FMU from fmu_build/")
+    p.add_argument("--fmi", type=int, choices=(2, 3), default=2, help="FMI version (default 2)")
+    p.add_argument("--out", type=Path, help="output path (default build/Vessel.fmu)")
+    p.add_argument("--sanitize", action="store_true", help="instrument with ASan + UBSan")
+    p.set_defaults(func=_build_fmu)
+
+    p = sub.add_parser("demo", help="build the FMU and run a short open-loop simulation")
+    p.add_argument("--fmi", type=int, choices=(2, 3), default=2)
+    p.add_argument("--fmu", type=Path, default=DEFAULT_OUTPUT, help="where to build the FMU")
+    p.add_argument("--duration", type=float, default=20.0, help="simulated seconds")
+    p.add_argument("--step", type=float, default=0.5, help="communication step in s")
+    p.add_argument("--tau-u", type=float, default=10.0, help="surge thrust in N")
+    p.add_argument("--tau-r", type=float, default=1.0, help="yaw moment in N.m")
+    p.add_argument("--disturbance", action="store_true", help="apply the eq. (11) disturbance")
+    p.set_defaults(func=_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (BuildError, FileNotFoundError, ValueError, RuntimeError) as exc:
+        print(f"cdrloa {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,277 @@
+#include "glue.h"
+
+#include <math.h>
+#include <stdarg.h>
+#include <stdio.h>
+#include <string.h>
+
+#define MSG_LEN 512
+#define ANY_STATE (STATE_INSTANTIATED | STATE_INITIALIZATION | STATE_STEP | STATE_TERMINATED)
+
+static const char *state_name(GlueState s) {
+    switch (s) {
+    case STATE_INSTANTIATED: return "Instantiated";
+    case STATE_INITIALIZATION: return "InitializationMode";
+    case STATE_STEP: return "StepMode";
+    case STATE_TERMINATED: return "Terminated";
+    }
+    return "unknown";
+}
+
+static const char *category_of(GlueStatus status) {
+    switch (status) {
+    case GLUE_OK: return "logAll";
+    case GLUE_WARNING: return "logStatusWarning";
+    case GLUE_DISCARD: return "logStatusDiscard";
+    case GLUE_ERROR: return "logStatusError";
+    case GLUE_FATAL: return "logStatusFatal";
+    }
+    return "logAll";
+}
+
+void glue_log(const GlueInstance *inst, GlueStatus status, const char *fmt, ...) {
+    /* problems are always reported; routine messages only with logging on */
+    if (!inst || !inst->log || (status == GLUE_OK && !inst->logging_on)) {
+        return;
+    }
+    char msg[MSG_LEN];
+    va_list ap;
+    va_start(ap, fmt);
+    vsnprintf(msg, sizeof msg, fmt, ap);
+    va_end(ap);
+    inst->log(inst, status, category_of(status), msg);
+}
+
+static void reset_values(GlueInstance *inst) {
+    for (size_t i = 0; i < MODEL.n_variables; i++) {
+        inst->values[i] = MODEL.variables[i].start;
+    }
+    inst->time = 0.0;
+    inst->start_time = 0.0;
+    inst->terminated = 0;
+    inst->state = STATE_INSTANTIATED;
+}
+
+GlueInstance *glue_instantiate(const char *fn, const char *name, const char *token,
+                               int logging_on, GlueLogFn log, const void *env,
+                               const void *callbacks, GlueGenericFn log_message,
+                               GlueAllocFn alloc, GlueFreeFn free_fn) {
+    /* a stack instance lets us log before anything is allocated */
+    GlueInstance probe = {0};
+    probe.name = (char *)(name ? name : "?");
+    probe.log = log;
+    probe.env = env;
+    probe.callbacks = callbacks;
+    probe.log_message = log_message;
+    if (!name || !*name) {
+        glue_log(&probe, GLUE_ERROR, "%s: instanceName must be a non-empty string", fn);
+        return NULL;
+    }
+    if (!token || strcmp(token, MODEL.instantiation_token) != 0) {
+        glue_log(&probe, GLUE_ERROR, "%s: instantiation token '%s' does not match %s's '%s'", fn,
+                 token ? token : "(null)", MODEL.model_identifier, MODEL.instantiation_token);
+        return NULL;
+    }
+    GlueInstance *inst = alloc(1, sizeof *inst);
+    char *name_copy = alloc(strlen(name) + 1, 1);
+    double *values = alloc(MODEL.n_variables, sizeof(double));
+    void *data = alloc(1, MODEL.data_size);
+    if (!inst || !name_copy || !values || !data) {
+        glue_log(&probe, GLUE_ERROR, "%s: out of memory", fn);
+        if (inst) free_fn(inst);
+        if (name_copy) free_fn(name_copy);
+        if (values) free_fn(values);
+        if (data) free_fn(data);
+        return NULL;
+    }
+    memcpy(name_copy, name, strlen(name) + 1);
+    *inst = probe;
+    inst->name = name_copy;
+    inst->values = values;
+    inst->data = data;
+    inst->free_fn = free_fn;
+    inst->logging_on = logging_on;
+    reset_values(inst);
+    return inst;
+}
+
+void glue_free(GlueInstance *inst) {
+    if (!inst) {
+        return;
+    }
+    GlueFreeFn free_fn = inst->free_fn;
+    free_fn(inst->data);
+    free_fn(inst->values);
+    free_fn(inst->name);
+    free_fn(inst);
+}
+
+GlueStatus glue_check_state(const GlueInstance *inst, const char *fn, unsigned allowed) {
+    if (!inst) {
+        return GLUE_ERROR; /* nobody to log to */
+    }
+    if (!(inst->state & allowed)) {
+        glue_log(inst, GLUE_ERROR, "%s must not be called in state %s", fn,
+                 state_name(inst->state));
+        return GLUE_ERROR;
+    }
+    return GLUE_OK;
+}
+
+GlueStatus glue_unsupported(const GlueInstance *inst, const char *fn) {
+    glue_log(inst, GLUE_ERROR, "%s is not supported by %s", fn, MODEL.model_identifier);
+    return GLUE_ERROR;
+}
+
+/* Which states allow a variable of this causality to be set. */
+static unsigned settable_in(Causality c) {
+    switch (c) {
+    case CAUSALITY_PARAMETER:
+    case CAUSALITY_OUTPUT: return STATE_INSTANTIATED | STATE_INITIALIZATION;
+    case CAUSALITY_INPUT: return STATE_INSTANTIATED | STATE_INITIALIZATION | STATE_STEP;
+    case CAUSALITY_INDEPENDENT: return 0;
+    }
+    return 0;
+}
+
+static GlueStatus check_vr(const GlueInstance *inst, const char *fn, unsigned int vr) {
+    if (vr >= MODEL.n_variables) {
+        glue_log(inst, GLUE_ERROR, "%s: unknown value reference %u (%s has 0..%zu)", fn, vr,
+                 MODEL.model_identifier, MODEL.n_variables - 1);
+        return GLUE_ERROR;
+    }
+    return GLUE_OK;
+}
+
+GlueStatus glue_set_float64(GlueInstance *inst, const char *fn, const unsigned int vr[],
+                            size_t n, const double values[]) {
+    if (glue_check_state(inst, fn, STATE_INSTANTIATED | STATE_INITIALIZATION | STATE_STEP)) {
+        return GLUE_ERROR;
+    }
+    if (n > 0 && (!vr || !values)) {
+        glue_log(inst, GLUE_ERROR, "%s: NULL value reference or value array", fn);
+        return GLUE_ERROR;
+    }
+    /* validate everything first so a rejected call changes nothing */
+    for (size_t i = 0; i < n; i++) {
+        if (check_vr(inst, fn, vr[i])) {
+            return GLUE_ERROR;
+        }
+        const VariableInfo *var = &MODEL.variables[vr[i]];
+        if (!(settable_in(var->causality) & inst->state)) {
+            glue_log(inst, GLUE_ERROR, "%s: %s (value reference %u) cannot be set in state %s",
+                     fn, var->name, vr[i], state_name(inst->state));
+            return GLUE_ERROR;
+        }
+        if (!isfinite(values[i])) {
+            glue_log(inst, GLUE_ERROR, "%s: %s = %g is not a finite number", fn, var->name,
+                     values[i]);
+            return GLUE_ERROR;
+        }
+        if (values[i] < var->min || values[i] > var->max) {
+            glue_log(inst, GLUE_ERROR, "%s: %s = %g is out of range [%g, %g]", fn, var->name,
+                     values[i], var->min, var->max);
+            return GLUE_ERROR;
+        }
+    }
+    for (size_t i = 0; i < n; i++) {
+        inst->values[vr[i]] = values[i];
+    }
+    return GLUE_OK;
+}
+
+GlueStatus glue_get_float64(GlueInstance *inst, const char *fn, const unsigned int vr[],
+                            size_t n, double values[]) {
+    if (glue_check_state(inst, fn, STATE_INITIALIZATION | STATE_STEP | STATE_TERMINATED)) {
+        return GLUE_ERROR;
+    }
+    if (n > 0 && (!vr || !values)) {
+        glue_log(inst, GLUE_ERROR, "%s: NULL value reference or value array", fn);
+        return GLUE_ERROR;
+    }
+    for (size_t i = 0; i < n; i++) {
+        if (check_vr(inst, fn, vr[i])) {
+            return GLUE_ERROR;
+        }
+    }
+    inst->values[0] = inst->time; /* value reference 0 is the independent variable */
+    for (size_t i = 0; i < n; i++) {
+        values[i] = inst->values[vr[i]];
+    }
+    return GLUE_OK;
+}
+
+GlueStatus glue_enter_initialization(GlueInstance *inst, const char *fn, double start_time) {
+    if (glue_check_state(inst, fn, STATE_INSTANTIATED)) {
+        return GLUE_ERROR;
+    }
+    if (!isfinite(start_time)) {
+        glue_log(inst, GLUE_ERROR, "%s: startTime = %g is not finite", fn, start_time);
+        return GLUE_ERROR;
+    }
+    inst->start_time = start_time;
+    inst->time = start_time;
+    inst->state = STATE_INITIALIZATION;
+    return GLUE_OK;
+}
+
+GlueStatus glue_exit_initialization(GlueInstance *inst, const char *fn) {
+    if (glue_check_state(inst, fn, STATE_INITIALIZATION)) {
+        return GLUE_ERROR;
+    }
+    char msg[MSG_LEN] = "";
+    if (MODEL.initialize(inst->data, inst->values, msg, sizeof msg) != 0) {
+        glue_log(inst, GLUE_ERROR, "%s: invalid parameters: %s", fn, msg);
+        return GLUE_ERROR;
+    }
+    inst->state = STATE_STEP;
+    return GLUE_OK;
+}
+
+GlueStatus glue_do_step(GlueInstance *inst, const char *fn, double t, double h) {
+    if (glue_check_state(inst, fn, STATE_STEP)) {
+        return GLUE_ERROR;
+    }
+    if (inst->terminated) {
+        glue_log(inst, GLUE_ERROR, "%s: the simulation stopped at t = %.9g after diverging;"
+                 " reset or free the instance", fn, inst->time);
+        return GLUE_ERROR;
+    }
+    if (!isfinite(h) || h <= 0.0) {
+        glue_log(inst, GLUE_ERROR, "%s: communicationStepSize = %g must be positive and finite",
+                 fn, h);
+        return GLUE_ERROR;
+    }
+    if (!isfinite(t) || fabs(t - inst->time) > 1e-9 * fmax(1.0, fabs(inst->time))) {
+        glue_log(inst, GLUE_ERROR,
+                 "%s: currentCommunicationPoint = %.17g does not match the FMU's time %.17g", fn,
+                 t, inst->time);
+        return GLUE_ERROR;
+    }
+    char msg[MSG_LEN] = "";
+    double t_reached = inst->time;
+    if (MODEL.do_step(inst->data, inst->values, inst->time, h, &t_reached, msg, sizeof msg)) {
+        inst->time = t_reached;
+        inst->terminated = 1;
+        glue_log(inst, GLUE_DISCARD, "%s: %s", fn, msg);
+        return GLUE_DISCARD;
+    }
+    inst->time = t + h;
+    return GLUE_OK;
+}
+
+GlueStatus glue_terminate(GlueInstance *inst, const char *fn) {
+    if (glue_check_state(inst, fn, STATE_STEP)) {
+        return GLUE_ERROR;
+    }
+    inst->state = STATE_TERMINATED;
+    return GLUE_OK;
+}
+
+GlueStatus glue_reset(GlueInstance *inst, const char *fn) {
+    if (glue_check_state(inst, fn, ANY_STATE)) {
+        return GLUE_ERROR;
+    }
+    reset_values(inst);
+    return GLUE_OK;
+}

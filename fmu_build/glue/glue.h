@@ -1,0 +1,74 @@
+/* FMI-version-independent core of the glue: instance life cycle, call-sequence checks,
+ * value-reference dispatch, argument validation and logging. fmi2Functions.c and
+ * fmi3Functions.c are thin adapters over it. Knows nothing about any particular model. */
+#ifndef CDRLOA_GLUE_H
+#define CDRLOA_GLUE_H
+
+#include <stddef.h>
+
+#include "model_interface.h"
+
+typedef enum { GLUE_OK, GLUE_WARNING, GLUE_DISCARD, GLUE_ERROR, GLUE_FATAL } GlueStatus;
+
+/* States of the co-simulation state machine shared by FMI 2 and FMI 3. */
+typedef enum {
+    STATE_INSTANTIATED = 1 << 0,
+    STATE_INITIALIZATION = 1 << 1,
+    STATE_STEP = 1 << 2,
+    STATE_TERMINATED = 1 << 3,
+} GlueState;
+
+typedef struct GlueInstance GlueInstance;
+
+/* Hands a finished message to the importer's logger. */
+typedef void (*GlueLogFn)(const GlueInstance *inst, GlueStatus status, const char *category,
+                          const char *message);
+typedef void *(*GlueAllocFn)(size_t n, size_t size);
+typedef void (*GlueFreeFn)(void *p);
+typedef void (*GlueGenericFn)(void); /* an importer callback, cast back by its adapter */
+
+struct GlueInstance {
+    GlueState state;
+    double time;
+    double start_time;
+    int terminated; /* set when a step diverged: only reset or free may follow */
+    int logging_on;
+    char *name;
+    double *values; /* one per MODEL variable, indexed by value reference */
+    void *data;     /* MODEL.data_size bytes of model-private data */
+    GlueLogFn log;
+    GlueFreeFn free_fn;
+    const void *env;          /* the importer's environment pointer, for the adapter's logger */
+    const void *callbacks;    /* FMI 2: the importer's callback struct */
+    GlueGenericFn log_message; /* FMI 3: the importer's logMessage callback */
+};
+
+/* Returns NULL after logging through `log` when the arguments are unusable. */
+GlueInstance *glue_instantiate(const char *fn, const char *name, const char *token,
+                               int logging_on, GlueLogFn log, const void *env,
+                               const void *callbacks, GlueGenericFn log_message,
+                               GlueAllocFn alloc, GlueFreeFn free_fn);
+void glue_free(GlueInstance *inst);
+
+/* printf-style message to the importer's logger */
+void glue_log(const GlueInstance *inst, GlueStatus status, const char *fmt, ...)
+#if defined(__GNUC__)
+    __attribute__((format(printf, 3, 4)))
+#endif
+    ;
+
+/* Error unless inst is non-NULL and in one of the `allowed` states (a bit mask). */
+GlueStatus glue_check_state(const GlueInstance *inst, const char *fn, unsigned allowed);
+GlueStatus glue_unsupported(const GlueInstance *inst, const char *fn);
+
+GlueStatus glue_set_float64(GlueInstance *inst, const char *fn, const unsigned int vr[],
+                            size_t n, const double values[]);
+GlueStatus glue_get_float64(GlueInstance *inst, const char *fn, const unsigned int vr[],
+                            size_t n, double values[]);
+GlueStatus glue_enter_initialization(GlueInstance *inst, const char *fn, double start_time);
+GlueStatus glue_exit_initialization(GlueInstance *inst, const char *fn);
+GlueStatus glue_do_step(GlueInstance *inst, const char *fn, double t, double h);
+GlueStatus glue_terminate(GlueInstance *inst, const char *fn);
+GlueStatus glue_reset(GlueInstance *inst, const char *fn);
+
+#endif

@@ -1,0 +1,151 @@
+"""Raw FMI access for conformance tests: every call returns the FMU's status code instead of
+raising, and everything the FMU logs is collected in ``messages``."""
+
+from __future__ import annotations
+
+import ctypes
+import tempfile
+from pathlib import Path
+
+from fmpy import calloc, extract, free, read_model_description
+from fmpy.fmi2 import (
+    FMU2Slave,
+    addLoggerProxy,
+    fmi2CallbackAllocateMemoryTYPE,
+    fmi2CallbackFreeMemoryTYPE,
+    fmi2CallbackFunctions,
+    fmi2CallbackLoggerTYPE,
+)
+from fmpy.fmi3 import FMU3Slave, fmi3IntermediateUpdateCallback, fmi3LogMessageCallback
+
+OK, WARNING, DISCARD, ERROR = 0, 1, 2, 3
+
+
+class RawFmu:
+    """Loads the FMU's library once; instances are created and freed explicitly."""
+
+    def __init__(self, fmu_path: Path):
+        self.md = read_model_description(str(fmu_path))
+        self.version = int(self.md.fmiVersion[0])
+        self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
+        self._dir = tempfile.TemporaryDirectory(prefix="cdrloa-raw-")
+        extract(str(fmu_path), unzipdir=self._dir.name)
+        cls = FMU2Slave if self.version == 2 else FMU3Slave
+        self.slave = cls(
+            guid=self.md.guid,
+            unzipDirectory=self._dir.name,
+            modelIdentifier=self.md.coSimulation.modelIdentifier,
+        )
+        self.f = self.slave._functions
+        self.messages: list[tuple[int, str]] = []
+        if self.version == 2:
+
+            def logger(env, name, status, category, message):
+                self.messages.append((status, message.decode()))
+
+            cb = fmi2CallbackFunctions()
+            cb.logger = fmi2CallbackLoggerTYPE(logger)
+            cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+            cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+            addLoggerProxy(ctypes.byref(cb))
+            self._callbacks = cb
+        else:
+
+            def log_message(env, status, category, message):
+                self.messages.append((status, message.decode()))
+
+            self._log_message = fmi3LogMessageCallback(log_message)
+        self.c = None
+
+    # --- life cycle ---
+    def instantiate(self, name: str = "raw", token: str | None = None):
+        token = (token if token is not None else self.md.guid).encode()
+        if self.version == 2:
+            self.c = self.f["fmi2Instantiate"](
+                name.encode(), 1, token, b"", ctypes.byref(self._callbacks), 0, 0
+            )
+        else:
+            self.c = self.f["fmi3InstantiateCoSimulation"](
+                name.encode(),
+                token,
+                b"",
+                False,
+                False,
+                False,
+                False,
+                None,
+                0,
+                None,
+                self._log_message,
+                fmi3IntermediateUpdateCallback(),
+            )
+        return self.c
+
+    def free_instance(self) -> None:
+        self.f[f"fmi{self.version}FreeInstance"](self.c)
+        self.c = None
+
+    def close(self) -> None:
+        self.slave.freeLibrary()
+        self._dir.cleanup()
+
+    # --- calls returning the status ---
+    def enter_init(self, start_time: float = 0.0) -> int:
+        if self.version == 2:
+            status = self.f["fmi2SetupExperiment"](self.c, 0, 0.0, start_time, 0, 0.0)
+            return status if status > WARNING else self.f["fmi2EnterInitializationMode"](self.c)
+        return self.f["fmi3EnterInitializationMode"](self.c, False, 0.0, start_time, False, 0.0)
+
+    def exit_init(self) -> int:
+        return self.f[f"fmi{self.version}ExitInitializationMode"](self.c)
+
+    def set(self, values: dict[str, float] | list[tuple[int, float]]) -> int:
+        items = [(self.vr[k], v) for k, v in values.items()] if isinstance(values, dict) else values
+        n = len(items)
+        vrs = (ctypes.c_uint * n)(*(vr for vr, _ in items))
+        vals = (ctypes.c_double * n)(*(v for _, v in items))
+        if self.version == 2:
+            return self.f["fmi2SetReal"](self.c, vrs, n, vals)
+        return self.f["fmi3SetFloat64"](self.c, vrs, n, vals, n)
+
+    def get(self, names_or_vrs) -> tuple[int, list[float]]:
+        vr_list = [self.vr[x] if isinstance(x, str) else x for x in names_or_vrs]
+        n = len(vr_list)
+        vrs = (ctypes.c_uint * n)(*vr_list)
+        vals = (ctypes.c_double * n)()
+        if self.version == 2:
+            status = self.f["fmi2GetReal"](self.c, vrs, n, vals)
+        else:
+            status = self.f["fmi3GetFloat64"](self.c, vrs, n, vals, n)
+        return status, list(vals)
+
+    def do_step(self, t: float, h: float) -> int:
+        if self.version == 2:
+            return self.f["fmi2DoStep"](self.c, t, h, 1)
+        self.flags = [ctypes.c_bool() for _ in range(3)]
+        self.last_time = ctypes.c_double()
+        return self.f["fmi3DoStep"](
+            self.c,
+            t,
+            h,
+            True,
+            *(ctypes.byref(b) for b in self.flags),
+            ctypes.byref(self.last_time),
+        )
+
+    def terminated(self) -> bool:
+        """FMI 2: fmi2GetBooleanStatus(fmi2Terminated); FMI 3: doStep's terminateSimulation."""
+        if self.version == 2:
+            value = ctypes.c_int()
+            assert self.f["fmi2GetBooleanStatus"](self.c, 3, ctypes.byref(value)) == OK
+            return bool(value.value)
+        return bool(self.flags[1].value)
+
+    def terminate(self) -> int:
+        return self.f[f"fmi{self.version}Terminate"](self.c)
+
+    def reset(self) -> int:
+        return self.f[f"fmi{self.version}Reset"](self.c)
+
+    def last_message(self) -> str:
+        return self.messages[-1][1] if self.messages else ""
