@@ -127,7 +127,8 @@ def main() -> None:
         "µs per communication step, vessel FMU (FMI 2.0, disturbance on, RK4 sub-step 0.01 s),",
         "best of repeated runs. Target: `cdrloa.plant` hot path ≤ 3× the pure-C loop.",
         "",
-        "| step h | fmpy convenience API | cdrloa.plant hot path | pure-C loop | hot / C | fmpy / hot |",
+        "| step h | fmpy convenience API | cdrloa.plant hot path | pure-C loop | hot / C "
+        "| fmpy / hot |",
         "|---|---|---|---|---|---|",
     ]  # fmt: skip
     for h, conv, hot, c in rows:

@@ -149,11 +149,33 @@ def build_fmu(
             f"compiling the FMI {version}.0 binary",
         )
 
-        partial = output.with_name(f".{output.name}.partial")
-        with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as fmu:
-            fmu.writestr("modelDescription.xml", model_description)
-            fmu.write(library, f"binaries/{_binary_dir(version)}/{library.name}")
-            for path in sorted(staged.iterdir()):
-                fmu.write(path, f"sources/{path.name}")
-        os.replace(partial, output)
+        # unique temp name in the target folder: concurrent builds never see a partial FMU
+        fd, partial = tempfile.mkstemp(
+            prefix=f".{output.name}.", suffix=".partial", dir=output.parent
+        )
+        os.close(fd)
+        try:
+            with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as fmu:
+                fmu.writestr("modelDescription.xml", model_description)
+                fmu.write(library, f"binaries/{_binary_dir(version)}/{library.name}")
+                for path in sorted(staged.iterdir()):
+                    fmu.write(path, f"sources/{path.name}")
+            os.replace(partial, output)
+        except BaseException:
+            Path(partial).unlink(missing_ok=True)
+            raise
     return output
+
+
+def default_fmu_path(fmi_version: int = 2) -> Path:
+    """Where the library keeps its own build of the FMU (inside this checkout)."""
+    return REPO_ROOT / "build" / ("Vessel.fmu" if fmi_version == 2 else "Vessel3.fmu")
+
+
+def ensure_fmu(fmi_version: int = 2) -> Path:
+    """The library's own FMU, (re)built when missing or older than any file in fmu_build/."""
+    path = default_fmu_path(fmi_version)
+    newest_source = max(p.stat().st_mtime for p in DEFAULT_SOURCE_DIR.rglob("*") if p.is_file())
+    if path.is_file() and path.stat().st_mtime >= newest_source:
+        return path
+    return build_fmu(path, BuildOptions(fmi_version=fmi_version))

@@ -36,10 +36,11 @@ from fmpy.fmi2 import (
 )
 from fmpy.fmi3 import FMU3Slave
 
+from .fmu_builder import ensure_fmu
+
 OUTPUTS = ("x", "y", "psi", "u", "v", "r")
 INPUTS = ("tau_u", "tau_r")
 STATUS_NAMES = ("OK", "Warning", "Discard", "Error", "Fatal", "Pending")
-DEFAULT_FMU = Path("build") / "Vessel.fmu"
 _log = logging.getLogger("cdrloa.plant")
 
 
@@ -65,10 +66,6 @@ class PlantDiverged(PlantError):
         self.time = time
 
 
-def default_fmu_path() -> Path:
-    return DEFAULT_FMU
-
-
 class _FmuLog:
     """Collects the FMU's log messages and forwards them to the ``cdrloa.plant`` logger."""
 
@@ -90,6 +87,8 @@ class _FmuLog:
 class Plant:
     """One vessel FMU instance (FMI 2.0 or 3.0 co-simulation) with a fast stepping loop.
 
+    ``fmu_path`` defaults to the library's own FMU build (built on first use).
+
     ``parameters`` are FMU parameters (``disturbance_gain``, ``integrator_step``, vessel
     coefficients such as ``m`` or ``X_u``); they persist across ``reset()`` calls.
     """
@@ -102,7 +101,7 @@ class Plant:
         parameters: Mapping[str, float] | None = None,
         instance_name: str = "vessel",
     ):
-        path = Path(fmu_path) if fmu_path is not None else default_fmu_path()
+        path = Path(fmu_path) if fmu_path is not None else ensure_fmu()
         if not path.is_file():
             raise FileNotFoundError(
                 f"vessel FMU not found at {path}; build it with `cdrloa build-fmu --out {path}`"

@@ -1,0 +1,306 @@
+"""Gymnasium obstacle-avoidance environment over the vessel FMU (``cdrloa/VesselAvoid-v0``).
+
+The FMU (through ``cdrloa.plant``) integrates the vessel; obstacles, sonar, goal and reward
+live here. Paper mode (the default) follows eqs. (12), (16), (32), (33) and Algorithm 1:
+
+- frame ``[sigma, u, v, r, x, y, psi, tau_u(t-1), tau_r(t-1)]`` with sigma the binary sonar flag
+  (any obstacle surface within ``sonar_range`` r_d) and psi wrapped to [-pi, pi); the
+  observation stacks the current frame and T_p = 3 previous ones, newest first, zero-padded at
+  the start of an episode: shape (4, 9), float32;
+- ``Discrete(4)`` actions, see ``ACTIONS``: thrust tau_u(t) = tau_u(t-1) +- delta_thrust
+  (5 N), rudder moment tau_r(t) = +-rudder_moment (5 N·m), tau_u(0) = tau_r(0) = 0. The thrust
+  saturates at the documented ``thrust_range`` (default [-10, 30] N: the propeller's limits);
+  ``info["thrust_saturated"]`` says when a step hit a limit;
+- ``max_steps`` T_c = 50 control steps of ``control_interval`` 0.5 s end an episode by
+  truncation; collision and goal terminate it only when asked (``terminate_on_collision``,
+  ``terminate_on_goal``), because the paper runs fixed-length control sequences.
+
+``obs_mode="relative"`` replaces the absolute pose with what generalises across scenarios: goal
+distance, sin/cos of the goal bearing in the body frame, u, v, r, the previous thrusts, and a
+ring of ``n_beams`` sonar ranges (normalised by r_d), again stacked 4 deep.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from . import geometry
+from .plant import Plant
+from .reward import make_reward
+from .scenario import Scenario, resolve_scenario
+
+# (thrust change sign, rudder sign) per action: 0 = more thrust + port (counter-clockwise)
+# rudder, 1 = more thrust + starboard rudder, 2 = less thrust + port, 3 = less thrust + starboard
+ACTIONS = ((1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0))
+PAPER_FEATURES = ("sigma", "u", "v", "r", "x", "y", "psi", "tau_u_prev", "tau_r_prev")
+RELATIVE_FEATURES = ("goal_distance", "goal_bearing_sin", "goal_bearing_cos", "u", "v", "r",
+                     "tau_u_prev", "tau_r_prev")  # fmt: skip
+SPEED_LIMIT, YAW_RATE_LIMIT, POSITION_LIMIT = 50.0, 50.0, 1.0e6  # the FMU's output bounds
+
+
+class VesselAvoidEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
+
+    def __init__(
+        self,
+        scenario: str | Scenario = "paper",
+        disturbance: bool | float = False,
+        reward: str = "basic",
+        reward_weights: Mapping[str, float] | None = None,
+        obs_mode: str = "paper",
+        *,
+        control_interval: float = 0.5,
+        max_steps: int = 50,
+        history: int = 3,
+        sonar_range: float = 3.0,
+        n_beams: int = 16,
+        delta_thrust: float = 5.0,
+        rudder_moment: float = 5.0,
+        thrust_range: tuple[float, float] = (-10.0, 30.0),
+        end_speed_floor: float = 0.1,
+        terminate_on_collision: bool = False,
+        terminate_on_goal: bool = False,
+        fmu_path: str | None = None,
+        render_mode: str | None = None,
+    ):
+        self._scenario_spec = resolve_scenario(scenario)
+        self.disturbance_gain = _disturbance_gain(disturbance)
+        self.reward_fn = make_reward(reward, reward_weights, end_speed_floor)
+        if obs_mode not in ("paper", "relative"):
+            raise ValueError(f"obs_mode = {obs_mode!r} must be 'paper' or 'relative'")
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode = {render_mode!r} must be None or 'rgb_array'")
+        self.obs_mode, self.render_mode = obs_mode, render_mode
+        self.control_interval = _positive("control_interval", control_interval)
+        self.max_steps = _positive_int("max_steps", max_steps)
+        self.history = _positive_int("history", history, minimum=0)
+        self.sonar_range = _positive("sonar_range", sonar_range)
+        self.n_beams = _positive_int("n_beams", n_beams)
+        self.delta_thrust = _positive("delta_thrust", delta_thrust)
+        self.rudder_moment = _positive("rudder_moment", rudder_moment)
+        lo, hi = (float(t) for t in thrust_range)
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo <= 0.0 <= hi and lo < hi):
+            raise ValueError(f"thrust_range = {thrust_range!r} must be finite with lo <= 0 <= hi")
+        self.thrust_range = (lo, hi)
+        self.terminate_on_collision = bool(terminate_on_collision)
+        self.terminate_on_goal = bool(terminate_on_goal)
+
+        self.beam_angles = np.linspace(-math.pi, math.pi, self.n_beams, endpoint=False)
+        self.features = PAPER_FEATURES if obs_mode == "paper" else (
+            *RELATIVE_FEATURES, *(f"sonar_{k}" for k in range(self.n_beams)))  # fmt: skip
+        low, high, scale = self._feature_bounds()
+        rows = self.history + 1
+        self.observation_space = spaces.Box(
+            np.tile(low, (rows, 1)), np.tile(high, (rows, 1)), dtype=np.float32
+        )
+        self.action_space = spaces.Discrete(len(ACTIONS))
+        # typical magnitude of each feature, for normalisation inside the Q-network
+        self.observation_scale = scale
+
+        self.plant = Plant(
+            fmu_path, step_size=self.control_interval,
+            parameters={"disturbance_gain": self.disturbance_gain},
+        )  # fmt: skip
+        self._stack = np.zeros(self.observation_space.shape, dtype=np.float32)
+        self._renderer = None
+        self.scenario: Scenario | None = None
+
+    # --- spaces ---------------------------------------------------------------------------
+
+    def _feature_bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        lo_t, hi_t = self.thrust_range
+        f_r = self.rudder_moment
+        common = {  # feature: (low, high, typical scale)
+            "u": (-SPEED_LIMIT, SPEED_LIMIT, 1.0),
+            "v": (-SPEED_LIMIT, SPEED_LIMIT, 0.5),
+            "r": (-YAW_RATE_LIMIT, YAW_RATE_LIMIT, 1.0),
+            "tau_u_prev": (lo_t, hi_t, max(abs(lo_t), hi_t)),
+            "tau_r_prev": (-f_r, f_r, f_r),
+        }
+        if self.obs_mode == "paper":
+            table = {
+                "sigma": (0.0, 1.0, 1.0),
+                "x": (-POSITION_LIMIT, POSITION_LIMIT, 10.0),
+                "y": (-POSITION_LIMIT, POSITION_LIMIT, 10.0),
+                "psi": (-math.pi, math.pi, math.pi),
+                **common,
+            }
+        else:
+            table = {
+                "goal_distance": (0.0, 2.0 * math.sqrt(2.0) * POSITION_LIMIT, 10.0),
+                "goal_bearing_sin": (-1.0, 1.0, 1.0),
+                "goal_bearing_cos": (-1.0, 1.0, 1.0),
+                **common,
+                **{f"sonar_{k}": (0.0, 1.0, 1.0) for k in range(self.n_beams)},
+            }
+        low, high, scale = (np.array([table[f][i] for f in self.features], np.float32)
+                            for i in range(3))  # fmt: skip
+        return low, high, scale
+
+    # --- episode --------------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        spec = resolve_scenario(options.pop("scenario")) if "scenario" in options else None
+        if options:
+            raise ValueError(f"unknown reset options {sorted(options)}; known: ['scenario']")
+        spec = spec if spec is not None else self._scenario_spec
+        self.scenario = spec if isinstance(spec, Scenario) else spec(self.np_random)
+        self._obstacles = self.scenario.obstacle_array()
+        self._goal = np.asarray(self.scenario.goal, dtype=float)
+        sx, sy, spsi = self.scenario.start
+        state = self.plant.reset(initial_state={"x": sx, "y": sy, "psi": spsi})
+        self._tau_u = self._tau_r = 0.0
+        self._steps = 0
+        self._stack.fill(0.0)
+        self._trajectory = [(sx, sy, spsi)]
+        self._sonar_flags = []
+        self._controls = []
+        info = self._observe(state)
+        self._path_length = 0.0
+        return self._stack.copy(), info
+
+    def step(self, action):
+        if not self.action_space.contains(action):
+            raise ValueError(f"action = {action!r} is not in {self.action_space}")
+        if self.scenario is None:
+            raise RuntimeError("call reset() before step()")
+        thrust_sign, rudder_sign = ACTIONS[int(action)]
+        lo, hi = self.thrust_range
+        wanted = self._tau_u + thrust_sign * self.delta_thrust
+        self._tau_u = min(max(wanted, lo), hi)
+        self._tau_r = rudder_sign * self.rudder_moment
+        x0, y0 = self._trajectory[-1][:2]
+        state = self.plant.step(self._tau_u, self._tau_r)
+        self._steps += 1
+        self._trajectory.append((state[0], state[1], state[2]))
+        self._controls.append((self._tau_u, self._tau_r))
+        self._path_length += math.hypot(state[0] - x0, state[1] - y0)
+
+        info = self._observe(state)
+        terms = self.reward_fn.terms(
+            info["distance_to_goal"], info["collided"], info["reached"], state[3], state[4]
+        )
+        reward = self.reward_fn.total(terms)
+        info.update(
+            reward_terms=terms,
+            reward_weights=dict(self.reward_fn.weights),
+            thrust_saturated=wanted != self._tau_u,
+            path_length=self._path_length,
+        )
+        terminated = (self.terminate_on_collision and info["collided"]) or (
+            self.terminate_on_goal and info["reached"]
+        )
+        truncated = self._steps >= self.max_steps and not terminated
+        return self._stack.copy(), float(reward), bool(terminated), bool(truncated), info
+
+    def _observe(self, state: np.ndarray) -> dict[str, Any]:
+        """Pushes the new frame onto the stack; returns the geometric part of info."""
+        x, y, psi, u, v, r = (float(s) for s in state)
+        obstacles = self._obstacles
+        dists = geometry.centre_distances(x, y, obstacles)
+        sigma = geometry.sonar_flag(dists, obstacles, self.sonar_range)
+        dx, dy = self._goal[0] - x, self._goal[1] - y
+        goal_distance = math.hypot(dx, dy)
+        heading = geometry.wrap_angle(psi)
+        if self.obs_mode == "paper":
+            frame = (sigma, u, v, r, x, y, heading, self._tau_u, self._tau_r)
+        else:
+            bearing = math.atan2(dy, dx) - psi
+            ranges = geometry.sonar_ranges(x, y, psi, obstacles, self.beam_angles, self.sonar_range)
+            frame = (goal_distance, math.sin(bearing), math.cos(bearing), u, v, r,
+                     self._tau_u, self._tau_r, *(ranges / self.sonar_range))  # fmt: skip
+        self._stack[1:] = self._stack[:-1]
+        self._stack[0] = frame
+        self._sonar_flags.append(sigma)
+        clearance = geometry.clearance(dists, obstacles)
+        return {
+            "distance_to_goal": goal_distance,
+            "min_clearance": clearance,
+            "collided": clearance < 0.0,
+            "reached": goal_distance < self.scenario.goal_tolerance,
+            "sonar": sigma,
+            "step": self._steps,
+            "time": self.plant.time,
+            "tau_u": self._tau_u,
+            "tau_r": self._tau_r,
+        }
+
+    # --- rendering and clean-up -------------------------------------------------------------
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if self.scenario is None:
+            raise RuntimeError("call reset() before render()")
+        from .render import FrameRenderer
+
+        if self._renderer is None:
+            self._renderer = FrameRenderer()
+        return self._renderer.render(
+            obstacles=self._obstacles,
+            goal=tuple(self._goal),
+            goal_tolerance=self.scenario.goal_tolerance,
+            trajectory=np.asarray(self._trajectory),
+            sonar_range=self.sonar_range,
+            sonar_flags=np.asarray(self._sonar_flags),
+            title=f"step {self._steps}/{self.max_steps}",
+            bounds=self._view_bounds(),
+        )
+
+    def _view_bounds(self) -> tuple[float, float, float, float]:
+        """A square view of the scenario and the path, on a 5 m grid: it changes rarely, so the
+        renderer can reuse its drawn axes."""
+        points = np.vstack([self._obstacles[:, :2], self._goal, self.trajectory[:, :2]])
+        margin = self.sonar_range + 1.0
+        lo = np.floor((points.min(axis=0) - margin) / 5.0) * 5.0
+        hi = np.ceil((points.max(axis=0) + margin) / 5.0) * 5.0
+        side = float(np.max(hi - lo))
+        return (lo[0], lo[0] + side, lo[1], lo[1] + side)
+
+    @property
+    def trajectory(self) -> np.ndarray:
+        """Poses (x, y, psi) of the current episode, start first."""
+        return np.asarray(self._trajectory)
+
+    @property
+    def controls(self) -> np.ndarray:
+        """Applied (tau_u, tau_r) per step of the current episode."""
+        return np.asarray(self._controls).reshape(-1, 2)
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        if getattr(self, "plant", None) is not None:
+            self.plant.close()
+            self.plant = None
+
+
+def _disturbance_gain(disturbance: bool | float) -> float:
+    if isinstance(disturbance, bool):
+        return 1.0 if disturbance else 0.0
+    gain = float(disturbance)
+    if not (math.isfinite(gain) and 0.0 <= gain <= 100.0):
+        raise ValueError(f"disturbance = {disturbance!r} must be a bool or a gain in [0, 100]")
+    return gain
+
+
+def _positive(name: str, value: float) -> float:
+    value = float(value)
+    if not (math.isfinite(value) and value > 0.0):
+        raise ValueError(f"{name} = {value!r} must be positive and finite")
+    return value
+
+
+def _positive_int(name: str, value: int, minimum: int = 1) -> int:
+    if isinstance(value, bool) or int(value) != value or value < minimum:
+        raise ValueError(f"{name} = {value!r} must be an integer >= {minimum}")
+    return int(value)

@@ -1,0 +1,68 @@
+"""The paper's avoidance reward (eqs. 27-31, 35, 36) as weighted, separately reported terms.
+
+Each term is an unsigned feature of the state after the step; its weight carries the sign:
+
+- ``distance`` = distance to the goal [m] (eq. 27), weight -1.5;
+- ``obstacles`` = 1 when the vessel is inside any collision disc (eq. 28), weight -30;
+- ``end`` = 1 / (|u| + |v|) inside the goal disc (eq. 29), weight +30. The division is guarded:
+  the speed is floored at ``end_speed_floor`` (default 0.1 m/s, so the term is at most 10 and a
+  vessel at rest on the goal earns 300 per step instead of infinity);
+- ``drift`` = 1 when |u| < |v| (eq. 30), weight -3.
+
+``basic`` (eq. 35) uses distance and obstacles, ``end_enhancement`` (eq. 36) adds end, and
+``comprehensive`` (eq. 31) adds drift.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+TERMS = ("distance", "obstacles", "end", "drift")
+PRESETS: dict[str, dict[str, float]] = {
+    "basic": {"distance": -1.5, "obstacles": -30.0},
+    "end_enhancement": {"distance": -1.5, "obstacles": -30.0, "end": 30.0},
+    "comprehensive": {"distance": -1.5, "obstacles": -30.0, "end": 30.0, "drift": -3.0},
+}
+
+
+@dataclass(frozen=True)
+class Reward:
+    name: str
+    weights: Mapping[str, float] = field(default_factory=dict)
+    end_speed_floor: float = 0.1
+
+    def terms(
+        self, distance: float, collided: bool, in_goal: bool, u: float, v: float
+    ) -> dict[str, float]:
+        speed = abs(u) + abs(v)
+        return {
+            "distance": distance,
+            "obstacles": 1.0 if collided else 0.0,
+            "end": 1.0 / max(speed, self.end_speed_floor) if in_goal else 0.0,
+            "drift": 1.0 if abs(u) < abs(v) else 0.0,
+        }
+
+    def total(self, terms: Mapping[str, float]) -> float:
+        return sum(w * terms[name] for name, w in self.weights.items())
+
+
+def make_reward(
+    name: str = "basic",
+    weights: Mapping[str, float] | None = None,
+    end_speed_floor: float = 0.1,
+) -> Reward:
+    """A preset by name, with optional per-term weight overrides (a term may be added)."""
+    if name not in PRESETS:
+        raise ValueError(f"reward = {name!r} is not one of {sorted(PRESETS)}")
+    merged = dict(PRESETS[name])
+    for term, weight in (weights or {}).items():
+        if term not in TERMS:
+            raise ValueError(f"reward weight {term!r} is not a reward term; terms are {TERMS}")
+        if not math.isfinite(float(weight)):
+            raise ValueError(f"reward weight {term} = {weight!r} must be finite")
+        merged[term] = float(weight)
+    if not (math.isfinite(end_speed_floor) and end_speed_floor > 0):
+        raise ValueError(f"end_speed_floor = {end_speed_floor!r} must be positive and finite")
+    return Reward(name, merged, end_speed_floor)

@@ -1,0 +1,502 @@
+"""Obstacle-field scenarios: where the vessel starts, where its goal is, what is in the way.
+
+Geometry follows the paper (§3.3, §5): obstacles are circles of radius ``r_0 = 0.8`` m, the vessel
+collides when its centre comes closer than ``2 r_0`` to an obstacle centre (eq. 28) -- the
+obstacle's *collision distance* -- and reaches the goal within ``2 r_0`` of it (eq. 29). Frame:
+earth-fixed x to the right, y up, heading psi in rad counter-clockwise from +x.
+
+A scenario comes from one of four places (see ``resolve_scenario``):
+
+- ``paper_scenario()``: the fixed canonical layout;
+- ``random_scenario(rng)``: a seeded generator for a new layout per episode;
+- ``load_scenario(path)``: a ``.toml`` or ``.json`` file (``save_scenario`` writes one)::
+
+      name = "harbour"            # optional, defaults to the file stem
+      goal_tolerance = 1.6        # optional
+      start = { x = 0.0, y = 0.0, psi = 0.0 }   # psi optional, default 0
+      goal = { x = 10.0, y = 8.0 }
+      [[obstacles]]               # optional, any number
+      x = 4.0
+      y = 3.2
+      radius = 0.8                # optional, default 0.8
+
+- a ``Scenario`` built in code.
+
+Every ``Scenario`` is validated when it is built; bad input raises ``ScenarioError`` naming the
+field, the value and, for files, the path.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import tempfile
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from functools import cached_property
+from numbers import Integral, Real
+from pathlib import Path
+
+import numpy as np
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on 3.10 only
+    import tomli as tomllib
+
+OBSTACLE_RADIUS = 0.8  # r_0 (paper §5)
+GOAL_TOLERANCE = 2 * OBSTACLE_RADIUS  # eq. 29
+# Start and goal must lie this far outside every collision disc: a start exactly on the edge
+# would collide after the first wobble, a goal on the edge could only be reached by touching it.
+CLEARANCE_MARGIN = 0.1
+SUFFIXES = (".toml", ".json")
+# How many rejected candidates in a row make random_scenario give up on a layout and redraw it.
+_PATIENCE = 100
+
+
+class ScenarioError(ValueError):
+    """A scenario (or scenario file) is invalid; the message names the field and value."""
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A circle; the vessel centre must stay ``collision_distance`` away (checked by Scenario)."""
+
+    x: float
+    y: float
+    radius: float = OBSTACLE_RADIUS
+
+    @property
+    def collision_distance(self) -> float:
+        return 2.0 * self.radius
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Start pose ``(x, y, psi)``, goal ``(x, y)`` and obstacles; validated on construction.
+
+    ``obstacles`` also accepts ``(x, y)`` or ``(x, y, radius)`` sequences; numbers are stored as
+    floats and containers as tuples, so a scenario is hashable and safe to share.
+    """
+
+    name: str
+    start: tuple[float, float, float]
+    goal: tuple[float, float]
+    obstacles: tuple[Obstacle, ...] = ()
+    goal_tolerance: float = GOAL_TOLERANCE
+
+    def __post_init__(self) -> None:
+        for field, value in _normalised(self).items():
+            object.__setattr__(self, field, value)
+        self.validate()
+
+    def validate(self) -> Scenario:
+        """Raise ``ScenarioError`` unless the scenario is usable; return it for chaining.
+
+        Checks: finite numbers (bool and str are not numbers), radius > 0, goal_tolerance > 0,
+        start and goal at least ``CLEARANCE_MARGIN`` outside every collision disc, and the goal
+        farther than ``goal_tolerance`` from the start (else the episode would end at once).
+        """
+        _normalised(self)  # type, finiteness and sign checks
+        for label, point in (("start", self.start[:2]), ("goal", self.goal)):
+            for i, ob in enumerate(self.obstacles):
+                distance = math.dist(point, (ob.x, ob.y))
+                need = ob.collision_distance + CLEARANCE_MARGIN
+                if distance < need:
+                    where = "lies inside" if distance < ob.collision_distance else "is too close to"
+                    raise ScenarioError(
+                        f"{label} {_pt(point)} {where} obstacles[{i}] (centre {_pt((ob.x, ob.y))}, "
+                        f"collision distance {_num(ob.collision_distance)}): distance "
+                        f"{_num(distance)} m, need at least {_num(need)} m "
+                        f"(collision distance + {CLEARANCE_MARGIN} m margin)"
+                    )
+        gap = math.dist(self.start[:2], self.goal)
+        if gap <= self.goal_tolerance:
+            raise ScenarioError(
+                f"goal {_pt(self.goal)} is within goal_tolerance = {_num(self.goal_tolerance)} "
+                f"of start {_pt(self.start[:2])} (distance {_num(gap)}): the episode would end "
+                "at once"
+            )
+        return self
+
+    @cached_property
+    def _obstacle_array(self) -> np.ndarray:
+        array = np.array([(o.x, o.y, o.radius) for o in self.obstacles], dtype=float)
+        array = array.reshape(len(self.obstacles), 3)
+        array.flags.writeable = False  # shared by every caller, so nobody may edit it
+        return array
+
+    def obstacle_array(self) -> np.ndarray:
+        """Obstacles as a read-only ``(N, 3)`` float array of ``x, y, radius`` (built once)."""
+        return self._obstacle_array
+
+    def to_dict(self) -> dict:
+        """The file schema as plain dicts, lists and floats (JSON- and TOML-serialisable)."""
+        x, y, psi = self.start
+        return {
+            "name": self.name,
+            "goal_tolerance": self.goal_tolerance,
+            "start": {"x": x, "y": y, "psi": psi},
+            "goal": {"x": self.goal[0], "y": self.goal[1]},
+            "obstacles": [{"x": o.x, "y": o.y, "radius": o.radius} for o in self.obstacles],
+        }
+
+    @classmethod
+    def from_dict(cls, data: object, *, default_name: str = "scenario") -> Scenario:
+        """Build from the file schema; unknown, missing or mistyped keys raise ``ScenarioError``."""
+        top = _table(data, "top level", _TOP_KEYS, required=("start", "goal"))
+        start = _table(top["start"], "start", ("x", "y", "psi"), required=("x", "y"))
+        goal = _table(top["goal"], "goal", ("x", "y"), required=("x", "y"))
+        entries = top.get("obstacles", [])
+        if not isinstance(entries, list):
+            raise ScenarioError(
+                f"obstacles = {entries!r} must be an array of tables ([[obstacles]] in TOML, a "
+                "list of objects in JSON)"
+            )
+        obstacles = []
+        for i, entry in enumerate(entries):
+            ob = _table(entry, f"obstacles[{i}]", ("x", "y", "radius"), required=("x", "y"))
+            obstacles.append(Obstacle(ob["x"], ob["y"], ob.get("radius", OBSTACLE_RADIUS)))
+        return cls(
+            name=top.get("name", default_name),
+            start=(start["x"], start["y"], start.get("psi", 0.0)),
+            goal=(goal["x"], goal["y"]),
+            obstacles=tuple(obstacles),
+            goal_tolerance=top.get("goal_tolerance", GOAL_TOLERANCE),
+        )
+
+
+_TOP_KEYS = ("name", "goal_tolerance", "start", "goal", "obstacles")
+
+
+def _normalised(s: Scenario) -> dict:
+    """Checked, float/tuple-converted field values of ``s`` (raises ``ScenarioError``)."""
+    if not isinstance(s.name, str) or not s.name:
+        raise ScenarioError(f"name = {s.name!r} must be a non-empty string")
+    start = _point(s.start, "start", ("x", "y", "psi"))
+    goal = _point(s.goal, "goal", ("x", "y"))
+    if isinstance(s.obstacles, (str, bytes)) or not isinstance(s.obstacles, Sequence):
+        raise ScenarioError(f"obstacles = {s.obstacles!r} must be a sequence of Obstacle")
+    obstacles = []
+    for i, ob in enumerate(s.obstacles):
+        if not isinstance(ob, Obstacle):
+            if (
+                isinstance(ob, (str, bytes))
+                or not isinstance(ob, Sequence)
+                or len(ob) not in (2, 3)
+            ):
+                raise ScenarioError(
+                    f"obstacles[{i}] = {ob!r} must be an Obstacle or (x, y[, radius])"
+                )
+            ob = Obstacle(*ob)
+        where = f"obstacles[{i}]"
+        radius = _real(ob.radius, f"{where}.radius")
+        if radius <= 0:
+            raise ScenarioError(f"{where}.radius = {ob.radius!r} must be positive")
+        obstacles.append(Obstacle(_real(ob.x, f"{where}.x"), _real(ob.y, f"{where}.y"), radius))
+    tolerance = _real(s.goal_tolerance, "goal_tolerance")
+    if tolerance <= 0:
+        raise ScenarioError(f"goal_tolerance = {s.goal_tolerance!r} must be positive")
+    return {
+        "start": start,
+        "goal": goal,
+        "obstacles": tuple(obstacles),
+        "goal_tolerance": tolerance,
+    }
+
+
+def _real(value: object, where: str) -> float:
+    # bool is an int subclass, but `x = true` in a file is a typo, not 1.0
+    if isinstance(value, bool) or not isinstance(value, Real):
+        raise ScenarioError(f"{where} = {value!r} must be a number (got {type(value).__name__})")
+    if not math.isfinite(value):
+        raise ScenarioError(f"{where} = {value!r} must be finite")
+    return float(value)
+
+
+def _point(value: object, where: str, names: tuple[str, ...]) -> tuple[float, ...]:
+    if (
+        isinstance(value, (str, bytes))
+        or not isinstance(value, Sequence)
+        or len(value) != len(names)
+    ):
+        raise ScenarioError(f"{where} = {value!r} must be ({', '.join(names)})")
+    return tuple(_real(v, f"{where}.{n}") for v, n in zip(value, names, strict=True))
+
+
+def _table(value: object, where: str, allowed: tuple[str, ...], *, required) -> Mapping:
+    if not isinstance(value, Mapping):
+        raise ScenarioError(
+            f"{where} = {value!r} must be a table/object with keys {', '.join(allowed)}"
+        )
+    unknown = [k for k in value if k not in allowed]
+    if unknown:
+        raise ScenarioError(
+            f"unknown key {unknown[0]!r} in {where} (allowed: {', '.join(allowed)})"
+        )
+    missing = [k for k in required if k not in value]
+    if missing:
+        raise ScenarioError(f"missing required key {missing[0]!r} in {where}")
+    return value
+
+
+def _num(v: float) -> str:
+    return repr(round(float(v), 6))
+
+
+def _pt(p) -> str:
+    return "(" + ", ".join(_num(v) for v in p) + ")"
+
+
+def paper_scenario() -> Scenario:
+    """The canonical layout: start ``(0, 0)`` heading +x (psi = 0), goal top right at ``(10, 8)``.
+
+    The goal is 12.8 m away, so the vessel (~1-1.4 m/s, 50 steps of 0.5 s = 25 s) has room for a
+    detour of about twice that. Three obstacles of radius 0.8 (collision distance 1.6):
+
+    ===  ============  =====================================================================
+    A    (4.0, 3.2)    on the start->goal line at 40 %; 5.1 m from the start (3.5 m clear)
+    B    (6.4, 5.12)   on the line at 64 %; 4.6 m from the goal (3.0 m clear)
+    C    (4.0, 6.0)    2.2 m left of the line, beside A and B
+    ===  ============  =====================================================================
+
+    A and B sit exactly on the straight line and their collision discs overlap (centres 3.07 m
+    apart < 3.2 m), so the line is blocked from 28 % to 77 % of its length with no slit between
+    them. C overlaps both A and B and closes the left (upper) side, so the short way round is to
+    the right (below), which is also where the vessel already points at psi = 0. That corridor
+    is wide open: the polyline ``(0, 0) -> (5, -1.5) -> (11.5, 3) -> (10, 8)`` (18.4 m) stays more
+    than 2.6 m clear of every collision disc, room for the ~1 m turning circle and the weave of
+    a bang-bang rudder. Going round the left of C is possible but longer.
+    """
+    return Scenario(
+        name="paper",
+        start=(0.0, 0.0, 0.0),
+        goal=(10.0, 8.0),
+        obstacles=(Obstacle(4.0, 3.2), Obstacle(6.4, 5.12), Obstacle(4.0, 6.0)),
+    )
+
+
+def random_scenario(
+    rng: np.random.Generator,
+    *,
+    n_obstacles: tuple[int, int] = (2, 5),
+    goal_distance: tuple[float, float] = (8.0, 13.0),
+    start_clearance: float = 2.5,
+    goal_clearance: float = 2.0,
+    min_gap: float = 0.5,
+    max_tries: int = 1000,
+    random_heading: bool = False,
+    radius: float = OBSTACLE_RADIUS,
+    along: tuple[float, float] = (0.2, 0.85),
+    lateral: float = 4.0,
+    blocking: int = 1,
+    name: str = "random",
+) -> Scenario:
+    """Draw a layout from ``rng``; the same generator state always gives the same scenario.
+
+    Rules:
+
+    - start at the origin with psi = 0 (uniform in [-pi, pi) if ``random_heading``);
+    - goal in the first quadrant: bearing uniform in [0, pi/2], distance uniform in
+      ``goal_distance``;
+    - obstacle count uniform in ``n_obstacles`` (both ends included), all of ``radius``;
+    - each obstacle centre is drawn in the band around the start->goal segment, uniform along
+      it at ``along`` (fractions of its length) and within ``+-lateral`` m across it, so that it
+      matters for the route. The first ``blocking`` obstacles are drawn within half a collision
+      distance of the line: their discs cut it, so the straight run is always blocked;
+    - a candidate is rejected unless its collision disc stays ``start_clearance`` m from the
+      start and ``goal_clearance`` m from the goal, and ``min_gap`` m from every other
+      collision disc (centre distance >= sum of collision distances + min_gap). Disjoint discs
+      cannot enclose a region, so the free space stays connected and every scenario is
+      solvable; ``min_gap`` is the narrowest channel between two obstacles. A negative
+      ``min_gap`` allows that much overlap (walls);
+    - after ``_PATIENCE`` rejections in a row the layout is discarded whole (goal and count
+      included) and drawn again, so crowded draws (5 obstacles on a short leg) are somewhat
+      rarer than uniform. ``max_tries`` bounds the candidates drawn in total; running out raises
+      ``ScenarioError``.
+
+    The defaults leave ample room: ~50 candidates on average, never more than 850 in 20 000 seeds.
+    """
+    lo, hi = n_obstacles
+    if not all(isinstance(k, Integral) and not isinstance(k, bool) for k in (lo, hi)) or not (
+        0 <= lo <= hi
+    ):
+        raise ScenarioError(f"n_obstacles = {n_obstacles!r} must be integers 0 <= lo <= hi")
+    d_lo, d_hi = (_real(d, "goal_distance") for d in goal_distance)
+    if not GOAL_TOLERANCE < d_lo <= d_hi:
+        raise ScenarioError(
+            f"goal_distance = {goal_distance!r} must satisfy {GOAL_TOLERANCE} < lo <= hi"
+        )
+    a_lo, a_hi = (_real(a, "along") for a in along)
+    if not 0.0 <= a_lo <= a_hi <= 1.0:
+        raise ScenarioError(f"along = {along!r} must satisfy 0 <= lo <= hi <= 1")
+    for label, value in (("start_clearance", start_clearance), ("goal_clearance", goal_clearance)):
+        if _real(value, label) < CLEARANCE_MARGIN:
+            raise ScenarioError(f"{label} = {value!r} must be >= {CLEARANCE_MARGIN}")
+    if _real(radius, "radius") <= 0:
+        raise ScenarioError(f"radius = {radius!r} must be positive")
+    if _real(lateral, "lateral") < 0:
+        raise ScenarioError(f"lateral = {lateral!r} must be >= 0")
+    _real(min_gap, "min_gap")
+    if isinstance(max_tries, bool) or not isinstance(max_tries, Integral) or max_tries < 1:
+        raise ScenarioError(f"max_tries = {max_tries!r} must be a positive integer")
+
+    cd = 2.0 * radius
+    tries = 0
+    best = 0
+    while True:
+        psi = float(rng.uniform(-math.pi, math.pi)) if random_heading else 0.0
+        distance = float(rng.uniform(d_lo, d_hi))
+        bearing = float(rng.uniform(0.0, math.pi / 2))
+        ax, ay = math.cos(bearing), math.sin(bearing)  # unit vector start->goal; normal (-ay, ax)
+        goal = (distance * ax, distance * ay)
+        n = int(rng.integers(lo, hi, endpoint=True))
+        centres: list[tuple[float, float]] = []
+        rejected = 0
+        while len(centres) < n and rejected < _PATIENCE:
+            if tries >= max_tries:
+                raise ScenarioError(
+                    f"random_scenario: no layout found within max_tries = {max_tries} candidate "
+                    f"obstacles (best: {best} of the drawn count placed; last draw wanted {n} "
+                    f"with goal_distance {distance:.2f} m). Relax n_obstacles = {n_obstacles}, "
+                    f"start_clearance = {start_clearance}, goal_clearance = {goal_clearance}, "
+                    f"min_gap = {min_gap} or widen lateral = {lateral}, or raise max_tries"
+                )
+            tries += 1
+            width = 0.5 * cd if len(centres) < blocking else lateral
+            t = rng.uniform(a_lo, a_hi) * distance
+            off = rng.uniform(-width, width)
+            c = (t * ax - off * ay, t * ay + off * ax)
+            if (
+                math.hypot(*c) >= cd + start_clearance
+                and math.dist(c, goal) >= cd + goal_clearance
+                and all(math.dist(c, other) >= 2 * cd + min_gap for other in centres)
+            ):
+                centres.append(c)
+                best = max(best, len(centres))
+                rejected = 0
+            else:
+                rejected += 1
+        if len(centres) == n:
+            return Scenario(
+                name=name,
+                start=(0.0, 0.0, psi),
+                goal=goal,
+                obstacles=tuple(Obstacle(x, y, float(radius)) for x, y in centres),
+            )
+
+
+def load_scenario(path: str | os.PathLike) -> Scenario:
+    """Read a ``.toml`` or ``.json`` scenario file (schema in the module docstring)."""
+    path = Path(path)
+    suffix = _suffix(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{path}: cannot read scenario file: {exc}") from exc
+    try:
+        if suffix == ".toml":
+            data = tomllib.loads(text)
+        else:
+            data = json.loads(text, object_pairs_hook=_no_duplicates)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError, ScenarioError) as exc:
+        raise ScenarioError(f"{path}: malformed {suffix[1:].upper()}: {exc}") from exc
+    try:
+        return Scenario.from_dict(data, default_name=path.stem)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{path}: {exc}") from exc
+
+
+def save_scenario(scenario: Scenario, path: str | os.PathLike) -> Path:
+    """Write ``scenario`` as TOML or JSON (by suffix), atomically; return the path."""
+    path = Path(path)
+    data = scenario.to_dict()
+    text = _to_toml(data) if _suffix(path) == ".toml" else json.dumps(data, indent=2) + "\n"
+    # temp file in the same directory + os.replace: a reader never sees a half-written file
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def resolve_scenario(spec: object) -> Scenario | Callable[[np.random.Generator], Scenario]:
+    """Turn a config value into a scenario or a per-episode generator ``rng -> Scenario``.
+
+    ``"paper"`` -> ``paper_scenario()``; ``"random"`` -> ``random_scenario`` (call it with the
+    env's ``np_random`` each reset); a path ending in ``.toml``/``.json`` -> ``load_scenario``;
+    a ``Scenario`` -> itself; a callable -> itself (a custom generator).
+    """
+    if isinstance(spec, Scenario):
+        return spec
+    if isinstance(spec, str) and spec == "paper":
+        return paper_scenario()
+    if isinstance(spec, str) and spec == "random":
+        return random_scenario
+    if isinstance(spec, (str, os.PathLike)) and Path(spec).suffix.lower() in SUFFIXES:
+        return load_scenario(spec)
+    if callable(spec):
+        return spec
+    raise ScenarioError(
+        f"scenario = {spec!r} is not one of: 'paper', 'random', a path ending in .toml or .json, "
+        "a Scenario, or a callable rng -> Scenario"
+    )
+
+
+def _suffix(path: Path) -> str:
+    suffix = path.suffix.lower()
+    if suffix not in SUFFIXES:
+        raise ScenarioError(
+            f"{path}: unsupported scenario file suffix {path.suffix!r} (expected .toml or .json)"
+        )
+    return suffix
+
+
+def _no_duplicates(pairs: list[tuple[str, object]]) -> dict:
+    # json keeps the last of duplicate keys silently; TOML rejects them, so JSON should too
+    data = {}
+    for key, value in pairs:
+        if key in data:
+            raise ScenarioError(f"duplicate key {key!r}")
+        data[key] = value
+    return data
+
+
+def _to_toml(data: dict) -> str:
+    """The schema's TOML: scalars, two inline tables, then one ``[[obstacles]]`` per obstacle."""
+
+    def inline(table: dict) -> str:
+        return "{ " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in table.items()) + " }"
+
+    lines = [
+        f"name = {_toml_value(data['name'])}",
+        f"goal_tolerance = {_toml_value(data['goal_tolerance'])}",
+        f"start = {inline(data['start'])}",
+        f"goal = {inline(data['goal'])}",
+    ]
+    for ob in data["obstacles"]:
+        lines += ["", "[[obstacles]]"] + [f"{k} = {_toml_value(v)}" for k, v in ob.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _toml_value(value: object) -> str:
+    if isinstance(value, float):
+        return repr(value)  # shortest round-trip form; validation already ruled out nan/inf
+    # basic string: escape quote and backslash, and every control character TOML forbids raw
+    out = []
+    for ch in str(value):
+        if ch in '"\\':
+            out.append("\\" + ch)
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04x}")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
