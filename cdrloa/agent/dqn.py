@@ -1,0 +1,468 @@
+"""DQN for CDRLOA (paper Algorithm 1), readable top to bottom, with an SB3-like surface.
+
+Algorithm 1 in code: for every episode, for every control step, pick an epsilon-greedy action from
+the Q-network over the stacked observation X_CNN(t), step the environment, store the transition in
+the replay D_e, sample a minibatch, regress Q(X_CNN(j), tau_j) on the target y_j and copy the
+network into the target network every C = 50 updates. On top of the paper (all switchable in
+``DQNConfig``): Double DQN targets, a dueling head, n-step returns, Huber loss, gradient clipping,
+and time-limit truncation kept apart from termination (the episode length T_c = 50 is a time limit,
+so its last transition is bootstrapped, not treated as terminal).
+
+Reproducibility: the network is initialised from ``seed`` under a forked torch RNG, exploration and
+replay sampling use their own numpy Generators, and episode ``e`` starts with
+``env.reset(seed=seed + e)``. A checkpoint taken between episodes therefore resumes bit-identically
+(at a fixed torch thread count, see ``configure_torch_threads``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import random
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .network import QNetwork
+from .replay import ReplayBuffer
+from .runtime import atomic_torch_save
+
+POLICY_FORMAT = "cdrloa.dqn.policy/1"
+CHECKPOINT_FORMAT = "cdrloa.dqn.checkpoint/1"
+
+
+@dataclass
+class DQNConfig:
+    """Hyperparameters. Defaults are set for 50-step episodes and a budget of a few hundred
+    episodes (the paper reports solving the undisturbed task within 300 episodes)."""
+
+    lr: float = 5e-4  # Adam
+    gamma: float = 0.99  # horizon ~100 steps > T_c = 50, so the goal stays visible from step 1
+    batch_size: int = 64
+    buffer_size: int = 50_000  # 1000 episodes: all of a typical run, so nothing is forgotten
+    learning_starts: int = 500  # env steps (10 episodes) of random-ish data before updating
+    train_freq: int = 1  # env steps between update rounds
+    gradient_steps: int = 1  # updates per round
+    target_update: Literal["hard", "polyak"] = "hard"
+    target_update_interval: int = 50  # "hard": copy every C updates (paper: C = 50)
+    tau: float = 0.005  # "polyak": theta- <- tau * theta + (1 - tau) * theta- after every update
+    eps_start: float = 1.0
+    eps_end: float = 0.05
+    eps_decay: int = 10_000  # linear decay length, in `eps_decay_unit`s (200 episodes of 50 steps)
+    eps_decay_unit: Literal["steps", "episodes"] = "steps"
+    reward_scale: float = 1.0  # stored reward = scale * reward; Q in scaled units, same argmax
+    huber: bool = True  # smooth L1 (delta = 1) instead of the paper's squared error, eq. 34
+    max_grad_norm: float | None = 10.0
+    double_dqn: bool = True
+    dueling: bool = True
+    n_step: int = 3  # 3-step returns: faster credit assignment over 50 steps, little bias
+    conv_channels: tuple[int, ...] = (32, 64)
+    kernel_sizes: tuple[int, ...] = (2, 2)
+    hidden: int = 128
+    seed: int = 0
+    torch_deterministic: bool = True
+
+    def __post_init__(self) -> None:
+        self.conv_channels = tuple(int(c) for c in self.conv_channels)
+        self.kernel_sizes = tuple(int(k) for k in self.kernel_sizes)
+        checks = {
+            "lr": self.lr > 0,
+            "reward_scale": self.reward_scale > 0 and math.isfinite(self.reward_scale),
+            "gamma": 0.0 <= self.gamma <= 1.0,
+            "batch_size": self.batch_size >= 1,
+            "buffer_size": self.buffer_size >= 1,
+            "learning_starts": self.learning_starts >= 0,
+            "train_freq": self.train_freq >= 1,
+            "gradient_steps": self.gradient_steps >= 1,
+            "target_update": self.target_update in ("hard", "polyak"),
+            "target_update_interval": self.target_update_interval >= 1,
+            "tau": 0.0 < self.tau <= 1.0,
+            "eps_start": 0.0 <= self.eps_start <= 1.0,
+            "eps_end": 0.0 <= self.eps_end <= 1.0,
+            "eps_decay": self.eps_decay >= 0,
+            "eps_decay_unit": self.eps_decay_unit in ("steps", "episodes"),
+            "max_grad_norm": self.max_grad_norm is None or self.max_grad_norm > 0,
+            "n_step": self.n_step >= 1,
+            "hidden": self.hidden >= 1,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(f"DQNConfig.{name} has invalid value {getattr(self, name)!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> DQNConfig:
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown DQNConfig field(s): {sorted(unknown)}")
+        return cls(**d)
+
+
+@dataclass
+class EpisodeStats:
+    """Passed to the ``learn`` callback after every episode."""
+
+    episode: int  # index e of the episode (its reset seed is config.seed + e)
+    episode_return: float  # undiscounted sum of rewards
+    length: int
+    epsilon: float  # exploration rate at the episode's last step
+    mean_loss: float  # NaN if no update happened in this episode
+    terminated: bool
+    truncated: bool
+    total_timesteps: int
+    info: dict[str, Any] = field(default_factory=dict)  # last info of the episode
+
+
+def td_target(
+    rewards: torch.Tensor,
+    discounts: torch.Tensor,
+    next_q_target: torch.Tensor,
+    next_q_online: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """y = R + discount * Q_target(s', a*), paper eq. 34 / Algorithm 1 line 22, generalised.
+
+    ``rewards`` (B,) are n-step returns and ``discounts`` (B,) are ``gamma**k`` (0 after a
+    termination), so n-step targets need nothing else. ``next_q_*`` are (B, n_actions) at the
+    bootstrap observation. Plain DQN: ``a* = argmax Q_target``. Double DQN (pass
+    ``next_q_online``): ``a* = argmax Q_online``, evaluated by the target network.
+    """
+    if next_q_online is None:
+        next_v = next_q_target.max(dim=1).values
+    else:
+        a_star = next_q_online.argmax(dim=1, keepdim=True)
+        next_v = next_q_target.gather(1, a_star).squeeze(1)
+    return rewards + discounts * next_v
+
+
+class DQN:
+    """Deep Q-learning agent: ``learn`` / ``predict`` / ``save`` / ``load`` like Stable-Baselines3.
+
+    ``obs_scale`` / ``obs_offset`` (per feature or per element) become buffers of the Q-network,
+    so normalisation travels with saved policies and ONNX exports.
+    """
+
+    def __init__(
+        self,
+        observation_space: gym.spaces.Box,
+        action_space: gym.spaces.Discrete,
+        config: DQNConfig | None = None,
+        *,
+        obs_scale=None,
+        obs_offset=None,
+    ) -> None:
+        if not isinstance(observation_space, gym.spaces.Box):
+            raise TypeError(f"observation_space must be a Box, got {observation_space!r}")
+        if not isinstance(action_space, gym.spaces.Discrete):
+            raise TypeError(f"action_space must be Discrete, got {action_space!r}")
+        self.config = cfg = config if config is not None else DQNConfig()
+        self.observation_space = observation_space
+        self.action_space = action_space
+        self.obs_shape = tuple(observation_space.shape)
+        self.n_actions = int(action_space.n)
+        self._action_start = int(action_space.start)
+        if cfg.torch_deterministic:
+            # Process-wide, but free here: the CPU kernels this agent uses are deterministic;
+            # it turns any future nondeterministic op into a warning instead of silent drift.
+            torch.use_deterministic_algorithms(True, warn_only=True)
+
+        # Fork the torch RNG so building an agent neither depends on nor disturbs global state.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed)
+            self.q_net = QNetwork(
+                self.obs_shape,
+                self.n_actions,
+                obs_scale=obs_scale,
+                obs_offset=obs_offset,
+                conv_channels=cfg.conv_channels,
+                kernel_sizes=cfg.kernel_sizes,
+                hidden=cfg.hidden,
+                dueling=cfg.dueling,
+            )
+            self.target_net = QNetwork(
+                self.obs_shape,
+                self.n_actions,
+                conv_channels=cfg.conv_channels,
+                kernel_sizes=cfg.kernel_sizes,
+                hidden=cfg.hidden,
+                dueling=cfg.dueling,
+            )
+        self.target_net.load_state_dict(self.q_net.state_dict())  # theta- = theta (line 5)
+        self.target_net.requires_grad_(False)
+        self._params = list(self.q_net.parameters())  # cached: .parameters() walks all modules
+        # fused: one kernel for all parameters; ~3x faster than the per-tensor loop on CPU.
+        self.optimizer = torch.optim.Adam(self._params, lr=cfg.lr, fused=True)
+        self.replay = ReplayBuffer(
+            cfg.buffer_size, self.obs_shape, n_step=cfg.n_step, gamma=cfg.gamma, seed=cfg.seed
+        )
+        # Separate streams: exploration must not shift when predict() is used for evaluation.
+        self.rng = np.random.default_rng([cfg.seed, 1])
+        self.predict_rng = np.random.default_rng([cfg.seed, 2])
+        self.num_timesteps = 0
+        self.num_episodes = 0
+        self.num_updates = 0
+        # Act path: one preallocated input tensor sharing memory with a numpy array.
+        self._act_np = np.zeros((1, *self.obs_shape), dtype=np.float32)
+        self._act_t = torch.from_numpy(self._act_np)
+
+    @classmethod
+    def from_env(cls, env: gym.Env, config: DQNConfig | None = None, **kwargs) -> DQN:
+        """Like ``DQN(env.observation_space, env.action_space, config)``, taking the env's
+        ``observation_scale`` / ``observation_offset`` (if it has them) for normalisation."""
+        unwrapped = env.unwrapped
+        kwargs.setdefault("obs_scale", getattr(unwrapped, "observation_scale", None))
+        kwargs.setdefault("obs_offset", getattr(unwrapped, "observation_offset", None))
+        return cls(env.observation_space, env.action_space, config, **kwargs)
+
+    # -- acting ------------------------------------------------------------------------------
+
+    def epsilon(self) -> float:
+        cfg = self.config
+        t = self.num_timesteps if cfg.eps_decay_unit == "steps" else self.num_episodes
+        frac = min(1.0, t / cfg.eps_decay) if cfg.eps_decay > 0 else 1.0
+        return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
+
+    def _greedy(self, obs: np.ndarray) -> int:
+        np.copyto(self._act_np[0], obs, casting="unsafe")
+        with torch.inference_mode():
+            return int(self.q_net(self._act_t).argmax(dim=1))
+
+    def _act(self, obs: np.ndarray, epsilon: float) -> int:
+        # Draw both numbers every step so the RNG stream does not depend on the network.
+        explore, random_action = self.rng.random() < epsilon, int(self.rng.integers(self.n_actions))
+        return random_action if explore else self._greedy(obs)
+
+    def predict(self, obs, deterministic: bool = True):
+        """Greedy action for one observation (-> int) or a batch (-> np.ndarray of ints).
+
+        ``deterministic=False`` is epsilon-greedy with ``eps_end``, drawn from a generator of its
+        own so evaluation does not perturb training."""
+        obs = np.asarray(obs, dtype=np.float32)
+        single = obs.shape == self.obs_shape
+        if not single and obs.shape[1:] != self.obs_shape:
+            raise ValueError(
+                f"obs has shape {obs.shape}; expected {self.obs_shape} "
+                f"or (batch, *{self.obs_shape})"
+            )
+        batch = obs[None] if single else obs
+        with torch.inference_mode():
+            actions = self.q_net(torch.from_numpy(batch)).argmax(dim=1).numpy()
+        if not deterministic:
+            explore = self.predict_rng.random(len(actions)) < self.config.eps_end
+            random_actions = self.predict_rng.integers(self.n_actions, size=len(actions))
+            actions = np.where(explore, random_actions, actions)
+        actions = actions + self._action_start
+        return int(actions[0]) if single else actions.astype(np.int64)
+
+    # -- learning ----------------------------------------------------------------------------
+
+    def _train_step(self) -> float:
+        cfg = self.config
+        batch = self.replay.sample(cfg.batch_size)
+        obs = torch.from_numpy(batch.obs)
+        next_obs = torch.from_numpy(batch.next_obs)
+        actions = torch.from_numpy(batch.actions)
+        with torch.no_grad():
+            next_q_target = self.target_net(next_obs)
+            next_q_online = self.q_net(next_obs) if cfg.double_dqn else None
+            y = td_target(
+                torch.from_numpy(batch.rewards),
+                torch.from_numpy(batch.discounts),
+                next_q_target,
+                next_q_online,
+            )
+        q = self.q_net(obs).gather(1, actions.unsqueeze(1)).squeeze(1)
+        loss = F.smooth_l1_loss(q, y) if cfg.huber else F.mse_loss(q, y)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.max_grad_norm is not None:
+            torch.nn.utils.clip_grad_norm_(self._params, cfg.max_grad_norm)
+        self.optimizer.step()
+        self.num_updates += 1
+
+        if cfg.target_update == "hard":
+            if self.num_updates % cfg.target_update_interval == 0:  # line 24, every C updates
+                self.target_net.load_state_dict(self.q_net.state_dict())
+        else:
+            with torch.no_grad():
+                for p_t, p in zip(self.target_net.parameters(), self._params, strict=True):
+                    p_t.lerp_(p, cfg.tau)
+        return loss.item()
+
+    def learn(
+        self,
+        env: gym.Env,
+        episodes: int,
+        *,
+        callback: Callable[[EpisodeStats], bool | None] | None = None,
+        start_episode: int | None = None,
+    ) -> DQN:
+        """Run ``episodes`` whole episodes of Algorithm 1 on ``env``.
+
+        Episode indices continue from ``start_episode`` (default: the number of episodes this
+        agent has already run, so a loaded checkpoint resumes where it stopped). ``callback``
+        gets an ``EpisodeStats`` after each episode, once all counters are updated, so it may
+        call ``save_checkpoint``; returning ``False`` stops training.
+        """
+        if episodes < 0:
+            raise ValueError(f"episodes must be >= 0, got {episodes}")
+        if tuple(env.observation_space.shape) != self.obs_shape:
+            raise ValueError(
+                f"env observation_space shape {env.observation_space.shape} != agent's "
+                f"{self.obs_shape}"
+            )
+        if getattr(env.action_space, "n", None) != self.n_actions:
+            raise ValueError(f"env action_space {env.action_space} != agent's {self.action_space}")
+        cfg = self.config
+        first = self.num_episodes if start_episode is None else int(start_episode)
+        for episode in range(first, first + episodes):
+            obs, info = env.reset(seed=cfg.seed + episode)
+            ep_return, length, losses = 0.0, 0, []
+            terminated = truncated = False
+            while not (terminated or truncated):
+                epsilon = self.epsilon()
+                action = self._act(obs, epsilon)
+                next_obs, reward, terminated, truncated, info = env.step(
+                    action + self._action_start
+                )
+                self.replay.add(
+                    obs, action, cfg.reward_scale * reward, next_obs, terminated, truncated
+                )
+                self.num_timesteps += 1
+                ep_return += float(reward)
+                length += 1
+                obs = next_obs
+                if (
+                    self.num_timesteps >= cfg.learning_starts
+                    and self.num_timesteps % cfg.train_freq == 0
+                ):
+                    for _ in range(cfg.gradient_steps):
+                        losses.append(self._train_step())
+            self.num_episodes = episode + 1
+            stats = EpisodeStats(
+                episode=episode,
+                episode_return=ep_return,
+                length=length,
+                epsilon=epsilon,
+                mean_loss=float(np.mean(losses)) if losses else math.nan,
+                terminated=bool(terminated),
+                truncated=bool(truncated),
+                total_timesteps=self.num_timesteps,
+                info=dict(info),
+            )
+            if callback is not None and callback(stats) is False:
+                break
+        return self
+
+    # -- persistence -------------------------------------------------------------------------
+
+    def _policy_state(self) -> dict[str, Any]:
+        space = self.observation_space
+        return {
+            "config": self.config.to_dict(),
+            "obs_low": torch.from_numpy(np.array(space.low, dtype=np.float32)),
+            "obs_high": torch.from_numpy(np.array(space.high, dtype=np.float32)),
+            "n_actions": self.n_actions,
+            "action_start": self._action_start,
+            "q_net": self.q_net.state_dict(),  # incl. the obs_scale / obs_offset buffers
+        }
+
+    @classmethod
+    def _from_policy_state(cls, state: dict[str, Any]) -> DQN:
+        obs_space = gym.spaces.Box(
+            state["obs_low"].numpy(), state["obs_high"].numpy(), dtype=np.float32
+        )
+        action_space = gym.spaces.Discrete(state["n_actions"], start=state["action_start"])
+        agent = cls(obs_space, action_space, DQNConfig.from_dict(state["config"]))
+        agent.q_net.load_state_dict(state["q_net"])
+        agent.target_net.load_state_dict(state["q_net"])
+        return agent
+
+    def save(self, path: str | Path) -> Path:
+        """Policy only (network incl. normalisation, config, spaces), written atomically."""
+        return atomic_torch_save({"format": POLICY_FORMAT, **self._policy_state()}, path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> DQN:
+        """Policy from a ``save`` file or from a training checkpoint (its policy part)."""
+        return cls._from_policy_state(_load(path, POLICY_FORMAT, CHECKPOINT_FORMAT))
+
+    def save_checkpoint(self, path: str | Path) -> Path:
+        """Full training state, written atomically; take it between episodes (e.g. in the
+        ``learn`` callback) — an episode in progress is not part of it."""
+        replay = self.replay.state_dict()
+        for name in ReplayBuffer._ARRAYS:
+            replay[name] = torch.from_numpy(replay[name])
+        state = {
+            "format": CHECKPOINT_FORMAT,
+            **self._policy_state(),
+            "target_net": self.target_net.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "replay": replay,
+            "rng": {
+                "explore": self.rng.bit_generator.state,
+                "predict": self.predict_rng.bit_generator.state,
+                "torch": torch.get_rng_state(),
+                "python": random.getstate(),
+                "numpy_global": _np_global_state(),
+            },
+            "counters": {
+                "num_timesteps": self.num_timesteps,
+                "num_episodes": self.num_episodes,
+                "num_updates": self.num_updates,
+            },
+        }
+        return atomic_torch_save(state, path)
+
+    @classmethod
+    def load_checkpoint(cls, path: str | Path) -> DQN:
+        """Restore an agent (and the process's torch/python/numpy global RNGs) from a checkpoint."""
+        state = _load(path, CHECKPOINT_FORMAT)
+        agent = cls._from_policy_state(state)
+        agent.target_net.load_state_dict(state["target_net"])
+        agent.optimizer.load_state_dict(state["optimizer"])
+        replay = dict(state["replay"])
+        for name in ReplayBuffer._ARRAYS:
+            replay[name] = replay[name].numpy()
+        agent.replay.load_state_dict(replay)
+        rng = state["rng"]
+        agent.rng.bit_generator.state = rng["explore"]
+        agent.predict_rng.bit_generator.state = rng["predict"]
+        torch.set_rng_state(rng["torch"])
+        random.setstate(_to_tuple(rng["python"]))
+        np.random.set_state(_to_tuple(rng["numpy_global"]))  # noqa: NPY002 (others may use it)
+        for name, value in state["counters"].items():
+            setattr(agent, name, int(value))
+        return agent
+
+
+def _np_global_state() -> tuple:
+    # The agent itself uses Generators; the legacy global state is kept for code that does not.
+    name, keys, pos, has_gauss, cached = np.random.get_state()  # noqa: NPY002
+    return name, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, cached
+
+
+def _to_tuple(x):
+    """Nested lists -> tuples and tensors -> numpy (for random.setstate / np.random.set_state)."""
+    if isinstance(x, torch.Tensor):
+        return x.numpy().astype(np.uint32)
+    if isinstance(x, list | tuple):
+        return tuple(_to_tuple(v) for v in x)
+    return x
+
+
+def _load(path: str | Path, *formats: str) -> dict[str, Any]:
+    # weights_only=True: the files hold tensors and plain Python values only, so no pickled code
+    # can run on load.
+    state = torch.load(Path(path), map_location="cpu", weights_only=True)
+    found = state.get("format") if isinstance(state, dict) else type(state).__name__
+    if found not in formats:
+        raise ValueError(f"{path}: expected a {' or '.join(formats)} file, found {found!r}")
+    return state

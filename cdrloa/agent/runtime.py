@@ -1,0 +1,61 @@
+"""Process-level helpers: torch thread count and atomic file writes."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+
+def configure_torch_threads(num_threads: int | None = None) -> int:
+    """Set torch's intra-op (and, if still possible, inter-op) thread count; returns it.
+
+    Default 1, from measurements on the 2-core CPU target (torch 2.13 CPU, default ``DQNConfig``
+    and ``QNetwork`` of ~22k parameters, medians of repeated runs on a shared VM):
+
+    =============================================  ==========  ===========
+    operation                                      1 thread    2 threads
+    =============================================  ==========  ===========
+    act, batch 1 (inference)                       ~85 us      ~85 us
+    train step, batch 64 (Double DQN, 3-step)      ~1.9 ms     ~1.8 ms
+    learn, one 50-step episode (1 update/step)     ~97 ms      86-130 ms
+    same, two training processes side by side      ~95-100 ms  750-1300 ms
+    =============================================  ==========  ===========
+
+    The tensors are too small for a second thread to pay off reliably (at best ~10 %), while two
+    processes with two threads each oversubscribe the cores and run 8-12x slower. One thread per
+    process leaves the other core to the environment/FMU or to a second seed.
+    ``CDRLOA_TORCH_THREADS`` overrides the default. Bit-reproducibility holds at a fixed count.
+    """
+    if num_threads is None:
+        num_threads = int(os.environ.get("CDRLOA_TORCH_THREADS", "1"))
+    if num_threads < 1:
+        raise ValueError(f"num_threads must be >= 1, got {num_threads}")
+    torch.set_num_threads(num_threads)
+    try:
+        torch.set_num_interop_threads(num_threads)
+    except RuntimeError:
+        pass  # only settable before the first parallel op; the intra-op count is what matters
+    return num_threads
+
+
+def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
+    """``torch.save`` to a temp file in the target directory, fsync, then ``os.replace``.
+
+    A reader therefore sees either the old file or the complete new one, never a partial write.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
