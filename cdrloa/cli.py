@@ -37,6 +37,23 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from .config import load_config, preset
+    from .train import train
+
+    config = load_config(args.config) if args.config else preset(args.preset)
+    changes = {k: v for k, v in (("episodes", args.episodes), ("seed", args.seed)) if v is not None}
+    config = config.replace(**changes) if changes else config
+    out = args.out or Path("runs") / f"{config.name}-seed{config.seed}"
+    result = train(config, out, resume=args.resume, progress=not args.quiet)
+    print(
+        f"run {result.run_dir}: first success at episode {result.first_success_episode}, "
+        f"reliable success at episode {result.reliable_success_episode}, "
+        f"final greedy success rate {result.final_success_rate:.2f}"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="cdrloa",
@@ -59,6 +76,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tau-r", type=float, default=1.0, help="yaw moment in N.m")
     p.add_argument("--disturbance", action="store_true", help="apply the eq. (11) disturbance")
     p.set_defaults(func=_demo)
+
+    from .config import PRESETS
+
+    p = sub.add_parser("train", help="train the DQN avoidance controller")
+    source = p.add_mutually_exclusive_group()
+    source.add_argument("--preset", choices=sorted(PRESETS), default="paper")
+    source.add_argument("--config", type=Path, help="a TOML run configuration")
+    p.add_argument("--episodes", type=int, help="override the number of episodes")
+    p.add_argument("--seed", type=int, help="override the seed")
+    p.add_argument("--out", type=Path, help="run directory (default runs/NAME-seedS)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_train)
     return parser
 
 
@@ -66,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (BuildError, FileNotFoundError, ValueError, RuntimeError) as exc:
+    except (BuildError, OSError, ValueError, RuntimeError) as exc:
         print(f"cdrloa {args.command}: error: {exc}", file=sys.stderr)
         return 1
 

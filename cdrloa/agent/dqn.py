@@ -33,6 +33,8 @@ from .network import QNetwork
 from .replay import ReplayBuffer
 from .runtime import atomic_torch_save
 
+Guide = Callable[[np.ndarray], int]  # a prior policy (e.g. a rule-based controller)
+
 POLICY_FORMAT = "cdrloa.dqn.policy/1"
 CHECKPOINT_FORMAT = "cdrloa.dqn.checkpoint/1"
 
@@ -57,6 +59,9 @@ class DQNConfig:
     eps_decay: int = 10_000  # linear decay length, in `eps_decay_unit`s (200 episodes of 50 steps)
     eps_decay_unit: Literal["steps", "episodes"] = "steps"
     reward_scale: float = 1.0  # stored reward = scale * reward; Q in scaled units, same argmax
+    # share of exploratory actions taken from the ``guide`` policy passed to ``learn`` instead of
+    # uniformly at random: exploration that actually leaves the start area
+    guide_fraction: float = 0.0
     huber: bool = True  # smooth L1 (delta = 1) instead of the paper's squared error, eq. 34
     max_grad_norm: float | None = 10.0
     double_dqn: bool = True
@@ -74,6 +79,7 @@ class DQNConfig:
         checks = {
             "lr": self.lr > 0,
             "reward_scale": self.reward_scale > 0 and math.isfinite(self.reward_scale),
+            "guide_fraction": 0.0 <= self.guide_fraction <= 1.0,
             "gamma": 0.0 <= self.gamma <= 1.0,
             "batch_size": self.batch_size >= 1,
             "buffer_size": self.buffer_size >= 1,
@@ -234,10 +240,18 @@ class DQN:
         with torch.inference_mode():
             return int(self.q_net(self._act_t).argmax(dim=1))
 
-    def _act(self, obs: np.ndarray, epsilon: float) -> int:
-        # Draw both numbers every step so the RNG stream does not depend on the network.
-        explore, random_action = self.rng.random() < epsilon, int(self.rng.integers(self.n_actions))
-        return random_action if explore else self._greedy(obs)
+    def _act(self, obs: np.ndarray, epsilon: float, guide: Guide | None = None) -> int:
+        # Draw all numbers every step so the RNG stream does not depend on the network.
+        explore, guided = (
+            self.rng.random() < epsilon,
+            self.rng.random() < self.config.guide_fraction,
+        )
+        random_action = int(self.rng.integers(self.n_actions))
+        if not explore:
+            return self._greedy(obs)
+        return (
+            int(guide(obs)) - self._action_start if guide is not None and guided else random_action
+        )
 
     def predict(self, obs, deterministic: bool = True):
         """Greedy action for one observation (-> int) or a batch (-> np.ndarray of ints).
@@ -302,6 +316,7 @@ class DQN:
         episodes: int,
         *,
         callback: Callable[[EpisodeStats], bool | None] | None = None,
+        guide: Guide | None = None,
         start_episode: int | None = None,
     ) -> DQN:
         """Run ``episodes`` whole episodes of Algorithm 1 on ``env``.
@@ -309,7 +324,8 @@ class DQN:
         Episode indices continue from ``start_episode`` (default: the number of episodes this
         agent has already run, so a loaded checkpoint resumes where it stopped). ``callback``
         gets an ``EpisodeStats`` after each episode, once all counters are updated, so it may
-        call ``save_checkpoint``; returning ``False`` stops training.
+        call ``save_checkpoint``; returning ``False`` stops training. ``guide`` supplies
+        ``config.guide_fraction`` of the exploratory actions (see ``DQNConfig``).
         """
         if episodes < 0:
             raise ValueError(f"episodes must be >= 0, got {episodes}")
@@ -328,7 +344,7 @@ class DQN:
             terminated = truncated = False
             while not (terminated or truncated):
                 epsilon = self.epsilon()
-                action = self._act(obs, epsilon)
+                action = self._act(obs, epsilon, guide)
                 next_obs, reward, terminated, truncated, info = env.step(
                     action + self._action_start
                 )

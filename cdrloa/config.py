@@ -1,0 +1,190 @@
+"""Training run configuration: typed, loaded from TOML, written back resolved next to results."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .agent import DQNConfig
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+ENV_KEYS = (
+    "scenario", "disturbance", "reward", "reward_weights", "obs_mode", "control_interval",
+    "max_steps", "history", "sonar_range", "n_beams", "delta_thrust", "rudder_moment",
+    "thrust_range", "end_speed_floor", "terminate_on_collision", "terminate_on_goal",
+)  # fmt: skip
+GUIDES = ("rule_based", "none")
+
+# Engineered defaults (see README "Training"): rewards scaled so one step is O(0.5), a shorter
+# horizon than 0.99, and a rule-based controller guiding half of the exploratory actions.
+AGENT_DEFAULTS: dict[str, Any] = {
+    "reward_scale": 0.03,
+    "gamma": 0.95,
+    "lr": 1e-3,
+    "eps_decay": 5000,
+    "guide_fraction": 0.5,
+}
+
+
+class ConfigError(ValueError):
+    """A configuration value or key is invalid; the message names it."""
+
+
+@dataclass
+class TrainConfig:
+    name: str = "paper"
+    episodes: int = 300
+    seed: int = 0
+    env: dict[str, Any] = field(default_factory=dict)  # VesselAvoidEnv keyword arguments
+    agent: dict[str, Any] = field(default_factory=lambda: dict(AGENT_DEFAULTS))  # DQNConfig
+    guide: str = "rule_based"  # exploration guide: "rule_based" or "none"
+    eval_every: int = 10  # episodes between greedy evaluations
+    eval_seeds: list[int] = field(default_factory=lambda: [0])
+    success_threshold: float = 1.0  # success rate an evaluation needs to count as a success
+    reliable_window: int = 4  # consecutive successful evaluations that make "reliable"
+    checkpoint_every: int = 50  # episodes between checkpoints (and always at the end)
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.env) - set(ENV_KEYS))
+        if unknown:
+            raise ConfigError(f"unknown env keys {unknown}; allowed: {list(ENV_KEYS)}")
+        agent_fields = {f.name for f in dataclasses.fields(DQNConfig)} - {"seed"}
+        unknown = sorted(set(self.agent) - agent_fields)
+        if unknown:
+            raise ConfigError(f"unknown agent keys {unknown}; allowed: {sorted(agent_fields)}")
+        if self.guide not in GUIDES:
+            raise ConfigError(f"guide = {self.guide!r} must be one of {GUIDES}")
+        for key in ("episodes", "eval_every", "reliable_window", "checkpoint_every"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"{key} = {value!r} must be a positive integer")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"seed = {self.seed!r} must be a non-negative integer")
+        if not self.eval_seeds or not all(isinstance(s, int) for s in self.eval_seeds):
+            raise ConfigError(f"eval_seeds = {self.eval_seeds!r} must be a non-empty int list")
+        if not (
+            isinstance(self.success_threshold, int | float) and 0 < self.success_threshold <= 1
+        ):
+            raise ConfigError(f"success_threshold = {self.success_threshold!r} must be in (0, 1]")
+        try:
+            self.dqn_config()
+        except ValueError as exc:
+            raise ConfigError(f"agent: {exc}") from None
+
+    def dqn_config(self) -> DQNConfig:
+        return DQNConfig(**{**self.agent, "seed": self.seed})
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "config") -> TrainConfig:
+        allowed = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - allowed)
+        if unknown:
+            raise ConfigError(f"{source}: unknown keys {unknown}; allowed: {sorted(allowed)}")
+        try:
+            return cls(**data)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        return TrainConfig.from_dict({**self.to_dict(), **changes})
+
+
+def _preset(name: str, episodes: int, **kwargs: Any) -> TrainConfig:
+    return TrainConfig(name=name, episodes=episodes, **kwargs)
+
+
+PRESETS = {
+    "paper": lambda: _preset("paper", 300, env={"reward": "basic"}),
+    "paper-end": lambda: _preset("paper-end", 300, env={"reward": "end_enhancement"}),
+    "paper-comprehensive": lambda: _preset(
+        "paper-comprehensive", 300, env={"reward": "comprehensive"}
+    ),
+    "paper-disturbed": lambda: _preset(
+        "paper-disturbed", 1000, env={"reward": "basic", "disturbance": True}
+    ),
+    "random-relative": lambda: _preset(
+        "random-relative",
+        1500,
+        env={"scenario": "random", "obs_mode": "relative", "reward": "basic"},
+        eval_every=50,
+        eval_seeds=list(range(10_000, 10_020)),
+        success_threshold=0.8,
+        reliable_window=3,
+    ),  # fmt: skip
+    "smoke": lambda: _preset(
+        "smoke",
+        6,
+        agent={**AGENT_DEFAULTS, "learning_starts": 100},
+        eval_every=2,
+        checkpoint_every=2,
+    ),  # fmt: skip
+}
+
+
+def preset(name: str) -> TrainConfig:
+    if name not in PRESETS:
+        raise ConfigError(f"preset = {name!r} is not one of {sorted(PRESETS)}")
+    return PRESETS[name]()
+
+
+def load_config(path: str | os.PathLike) -> TrainConfig:
+    """A TOML file; keys not given take the defaults (agent keys merge over AGENT_DEFAULTS)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc}") from None
+    if "agent" in data:
+        data["agent"] = {**AGENT_DEFAULTS, **data["agent"]}
+    return TrainConfig.from_dict(data, source=str(path))
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"cannot write non-finite number {value} to TOML")
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + " }"
+    if value is None:
+        raise ConfigError("TOML has no null; leave the key out instead")
+    raise ConfigError(f"cannot write {type(value).__name__} to TOML")
+
+
+def to_toml(config: TrainConfig) -> str:
+    data = config.to_dict()
+    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    for table in ("env", "agent"):
+        lines += ["", f"[{table}]"]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in data[table].items() if v is not None]
+    return "\n".join(lines) + "\n"
+
+
+def write_atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

@@ -1,0 +1,249 @@
+"""Training runs: the DQN on VesselAvoid-v0 with metrics, evaluations, checkpoints and resume.
+
+A run directory holds
+- ``config.toml``: the resolved configuration (every agent and env setting spelled out);
+- ``metrics.csv``: one row per training episode; ``evaluations.csv``: one row per greedy
+  evaluation; ``tb/``: TensorBoard event files;
+- ``checkpoint.pt``: the full training state after the last completed checkpoint interval,
+  written atomically; ``policy.pt``: the final policy; ``summary.json``.
+
+``resume=True`` continues from ``checkpoint.pt``; the CSV rows written after that checkpoint
+are dropped and recomputed, so a resumed run ends with exactly the files of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import csv
+import inspect
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from . import ENV_ID
+from .agent import DQN, EpisodeStats, configure_torch_threads
+from .config import TrainConfig, load_config, to_toml, write_atomic
+from .controllers import RuleBasedController
+from .env import VesselAvoidEnv
+from .evaluation import evaluate
+from .reward import TERMS
+
+METRIC_FIELDS = (
+    "episode", "return", "steps", "reached", "collided", "final_distance", "path_length",
+    "epsilon", "mean_loss", *(f"term_{t}" for t in TERMS),
+)  # fmt: skip
+EVAL_FIELDS = (
+    "episode", "success_rate", "reached_rate", "collided_rate", "mean_return",
+    "mean_final_distance", "mean_path_length", "mean_terminal_speed", "mean_drift_fraction",
+)  # fmt: skip
+
+
+class EpisodeRecorder(gym.Wrapper):
+    """Accumulates what the metrics need over each episode (the agent only sees the last step)."""
+
+    def reset(self, **kwargs):
+        self.reached = self.collided = False
+        self.terms = dict.fromkeys(TERMS, 0.0)
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.reached |= info["reached"]
+        self.collided |= info["collided"]
+        for k, v in info["reward_terms"].items():
+            self.terms[k] += v
+        self.last_info = info
+        return obs, reward, terminated, truncated, info
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    agent: DQN
+    first_success_episode: int | None
+    reliable_success_episode: int | None
+    final_success_rate: float
+
+
+def resolved(config: TrainConfig) -> TrainConfig:
+    """The configuration with every default written out."""
+    signature = inspect.signature(VesselAvoidEnv.__init__).parameters
+    env = {
+        k: p.default
+        for k, p in signature.items()
+        if k not in ("self", "fmu_path", "render_mode") and p.default is not None
+    }
+    env.update(config.env)
+    env = {k: list(v) if isinstance(v, tuple) else v for k, v in env.items()}
+    agent = config.dqn_config().to_dict()
+    agent.pop("seed")
+    agent = {k: list(v) if isinstance(v, tuple) else v for k, v in agent.items() if v is not None}
+    return config.replace(env=env, agent=agent)
+
+
+def make_env(config: TrainConfig) -> gym.Env:
+    return gym.make(ENV_ID, **config.env)
+
+
+def reliable_episode(evaluations: list[dict], threshold: float, window: int) -> int | None:
+    """Episode of the first evaluation that succeeds and is followed by window - 1 more."""
+    ok = [e["success_rate"] >= threshold for e in evaluations]
+    for i in range(len(ok) - window + 1):
+        if all(ok[i : i + window]):
+            return int(evaluations[i]["episode"])
+    return None
+
+
+def _read_rows(path: Path, upto_episode: int) -> list[dict]:
+    if not path.exists():
+        return []
+    with path.open() as f:
+        return [row for row in csv.DictReader(f) if int(row["episode"]) <= upto_episode]
+
+
+class _CsvLog:
+    def __init__(self, path: Path, fields: tuple[str, ...], keep: list[dict]):
+        self.path, self.fields = path, fields
+        # rewrite with only the rows that the checkpoint covers, then append
+        with path.open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=fields)
+            writer.writeheader()
+            writer.writerows(keep)
+        self.file = path.open("a", newline="")
+        self.writer = csv.DictWriter(self.file, fieldnames=fields)
+
+    def write(self, row: dict) -> None:
+        self.writer.writerow(row)
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def train(
+    config: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress: bool = True
+) -> TrainResult:
+    configure_torch_threads()
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    checkpoint = run_dir / "checkpoint.pt"
+    config = resolved(config)
+    config_text = to_toml(config)
+    if resume:
+        if not checkpoint.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint at {checkpoint}")
+        saved = run_dir / "config.toml"
+        # a resumed run may be longer; every other setting must be the one it started with
+        if saved.exists() and load_config(saved).replace(episodes=1) != config.replace(episodes=1):
+            raise ValueError(f"--resume: {saved} differs from this run's config (beyond episodes)")
+        agent = DQN.load_checkpoint(checkpoint)
+    elif checkpoint.exists():
+        raise FileExistsError(f"{run_dir} already holds a run; use --resume or another --out")
+    write_atomic(run_dir / "config.toml", config_text)
+
+    env, eval_env = EpisodeRecorder(make_env(config)), make_env(config)
+    if not resume:
+        agent = DQN.from_env(env, config.dqn_config(), obs_scale=env.unwrapped.observation_scale)
+    guide = RuleBasedController(env).predict if config.guide == "rule_based" else None
+    done = agent.num_episodes
+    kept = _read_rows(run_dir / "metrics.csv", done)
+    metrics = _CsvLog(run_dir / "metrics.csv", METRIC_FIELDS, kept)
+    evaluations = _read_rows(run_dir / "evaluations.csv", done)
+    eval_log = _CsvLog(run_dir / "evaluations.csv", EVAL_FIELDS, evaluations)
+    evaluations = [{k: float(v) for k, v in e.items()} for e in evaluations]
+    writer = _tensorboard(run_dir / "tb", purge_step=done)
+    bar = _progress(config.episodes, done, progress)
+    start = time.perf_counter()
+    steps_before = agent.num_timesteps
+
+    def on_episode(stats: EpisodeStats) -> None:
+        episode = stats.episode + 1  # 1-based: episodes completed
+        info = env.last_info
+        row = {
+            "episode": episode, "return": stats.episode_return, "steps": stats.length,
+            "reached": int(env.reached), "collided": int(env.collided),
+            "final_distance": info["distance_to_goal"], "path_length": info["path_length"],
+            "epsilon": stats.epsilon, "mean_loss": stats.mean_loss,
+            **{f"term_{k}": v for k, v in env.terms.items()},
+        }  # fmt: skip
+        metrics.write(row)
+        _scalars(writer, "train", row, episode)
+        if episode % config.eval_every == 0:
+            results = evaluate(eval_env, agent.predict, config.eval_seeds)
+            ev = _evaluation_row(episode, results)
+            eval_log.write(ev)
+            evaluations.append(ev)
+            _scalars(writer, "eval", ev, episode)
+        if episode % config.checkpoint_every == 0 or episode == config.episodes:
+            agent.save_checkpoint(checkpoint)
+        bar.update(1)
+        bar.set_postfix(
+            ret=f"{stats.episode_return:.0f}", eps=f"{stats.epsilon:.2f}",
+            success=f"{evaluations[-1]['success_rate']:.2f}" if evaluations else "-",
+        )  # fmt: skip
+
+    try:
+        agent.learn(env, config.episodes - done, callback=on_episode, guide=guide)
+    finally:
+        bar.close()
+        metrics.close()
+        eval_log.close()
+        if writer is not None:
+            writer.close()
+        env.close()
+        eval_env.close()
+    elapsed = time.perf_counter() - start
+    agent.save(run_dir / "policy.pt")
+
+    successes = [e for e in evaluations if e["success_rate"] >= config.success_threshold]
+    first = int(successes[0]["episode"]) if successes else None
+    reliable = reliable_episode(evaluations, config.success_threshold, config.reliable_window)
+    final = evaluations[-1]["success_rate"] if evaluations else 0.0
+    summary = {
+        "name": config.name, "seed": config.seed, "episodes": config.episodes,
+        "first_success_episode": first, "reliable_success_episode": reliable,
+        "final_success_rate": final, "env_steps": agent.num_timesteps,
+        "wall_seconds_this_session": round(elapsed, 2),
+        "env_steps_per_second": round((agent.num_timesteps - steps_before) / max(elapsed, 1e-9), 1),
+    }  # fmt: skip
+    write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return TrainResult(run_dir, agent, first, reliable, final)
+
+
+def _evaluation_row(episode: int, results) -> dict[str, Any]:
+    def mean(attr):
+        return float(np.mean([getattr(r, attr) for r in results]))
+
+    return {
+        "episode": episode,
+        "success_rate": float(np.mean([r.success for r in results])),
+        "reached_rate": mean("reached"),
+        "collided_rate": mean("collided"),
+        "mean_return": mean("episode_return"),
+        "mean_final_distance": mean("final_distance"),
+        "mean_path_length": mean("path_length"),
+        "mean_terminal_speed": mean("terminal_speed"),
+        "mean_drift_fraction": mean("drift_fraction"),
+    }
+
+
+def _tensorboard(path: Path, purge_step: int):
+    from torch.utils.tensorboard import SummaryWriter
+
+    return SummaryWriter(str(path), purge_step=purge_step if purge_step else None)
+
+
+def _scalars(writer, prefix: str, row: dict, step: int) -> None:
+    for key, value in row.items():
+        if key != "episode" and value == value:  # skip NaN (no update yet)
+            writer.add_scalar(f"{prefix}/{key}", float(value), step)
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, disable=not enabled, unit="ep", dynamic_ncols=True)

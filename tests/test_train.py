@@ -1,0 +1,111 @@
+"""Training runs: files, determinism, resume equivalence, configuration errors, the CLI."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+from cdrloa.cli import main
+from cdrloa.config import ConfigError, TrainConfig, load_config, preset
+from cdrloa.train import reliable_episode, train
+
+SMOKE = preset("smoke").replace(episodes=8, eval_every=2, checkpoint_every=4)
+
+
+def rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_run_directory_contents(tmp_path):
+    result = train(SMOKE, tmp_path / "run", progress=False)
+    run = result.run_dir
+    for name in ("config.toml", "metrics.csv", "evaluations.csv", "checkpoint.pt", "policy.pt"):
+        assert (run / name).is_file(), name
+    assert any((run / "tb").iterdir())
+    metrics = rows(run / "metrics.csv")
+    assert [int(r["episode"]) for r in metrics] == list(range(1, 9))
+    assert {"return", "reached", "collided", "final_distance", "path_length"} <= set(metrics[0])
+    assert all(int(r["steps"]) == 50 for r in metrics)
+    assert [int(r["episode"]) for r in rows(run / "evaluations.csv")] == [2, 4, 6, 8]
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["env_steps"] == 400
+    # the resolved config spells out every setting and loads back to the same run
+    reloaded = load_config(run / "config.toml")
+    assert reloaded.agent["batch_size"] == 64 and reloaded.env["max_steps"] == 50
+    assert reloaded.episodes == 8
+
+
+def test_same_seed_same_metrics_and_resume_equivalence(tmp_path):
+    straight = train(SMOKE, tmp_path / "a", progress=False).run_dir
+    again = train(SMOKE, tmp_path / "b", progress=False).run_dir
+    assert rows(straight / "metrics.csv") == rows(again / "metrics.csv")
+    # interrupted after the checkpoint at episode 4 (rows up to 5 were written), then resumed
+    half = tmp_path / "c"
+    train(SMOKE.replace(episodes=4), half, progress=False)
+    partial = rows(straight / "metrics.csv")[:5]
+    with open(half / "metrics.csv", "a", newline="") as f:
+        csv.DictWriter(f, fieldnames=list(partial[0])).writerow(partial[4])
+    train(SMOKE, half, resume=True, progress=False)
+    assert rows(half / "metrics.csv") == rows(straight / "metrics.csv")
+    assert rows(half / "evaluations.csv") == rows(straight / "evaluations.csv")
+    other = train(SMOKE.replace(seed=1), tmp_path / "d", progress=False).run_dir
+    assert rows(other / "metrics.csv") != rows(straight / "metrics.csv")
+
+
+def test_existing_run_needs_resume(tmp_path):
+    train(SMOKE.replace(episodes=2, checkpoint_every=2), tmp_path, progress=False)
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(SMOKE, tmp_path, progress=False)
+    with pytest.raises(ValueError, match="differs from this run's config"):
+        train(SMOKE.replace(seed=3), tmp_path, resume=True, progress=False)
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        train(SMOKE, tmp_path / "empty", resume=True, progress=False)
+
+
+def test_reliable_success_definition():
+    evals = [{"episode": 10 * i, "success_rate": s} for i, s in enumerate([0, 1, 0, 1, 1, 1, 1])]
+    assert reliable_episode(evals, 1.0, 4) == 30
+    assert reliable_episode(evals, 1.0, 5) is None
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        ({"env": {"speed": 1}}, "unknown env keys"),
+        ({"agent": {"learning_rate": 1}}, "unknown agent keys"),
+        ({"agent": {"lr": -1.0}}, "agent: "),
+        ({"episodes": 0}, "episodes = 0"),
+        ({"guide": "oracle"}, "guide = 'oracle'"),
+        ({"eval_seeds": []}, "eval_seeds"),
+    ],
+)
+def test_config_errors_name_the_field(changes, match):
+    with pytest.raises(ConfigError, match=match):
+        TrainConfig(**changes)
+
+
+def test_config_file_errors(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('episodes = 5\ncolour = "red"\n')
+    with pytest.raises(ConfigError, match=r"bad.toml: unknown keys \['colour'\]"):
+        load_config(bad)
+    bad.write_text("episodes = \n")
+    with pytest.raises(ConfigError, match="cannot read config"):
+        load_config(bad)
+    with pytest.raises(ConfigError, match="preset = 'nope'"):
+        preset("nope")
+
+
+def test_cli_train_and_resume(tmp_path, capsys):
+    config = tmp_path / "run.toml"
+    config.write_text('name = "cli"\nepisodes = 2\neval_every = 1\ncheckpoint_every = 1\n')
+    out = tmp_path / "out"
+    assert main(["train", "--config", str(config), "--out", str(out), "--quiet"]) == 0
+    assert "final greedy success rate" in capsys.readouterr().out
+    assert main(["train", "--config", str(config), "--out", str(out), "--quiet"]) == 1
+    assert "--resume" in capsys.readouterr().err
+    assert main(["train", "--config", str(config), "--out", str(out), "--resume", "--quiet"]) == 0
+    assert len(rows(out / "metrics.csv")) == 2
