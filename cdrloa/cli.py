@@ -54,6 +54,15 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _reproduce(args: argparse.Namespace) -> int:
+    from .reproduce import reproduce
+
+    seeds = list(range(args.seeds))
+    reproduce(args.out, seeds, args.calm_episodes, args.disturbed_episodes, args.workers)
+    print(f"results: {args.out / 'results.md'}, figures in {args.out / 'figures'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="cdrloa",
@@ -89,6 +98,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_train)
+
+    p = sub.add_parser("reproduce", help="re-run the paper's section 5 experiments")
+    p.add_argument("--out", type=Path, default=Path("results") / "reproduction")
+    p.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per experiment")
+    p.add_argument("--calm-episodes", type=int, default=300)
+    p.add_argument("--disturbed-episodes", type=int, default=1000)
+    p.add_argument("--workers", type=int, default=2, help="training processes in parallel")
+    p.set_defaults(func=_reproduce)
     return parser
 
 

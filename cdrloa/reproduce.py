@@ -1,0 +1,313 @@
+"""The paper's §5 experiments, re-run: three reward functions, with and without disturbance,
+over several seeds, with figures, a results table and the paper's qualitative claims checked.
+
+Layout of ``OUT``: ``runs/<experiment>/seed<k>/`` (one training run each, resumable),
+``figures/``, ``results.md``, ``results.csv``."""
+
+from __future__ import annotations
+
+import csv
+import math
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+from matplotlib.figure import Figure
+
+from . import ENV_ID
+from .agent import DQN
+from .config import TrainConfig, preset, write_atomic
+from .controllers import RuleBasedController
+from .evaluation import EpisodeResult, run_episode
+from .render import plot_controls, plot_episode
+from .train import train
+
+REWARDS = ("basic", "end_enhancement", "comprehensive")
+
+
+@dataclass(frozen=True)
+class Experiment:
+    reward: str
+    disturbance: bool
+    episodes: int
+
+    @property
+    def name(self) -> str:
+        return self.reward + ("-disturbed" if self.disturbance else "")
+
+    @property
+    def env(self) -> dict:
+        return {"reward": self.reward, "disturbance": self.disturbance}
+
+    def config(self, seed: int) -> TrainConfig:
+        return preset("paper").replace(
+            name=self.name, episodes=self.episodes, seed=seed, env=self.env
+        )
+
+
+def experiments(calm_episodes: int = 300, disturbed_episodes: int = 1000) -> list[Experiment]:
+    return [
+        Experiment(reward, disturbed, disturbed_episodes if disturbed else calm_episodes)
+        for disturbed in (False, True)
+        for reward in REWARDS
+    ]
+
+
+def _run_one(args: tuple[TrainConfig, Path]) -> Path:
+    config, run_dir = args
+    if (run_dir / "summary.json").exists():
+        return run_dir  # finished earlier: reproduce is resumable run by run
+    resume = (run_dir / "checkpoint.pt").exists()
+    return train(config, run_dir, resume=resume, progress=False).run_dir
+
+
+def run_all(out: Path, exps: list[Experiment], seeds: list[int], workers: int = 2) -> None:
+    jobs = [(e.config(s), out / "runs" / e.name / f"seed{s}") for e in exps for s in seeds]
+    # longest first so the two workers finish together
+    jobs.sort(key=lambda j: -j[0].episodes)
+    from tqdm import tqdm
+
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        for _ in tqdm(pool.map(_run_one, jobs), total=len(jobs), unit="run", desc="training"):
+            pass
+
+
+def _rows(path: Path) -> list[dict]:
+    with path.open() as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def greedy_episode(policy_path: Path, exp: Experiment) -> EpisodeResult:
+    env = gym.make(ENV_ID, **exp.env)
+    try:
+        agent = DQN.load(policy_path)
+        return run_episode(env, agent.predict, seed=0, keep_arrays=True)
+    finally:
+        env.close()
+
+
+def baseline_episode(exp: Experiment) -> EpisodeResult:
+    env = gym.make(ENV_ID, **exp.env)
+    try:
+        return run_episode(env, RuleBasedController(env).predict, seed=0, keep_arrays=True)
+    finally:
+        env.close()
+
+
+def _median(values) -> float:
+    values = [v for v in values if v is not None]
+    return float(np.median(values)) if values else math.nan
+
+
+def iqm(values) -> float:
+    """Interquartile mean (rliable): the mean of the middle 50 % of the values."""
+    v = np.sort(np.asarray(values, dtype=float))
+    n = len(v)
+    if n == 0:
+        return math.nan
+    lo, hi = int(np.floor(0.25 * n)), int(np.ceil(0.75 * n))
+    return float(v[lo:hi].mean()) if hi > lo else float(v.mean())
+
+
+def summarise(out: Path, exp: Experiment, seeds: list[int]) -> dict:
+    runs = [out / "runs" / exp.name / f"seed{s}" for s in seeds]
+    from .train import reliable_episode
+
+    firsts, reliables, finals, greedy = [], [], [], []
+    for run in runs:
+        evals = _rows(run / "evaluations.csv")
+        ok = [e for e in evals if e["success_rate"] >= 1.0]
+        firsts.append(int(ok[0]["episode"]) if ok else None)
+        reliables.append(reliable_episode(evals, 1.0, 4))
+        finals.append(evals[-1]["success_rate"] if evals else 0.0)
+        greedy.append(greedy_episode(run / "policy.pt", exp))
+    base = baseline_episode(exp)
+    censored = [r if r is not None else exp.episodes + 1 for r in reliables]  # not reached
+    return {
+        "experiment": exp.name,
+        "seeds": len(seeds),
+        "budget": exp.episodes,
+        "first_success_median": _median(firsts),
+        "reliable_success_median": float(np.median(censored)),
+        "reliable_success_iqm": iqm(censored),
+        "reliable_per_seed": reliables,
+        "final_success_rate": float(np.mean(finals)),
+        "path_length": float(np.mean([g.path_length for g in greedy])),
+        "final_distance": float(np.mean([g.final_distance for g in greedy])),
+        "terminal_speed": float(np.mean([g.terminal_speed for g in greedy])),
+        "drift_fraction": float(np.mean([g.drift_fraction for g in greedy])),
+        "return": float(np.mean([g.episode_return for g in greedy])),
+        "baseline_success": base.success,
+        "baseline_path_length": base.path_length,
+        "baseline_final_distance": base.final_distance,
+        "baseline_terminal_speed": base.terminal_speed,
+        "baseline_drift_fraction": base.drift_fraction,
+        "baseline_return": base.episode_return,
+        "_greedy": greedy,
+        "_baseline": base,
+    }
+
+
+def episode_figures(figures: Path, exp: Experiment, greedy, baseline, seed: int) -> None:
+    """Trajectories of the learned and the rule-based controller, and the learned controls."""
+    env = gym.make(ENV_ID, **exp.env)
+    env.reset(seed=0)
+    inner = env.unwrapped
+    scene = dict(
+        obstacles=inner.scenario.obstacle_array(),
+        goal=inner.scenario.goal,
+        goal_tolerance=inner.scenario.goal_tolerance,
+        sonar_range=inner.sonar_range,
+    )
+    plot_episode(figures / f"trajectory_{exp.name}.png", trajectory=greedy.trajectory,
+                 title=f"DQN, {exp.name} (seed {seed})", **scene)  # fmt: skip
+    plot_episode(figures / f"trajectory_{exp.name}_rule_based.png", trajectory=baseline.trajectory,
+                 title=f"rule-based controller, {exp.name}", **scene)  # fmt: skip
+    controls = greedy.controls
+    plot_controls(figures / f"controls_{exp.name}.png", controls[:, 0], controls[:, 1],
+                  inner.control_interval, title=f"DQN control sequence, {exp.name}")  # fmt: skip
+    env.close()
+
+
+def learning_curves(path: Path, out: Path, exps: list[Experiment], seeds: list[int]) -> None:
+    """Greedy evaluation return over training, median and interquartile band over seeds."""
+    fig = Figure(figsize=(10, 4))
+    axes = fig.subplots(1, 2)
+    panels = ((axes[0], "mean_return", "greedy return"),
+              (axes[1], "mean_final_distance", "final distance to goal [m]"))  # fmt: skip
+    for ax, metric, label in panels:
+        for exp in exps:
+            curves = [
+                _rows(out / "runs" / exp.name / f"seed{s}" / "evaluations.csv") for s in seeds
+            ]
+            n = min(len(c) for c in curves)
+            if n == 0:
+                continue
+            x = [c["episode"] for c in curves[0][:n]]
+            y = np.array([[row[metric] for row in c[:n]] for c in curves])
+            median = np.median(y, axis=0)
+            q1, q3 = np.percentile(y, [25, 75], axis=0)
+            (line,) = ax.plot(x, median, label=exp.name)
+            ax.fill_between(x, q1, q3, color=line.get_color(), alpha=0.2)
+        ax.set_xlabel("training episode")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    if axes[0].lines:
+        axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=120)
+    tmp.replace(path)
+
+
+TABLE_COLUMNS = (
+    ("experiment", "experiment", "{}"),
+    ("budget", "episode budget", "{:.0f}"),
+    ("first_success_median", "episodes to first success (median)", "{:.0f}"),
+    ("reliable_success_median", "episodes to reliable success (median)", "{:.0f}"),
+    ("reliable_success_iqm", "reliable (IQM)", "{:.0f}"),
+    ("reliable_per_seed", "reliable per seed", "{}"),
+    ("final_success_rate", "final success rate", "{:.2f}"),
+    ("path_length", "path length [m]", "{:.1f}"),
+    ("final_distance", "final distance [m]", "{:.2f}"),
+    ("terminal_speed", "terminal speed [m/s]", "{:.2f}"),
+    ("drift_fraction", "drift steps", "{:.2f}"),
+    ("baseline_success", "rule-based success", "{}"),
+    ("baseline_path_length", "rule-based path [m]", "{:.1f}"),
+    ("baseline_terminal_speed", "rule-based terminal speed", "{:.2f}"),
+)
+
+
+def _fmt(fmt: str, value) -> str:
+    if isinstance(value, float) and math.isnan(value):
+        return "–"
+    if isinstance(value, list):
+        return " ".join("–" if v is None else str(v) for v in value)
+    return fmt.format(value)
+
+
+def claims(summaries: dict[str, dict]) -> list[str]:
+    """The paper's qualitative claims, each with what our numbers say."""
+    lines = []
+    for suffix, label in (("", "calm water"), ("-disturbed", "with disturbance")):
+        b, e, c = (summaries.get(r + suffix) for r in REWARDS)
+        if not (b and e and c):
+            continue
+        verdict = "holds" if b["terminal_speed"] > e["terminal_speed"] else "does not hold"
+        lines.append(
+            f"- **Overshoot with the basic reward ({label})**: terminal speed basic "
+            f"{b['terminal_speed']:.2f} m/s vs end-enhancement {e['terminal_speed']:.2f} m/s, "
+            f"final distance {b['final_distance']:.2f} vs {e['final_distance']:.2f} m — "
+            f"{verdict} (the end term should slow the vessel at the goal)."
+        )
+        verdict = "holds" if c["drift_fraction"] < e["drift_fraction"] else "does not hold"
+        lines.append(
+            f"- **Drift without the drift term ({label})**: share of steps with |u| < |v| "
+            f"end-enhancement {e['drift_fraction']:.2f} vs comprehensive "
+            f"{c['drift_fraction']:.2f} — {verdict}."
+        )
+        shortest = min(b["path_length"], e["path_length"])
+        verdict = "holds" if c["path_length"] < shortest else "does not hold"
+        lines.append(
+            f"- **Shorter paths with the comprehensive reward ({label})**: path length "
+            f"comprehensive {c['path_length']:.1f} m vs basic {b['path_length']:.1f} m and "
+            f"end-enhancement {e['path_length']:.1f} m — {verdict}."
+        )
+    return lines
+
+
+def report(out: Path, exps: list[Experiment], seeds: list[int]) -> dict[str, dict]:
+    figures = out / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    summaries = {}
+    for exp in exps:
+        s = summarise(out, exp, seeds)
+        summaries[exp.name] = s
+        episode_figures(figures, exp, s["_greedy"][0], s["_baseline"], seeds[0])
+    for disturbed in (False, True):
+        group = [e for e in exps if e.disturbance == disturbed]
+        if group:
+            name = "learning_curves" + ("_disturbed" if disturbed else "")
+            learning_curves(figures / f"{name}.png", out, group, seeds)
+
+    keys = [k for k, _, _ in TABLE_COLUMNS]
+    header = "| " + " | ".join(h for _, h, _ in TABLE_COLUMNS) + " |"
+    lines = [
+        "# Reproduction of the paper's §5 experiments",
+        "",
+        f"Seeds: {seeds}. Greedy evaluation on the paper scenario every 10 episodes; *reliable*"
+        " success = the first of 4 consecutive successful evaluations (reached the goal disc,"
+        " no collision). Runs that never got there count as budget + 1 in the median/IQM."
+        " Path length, final distance, terminal speed and drift are from each seed's final"
+        " greedy policy (mean over seeds); the rule-based controller runs the same scenario.",
+        "",
+        header,
+        "|" + "---|" * len(TABLE_COLUMNS),
+    ]
+    for s in summaries.values():
+        lines.append("| " + " | ".join(_fmt(f, s[k]) for k, _, f in TABLE_COLUMNS) + " |")
+    lines += ["", "## The paper's claims", "", *claims(summaries), "", "## Figures", ""]
+    lines += [f"- `figures/{p.name}`" for p in sorted(figures.glob("*.png"))]
+    write_atomic(out / "results.md", "\n".join(lines) + "\n")
+    with (out / ".results.csv.tmp").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=keys)
+        writer.writeheader()
+        for s in summaries.values():
+            writer.writerow({k: s[k] for k in keys})
+    (out / ".results.csv.tmp").replace(out / "results.csv")
+    return summaries
+
+
+def reproduce(
+    out: str | Path,
+    seeds: list[int],
+    calm_episodes: int = 300,
+    disturbed_episodes: int = 1000,
+    workers: int = 2,
+) -> dict[str, dict]:
+    out = Path(out)
+    exps = experiments(calm_episodes, disturbed_episodes)
+    run_all(out, exps, seeds, workers)
+    return report(out, exps, seeds)
