@@ -118,7 +118,13 @@ PRESETS = {
     "random-relative": lambda: _preset(
         "random-relative",
         1500,
-        env={"scenario": "random", "obs_mode": "relative", "reward": "basic"},
+        # the paper's -30 makes ploughing through an obstacle cheaper than a detour around it
+        env={
+            "scenario": "random",
+            "obs_mode": "relative",
+            "reward": "basic",
+            "reward_weights": {"obstacles": -200.0},
+        },
         eval_every=50,
         eval_seeds=list(range(10_000, 10_020)),
         success_threshold=0.8,

@@ -206,3 +206,15 @@ def test_c_fmu_matches_modelica(request, fmu_fixture, tau_u, tau_r, gain, initia
         assert plant.time == pytest.approx(T_END)
     err, where = _worst(np.array(rows), modelica_run(tau_u, tau_r, gain, initial))
     assert err < FMU_TOL, where
+
+
+@pytest.mark.parametrize("fmu_fixture", FMU_FIXTURES)
+def test_c_fmu_with_set_a_matches_modelica_vessel_set_a(request, fmu_fixture):
+    from cdrloa.plant import SET_A, Plant
+
+    assert SET_A == SET_A_DAMPING  # the Python preset is the Modelica one
+    fmu = request.getfixturevalue(fmu_fixture)
+    with Plant(fmu, step_size=STEP, parameters={"disturbance_gain": 1.0, **SET_A}) as plant:
+        rows = [plant.reset().copy()] + [plant.step(20.0, 5.0).copy() for _ in TIMES[1:]]
+    err, where = _worst(np.array(rows), modelica_run(20.0, 5.0, 1.0, set_a=True))
+    assert err < FMU_TOL, where
