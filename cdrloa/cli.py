@@ -17,23 +17,56 @@ def _build_fmu(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
+    """The main job on defaults: build the FMU, drive it open loop, train the avoidance
+    controller on the paper scenario and compare it with the rule-based controller."""
+    import time
+
     from .plant import OUTPUTS, Plant
 
     fmu = build_fmu(args.fmu, BuildOptions(fmi_version=args.fmi))
     print(f"built {fmu}")
     steps = round(args.duration / args.step)
-    gain = 1.0 if args.disturbance else 0.0
-    with Plant(fmu, step_size=args.step, parameters={"disturbance_gain": gain}) as plant:
+    with Plant(fmu, step_size=args.step, parameters={"disturbance_gain": 0.0}) as plant:
         plant.reset()
         for _ in range(steps):
             state = plant.step(args.tau_u, args.tau_r)
+        values = ", ".join(f"{n} = {v:.3f}" for n, v in zip(OUTPUTS, state, strict=True))
+        print(f"open loop, tau_u = {args.tau_u} N, tau_r = {args.tau_r} N.m, t = {plant.time:g} s:")
+        print(f"  final state {values}")
+    if args.episodes == 0:
+        return 0
+
+    import gymnasium as gym
+
+    from . import ENV_ID
+    from .agent import DQN
+    from .config import preset
+    from .controllers import RuleBasedController
+    from .evaluation import run_episode
+    from .render import plot_episode
+    from .train import train
+
+    out = args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
+    config = preset("paper").replace(episodes=args.episodes)
+    print(f"training the DQN on the paper scenario for {args.episodes} episodes -> {out}")
+    result = train(config, out, progress=not args.quiet)
+    env = gym.make(ENV_ID, **config.env)
+    learned = run_episode(env, DQN.load(out / "policy.pt").predict, seed=0, keep_arrays=True)
+    rule = run_episode(env, RuleBasedController(env).predict, seed=0)
+    print(f"reliable success after {result.reliable_success_episode} episodes (paper: 300)")
+    for name, r in (("DQN", learned), ("rule-based", rule)):
         print(
-            f"open loop: tau_u = {args.tau_u} N, tau_r = {args.tau_r} N.m, "
-            f"disturbance {'on' if gain else 'off'}, {steps} steps of {args.step} s"
+            f"  {name:>10}: success {r.success}, return {r.episode_return:.0f}, path "
+            f"{r.path_length:.1f} m, final distance {r.final_distance:.2f} m"
         )
-        print(f"final state at t = {plant.time:.2f} s:")
-        for name, value in zip(OUTPUTS, state, strict=True):
-            print(f"  {name:>3} = {value: .6f}")
+    inner = env.unwrapped
+    figure = plot_episode(
+        out / "trajectory.png", obstacles=inner.scenario.obstacle_array(),
+        goal=inner.scenario.goal, goal_tolerance=inner.scenario.goal_tolerance,
+        trajectory=learned.trajectory, sonar_range=inner.sonar_range, title="DQN, paper scenario",
+    )  # fmt: skip
+    print(f"trajectory figure: {figure}")
+    env.close()
     return 0
 
 
@@ -76,14 +109,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sanitize", action="store_true", help="instrument with ASan + UBSan")
     p.set_defaults(func=_build_fmu)
 
-    p = sub.add_parser("demo", help="build the FMU and run a short open-loop simulation")
+    p = sub.add_parser("demo", help="build the FMU, simulate it, train and compare a controller")
     p.add_argument("--fmi", type=int, choices=(2, 3), default=2)
     p.add_argument("--fmu", type=Path, default=DEFAULT_OUTPUT, help="where to build the FMU")
-    p.add_argument("--duration", type=float, default=20.0, help="simulated seconds")
+    p.add_argument("--duration", type=float, default=20.0, help="open-loop simulated seconds")
     p.add_argument("--step", type=float, default=0.5, help="communication step in s")
-    p.add_argument("--tau-u", type=float, default=10.0, help="surge thrust in N")
-    p.add_argument("--tau-r", type=float, default=1.0, help="yaw moment in N.m")
-    p.add_argument("--disturbance", action="store_true", help="apply the eq. (11) disturbance")
+    p.add_argument("--tau-u", type=float, default=10.0, help="open-loop surge thrust in N")
+    p.add_argument("--tau-r", type=float, default=1.0, help="open-loop yaw moment in N.m")
+    p.add_argument("--episodes", type=int, default=300, help="training episodes (0: no training)")
+    p.add_argument("--out", type=Path, help="training run directory (default runs/demo-TIME)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_demo)
 
     from .config import PRESETS

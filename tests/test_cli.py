@@ -1,0 +1,19 @@
+"""`cdrloa demo`: the README's main job, end to end on a small budget."""
+
+from __future__ import annotations
+
+from cdrloa.cli import main
+
+
+def test_demo_open_loop_only(tmp_path, capsys):
+    assert main(["demo", "--fmu", str(tmp_path / "V.fmu"), "--episodes", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "final state x = " in out and "t = 20 s" in out
+
+
+def test_demo_trains_and_compares(tmp_path, capsys):
+    args = ["demo", "--fmu", str(tmp_path / "V.fmu"), "--episodes", "3", "--quiet"]
+    assert main([*args, "--out", str(tmp_path / "run")]) == 0
+    out = capsys.readouterr().out
+    assert "DQN: success" in out and "rule-based: success" in out
+    assert (tmp_path / "run" / "trajectory.png").stat().st_size > 1000
