@@ -13,7 +13,6 @@ Inputs are plain numbers and arrays; this module imports nothing else from cdrlo
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Sequence
 from numbers import Integral, Real
 from pathlib import Path
@@ -25,6 +24,8 @@ from matplotlib.collections import PatchCollection, PolyCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
+
+from .atomic import atomic_open
 
 __all__ = [
     "COLORS",
@@ -408,16 +409,8 @@ def _save_atomic(figure: Figure, path) -> Path:
     fmt = _SAVE_FORMATS.get(path.suffix.lower())
     if fmt is None:
         raise ValueError(f"path must end in one of {sorted(_SAVE_FORMATS)}, got {str(path)!r}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            figure.savefig(fh, format=fmt, bbox_inches="tight")
-        os.chmod(tmp, 0o644)  # mkstemp makes it 0600; a report figure should be readable
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    with atomic_open(path, "wb") as fh:
+        figure.savefig(fh, format=fmt, bbox_inches="tight")
     return path
 
 

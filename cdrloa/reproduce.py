@@ -18,7 +18,8 @@ from matplotlib.figure import Figure
 
 from . import ENV_ID
 from .agent import DQN
-from .config import TrainConfig, preset, write_atomic
+from .atomic import atomic_open, write_text_atomic
+from .config import TrainConfig, preset
 from .controllers import RuleBasedController
 from .evaluation import EpisodeResult, run_episode
 from .render import plot_controls, plot_episode
@@ -197,9 +198,8 @@ def learning_curves(path: Path, out: Path, exps: list[Experiment], seeds: list[i
     if axes[0].lines:
         axes[0].legend(fontsize=8)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    tmp.replace(path)
+    with atomic_open(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=120)
 
 
 TABLE_COLUMNS = (
@@ -290,13 +290,12 @@ def report(out: Path, exps: list[Experiment], seeds: list[int]) -> dict[str, dic
         lines.append("| " + " | ".join(_fmt(f, s[k]) for k, _, f in TABLE_COLUMNS) + " |")
     lines += ["", "## The paper's claims", "", *claims(summaries), "", "## Figures", ""]
     lines += [f"- `figures/{p.name}`" for p in sorted(figures.glob("*.png"))]
-    write_atomic(out / "results.md", "\n".join(lines) + "\n")
-    with (out / ".results.csv.tmp").open("w", newline="") as f:
+    write_text_atomic(out / "results.md", "\n".join(lines) + "\n")
+    with atomic_open(out / "results.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=keys)
         writer.writeheader()
         for s in summaries.values():
             writer.writerow({k: s[k] for k in keys})
-    (out / ".results.csv.tmp").replace(out / "results.csv")
     return summaries
 
 

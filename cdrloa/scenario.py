@@ -32,7 +32,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -40,6 +39,8 @@ from numbers import Integral, Real
 from pathlib import Path
 
 import numpy as np
+
+from .atomic import write_text_atomic
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -414,18 +415,7 @@ def save_scenario(scenario: Scenario, path: str | os.PathLike) -> Path:
     path = Path(path)
     data = scenario.to_dict()
     text = _to_toml(data) if _suffix(path) == ".toml" else json.dumps(data, indent=2) + "\n"
-    # temp file in the same directory + os.replace: a reader never sees a half-written file
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return write_text_atomic(path, text)
 
 
 def resolve_scenario(spec: object) -> Scenario | Callable[[np.random.Generator], Scenario]:

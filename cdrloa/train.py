@@ -26,7 +26,8 @@ import numpy as np
 
 from . import ENV_ID
 from .agent import DQN, EpisodeStats, configure_torch_threads
-from .config import TrainConfig, load_config, to_toml, write_atomic
+from .atomic import write_text_atomic
+from .config import TrainConfig, load_config, to_toml
 from .controllers import RuleBasedController
 from .env import VesselAvoidEnv
 from .evaluation import evaluate
@@ -143,7 +144,7 @@ def train(
         agent = DQN.load_checkpoint(checkpoint)
     elif checkpoint.exists():
         raise FileExistsError(f"{run_dir} already holds a run; use --resume or another --out")
-    write_atomic(run_dir / "config.toml", config_text)
+    write_text_atomic(run_dir / "config.toml", config_text)
 
     env, eval_env = EpisodeRecorder(make_env(config)), make_env(config)
     if not resume:
@@ -210,7 +211,7 @@ def train(
         "wall_seconds_this_session": round(elapsed, 2),
         "env_steps_per_second": round((agent.num_timesteps - steps_before) / max(elapsed, 1e-9), 1),
     }  # fmt: skip
-    write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    write_text_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     return TrainResult(run_dir, agent, first, reliable, final)
 
 

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import torch
+
+from ..atomic import atomic_open
 
 
 def configure_torch_threads(num_threads: int | None = None) -> int:
@@ -42,20 +43,7 @@ def configure_torch_threads(num_threads: int | None = None) -> int:
 
 
 def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
-    """``torch.save`` to a temp file in the target directory, fsync, then ``os.replace``.
-
-    A reader therefore sees either the old file or the complete new one, never a partial write.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    """``torch.save`` through ``cdrloa.atomic``: readers see the old or the complete new file."""
+    with atomic_open(path, "wb") as f:
+        torch.save(obj, f)
+    return Path(path)
