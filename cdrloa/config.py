@@ -25,13 +25,13 @@ ENV_KEYS = (
 GUIDES = ("rule_based", "none")
 
 # Engineered defaults (see README "Training"): rewards scaled so one step is O(0.5), a shorter
-# horizon than 0.99, and a rule-based controller guiding half of the exploratory actions.
+# horizon than 0.99, and a rule-based controller choosing 80 % of the exploratory actions.
 AGENT_DEFAULTS: dict[str, Any] = {
     "reward_scale": 0.03,
     "gamma": 0.95,
     "lr": 1e-3,
     "eps_decay": 5000,
-    "guide_fraction": 0.5,
+    "guide_fraction": 0.8,
 }
 
 
