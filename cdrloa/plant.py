@@ -51,6 +51,8 @@ SET_A = {
 OUTPUTS = ("x", "y", "psi", "u", "v", "r")
 INPUTS = ("tau_u", "tau_r")
 STATUS_NAMES = ("OK", "Warning", "Discard", "Error", "Fatal", "Pending")
+# how the FMU's messages say that a value or argument was rejected (see fmu_build/glue/glue.c)
+_REJECTION_PHRASES = ("not a finite", "out of range", "unknown value reference", "must be positive")
 _log = logging.getLogger("cdrloa.plant")
 
 
@@ -180,14 +182,13 @@ class Plant:
         f = self._fmu._functions
         self._component = self._fmu.component
         prefix = "fmi2" if self.fmi_version == 2 else "fmi3"
-        self._set = f[f"{prefix}SetReal" if self.fmi_version == 2 else "fmi3SetFloat64"]
-        self._get = f[f"{prefix}GetReal" if self.fmi_version == 2 else "fmi3GetFloat64"]
+        self._set = f["fmi2SetReal" if self.fmi_version == 2 else "fmi3SetFloat64"]
+        self._get = f["fmi2GetReal" if self.fmi_version == 2 else "fmi3GetFloat64"]
         self._do_step = f[f"{prefix}DoStep"]
         self._reset = f[f"{prefix}Reset"]
         self._exit_init = f[f"{prefix}ExitInitializationMode"]
         self._fns = f
 
-        vr = ctypes.c_uint * 1
         self._in_vr = (ctypes.c_uint * 2)(*(self.variables[n].valueReference for n in INPUTS))
         self._in_val = (ctypes.c_double * 2)()
         self._out_vr = (ctypes.c_uint * 6)(*(self.variables[n].valueReference for n in OUTPUTS))
@@ -195,7 +196,7 @@ class Plant:
         self._out_np = np.ctypeslib.as_array(self._out_val)
         self._state_view = self._out_np.view()
         self._state_view.flags.writeable = False
-        self._one_vr = vr()
+        self._one_vr = (ctypes.c_uint * 1)()
         if self.fmi_version == 3:
             self._flags = [ctypes.c_bool() for _ in range(3)]
             self._flag_refs = [ctypes.byref(b) for b in self._flags]
@@ -225,15 +226,7 @@ class Plant:
             raise PlantDiverged(
                 text, time=self.time, function=function, status=status, messages=messages
             )
-        rejected = any(
-            key in text
-            for key in (
-                "not a finite",
-                "out of range",
-                "unknown value reference",
-                "must be positive",
-            )
-        )
+        rejected = any(phrase in text for phrase in _REJECTION_PHRASES)
         cls = PlantInputError if rejected else PlantError
         raise cls(text, function=function, status=status, messages=messages)
 
