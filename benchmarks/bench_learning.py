@@ -5,7 +5,8 @@
 
 Reliable success = the first of 4 consecutive successful greedy evaluations (every 10
 episodes). Also compares the final greedy policies with the rule-based controller.
-Run: `python benchmarks/bench_learning.py` (runs are kept in results/learning/ and resumed).
+Run: `python benchmarks/bench_learning.py` (runs are kept in results/reproduction/runs/ and
+reused or resumed).
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ def main() -> None:
     parser.add_argument("--calm-episodes", type=int, default=300)
     parser.add_argument("--disturbed-episodes", type=int, default=1000)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--out", type=Path, default=ROOT / "results" / "learning")
+    # shares its runs with `cdrloa reproduce --out results/reproduction --seeds 5`
+    parser.add_argument("--out", type=Path, default=ROOT / "results" / "reproduction")
     parser.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md")
     args = parser.parse_args()
 
