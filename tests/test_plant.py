@@ -85,15 +85,20 @@ def test_missing_fmu_file_names_the_fix(tmp_path):
 
 
 def rss_growth(action, warmup: int, cycles: int) -> int:
+    """RSS growth over ``cycles`` calls, the smaller of two consecutive windows: a leak grows
+    both, a one-off allocation elsewhere in the process (seen once in CI) only one."""
     process = psutil.Process()
     for _ in range(warmup):
         action()
-    gc.collect()
-    before = process.memory_info().rss
-    for _ in range(cycles):
-        action()
-    gc.collect()
-    return process.memory_info().rss - before
+    growth = []
+    for _ in range(2):
+        gc.collect()
+        before = process.memory_info().rss
+        for _ in range(cycles):
+            action()
+        gc.collect()
+        growth.append(process.memory_info().rss - before)
+    return min(growth)
 
 
 def test_ten_thousand_resets_do_not_grow_memory(any_fmu):
