@@ -85,31 +85,28 @@ def test_missing_fmu_file_names_the_fix(tmp_path):
 
 
 def rss_growth(action, warmup: int, cycles: int) -> int:
-    """RSS growth over ``cycles`` calls, the smaller of two consecutive windows: a leak grows
-    both, a one-off allocation elsewhere in the process (seen once in CI) only one."""
     process = psutil.Process()
-    for _ in range(warmup):
+    for _ in range(warmup):  # also lets malloc reuse what start-up freed
         action()
-    growth = []
-    for _ in range(2):
-        gc.collect()
-        before = process.memory_info().rss
-        for _ in range(cycles):
-            action()
-        gc.collect()
-        growth.append(process.memory_info().rss - before)
-    return min(growth)
+    gc.collect()
+    before = process.memory_info().rss
+    for _ in range(cycles):
+        action()
+    gc.collect()
+    return process.memory_info().rss - before
 
 
-def test_ten_thousand_resets_do_not_grow_memory(any_fmu):
+def test_thirty_thousand_resets_do_not_grow_memory(any_fmu):
     with Plant(any_fmu) as plant:
 
         def episode():
             plant.reset()
             plant.step(5.0, 1.0)
 
-        growth = rss_growth(episode, warmup=500, cycles=10_000)
-    assert growth < 256 * 1024, f"RSS grew by {growth} bytes over 10,000 resets"
+        # a leak of 20 bytes per reset would add 600 KB; a one-off allocation elsewhere in the
+        # process once added 300 KB in CI, hence the long run and the 512 KB margin
+        growth = rss_growth(episode, warmup=2_000, cycles=30_000)
+    assert growth < 512 * 1024, f"RSS grew by {growth} bytes over 30,000 resets"
 
 
 def test_instantiate_free_cycles_do_not_grow_memory(any_fmu):
