@@ -42,7 +42,8 @@ from report import update_section  # noqa: E402
 
 # Shared hyperparameters; each agent's own spelling is derived from these.
 COMMON = dict(lr=5e-4, gamma=0.99, batch_size=64, buffer_size=50_000, learning_starts=500,
-              target_update_interval=50, epsilon=0.05, max_grad_norm=10.0)  # fmt: skip
+              target_update_interval=50, epsilon=0.05, max_grad_norm=10.0,
+              train_freq=1)  # fmt: skip
 NET = dict(conv_channels=(32, 64), kernel_sizes=(2, 2), hidden=128)
 
 
@@ -52,7 +53,7 @@ def ours_config(matched: bool) -> DQNConfig:
     extras = dict(double_dqn=False, dueling=False, n_step=1) if matched else {}
     return DQNConfig(
         lr=c["lr"], gamma=c["gamma"], batch_size=c["batch_size"], buffer_size=c["buffer_size"],
-        learning_starts=c["learning_starts"], train_freq=1, gradient_steps=1,
+        learning_starts=c["learning_starts"], train_freq=c["train_freq"], gradient_steps=1,
         target_update="hard", target_update_interval=c["target_update_interval"],
         eps_start=c["epsilon"], eps_end=c["epsilon"], huber=True,
         max_grad_norm=c["max_grad_norm"], **NET, **extras,
@@ -76,8 +77,10 @@ def make_sb3(env: gym.Env) -> SB3DQN:
     scale = env.unwrapped.observation_scale
     return SB3DQN(
         "MlpPolicy", env, learning_rate=c["lr"], gamma=c["gamma"], batch_size=c["batch_size"],
-        buffer_size=c["buffer_size"], learning_starts=c["learning_starts"], train_freq=1,
-        gradient_steps=1, tau=1.0, target_update_interval=c["target_update_interval"],
+        buffer_size=c["buffer_size"], learning_starts=c["learning_starts"],
+        train_freq=c["train_freq"], gradient_steps=1, tau=1.0,
+        # SB3 counts its target interval in env steps, we count updates
+        target_update_interval=c["target_update_interval"] * c["train_freq"],
         exploration_initial_eps=c["epsilon"], exploration_final_eps=c["epsilon"],
         max_grad_norm=c["max_grad_norm"], n_steps=1, device="cpu", seed=0, verbose=0,
         policy_kwargs=dict(
@@ -192,8 +195,10 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=800, help="untimed env steps per run")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--chunk", type=int, default=500, help="env steps per interleaved turn")
+    parser.add_argument("--train-freq", type=int, default=1, help="env steps per update, both")
     parser.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md")
     args = parser.parse_args()
+    COMMON["train_freq"] = args.train_freq
     if args.warmup <= COMMON["learning_starts"]:
         parser.error(f"--warmup must exceed learning_starts = {COMMON['learning_starts']}")
     configure_torch_threads(1)
@@ -226,13 +231,16 @@ def main() -> None:
         ("cdrloa DQN, default extras (Double + dueling + 3-step)", "ours_default", p_default),
     ]
     lines = [
-        "## Training throughput (`python benchmarks/bench_train.py`)",
+        "## Training throughput, one update every "
+        f"{args.train_freq} env step{'s' if args.train_freq > 1 else ''} "
+        f"(`python benchmarks/bench_train.py --train-freq {args.train_freq}`)",
         "",
         f"Env steps/s including learning on `{cdrloa.ENV_ID}`, {args.steps} timed steps per run "
         f"after {args.warmup} untimed (learning_starts {COMMON['learning_starts']}), "
         f"{args.repeats} repeats with fresh agents, the agents taking turns of {args.chunk} "
         "steps within a repeat; one process, 1 torch thread. Both agents: "
-        "batch 64, 1 update per env step, hard target copy every 50, buffer 50 000, Adam "
+        f"batch 64, 1 update per {args.train_freq} env step(s), hard target copy every 50 "
+        "updates, buffer 50 000, Adam "
         "lr 5e-4, Huber loss, grad-norm clip 10, epsilon fixed at 0.05. SB3 gets our "
         "`QNetwork` layers as its features extractor (`net_arch=[]`), so both Q-networks have "
         "the same layers. Target: ours ≥ 1.5× SB3 (matched algorithm)."
@@ -267,7 +275,8 @@ def main() -> None:
     report = "\n".join(lines)
     print(report)
     if not args.no_write:
-        update_section("bench_train", report)
+        section = "bench_train" if args.train_freq == 1 else f"bench_train_freq{args.train_freq}"
+        update_section(section, report)
 
 
 if __name__ == "__main__":
