@@ -8,7 +8,9 @@ FMU status codes become Python exceptions carrying the FMU's own log message, wh
 offending variable and value:
 
 - ``PlantInputError`` (also a ``ValueError``): a value the FMU rejected (NaN/Inf, out of range,
-  unknown variable) or a bad argument; the instance is unchanged and can be used further.
+  unknown variable) or a bad argument. A rejected ``step`` changes nothing and stepping can go
+  on; a rejected ``reset`` keeps the parameters of the last good reset, but the FMU is left
+  uninitialised, so call ``reset()`` again before stepping.
 - ``PlantDiverged``: the integration blew up inside a step (FMI ``Discard``); the simulation is
   terminated until the next ``reset()``.
 - ``PlantError``: any other failed FMI call (wrong call sequence, invalid parameter set).
@@ -25,17 +27,11 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
-from fmpy import calloc, extract, free, read_model_description
-from fmpy.fmi2 import (
-    FMU2Slave,
-    addLoggerProxy,
-    fmi2CallbackAllocateMemoryTYPE,
-    fmi2CallbackFreeMemoryTYPE,
-    fmi2CallbackFunctions,
-    fmi2CallbackLoggerTYPE,
-)
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
 from fmpy.fmi3 import FMU3Slave
 
+from . import fmi2_logging
 from .fmu_builder import ensure_fmu
 
 # CyberShip II damping identified by Skjetne et al. (2004), "Nonlinear ship manoeuvering model:
@@ -51,8 +47,11 @@ SET_A = {
 OUTPUTS = ("x", "y", "psi", "u", "v", "r")
 INPUTS = ("tau_u", "tau_r")
 STATUS_NAMES = ("OK", "Warning", "Discard", "Error", "Fatal", "Pending")
-# how the FMU's messages say that a value or argument was rejected (see fmu_build/glue/glue.c)
-_REJECTION_PHRASES = ("not a finite", "out of range", "unknown value reference", "must be positive")
+# how the glue's messages say that a value or argument was rejected (fmu_build/glue/glue.c)
+_REJECTION_PHRASES = (
+    "is not a finite number", "is out of range", "unknown value reference",
+    "communicationStepSize =",
+)  # fmt: skip
 _log = logging.getLogger("cdrloa.plant")
 
 
@@ -67,7 +66,7 @@ class PlantError(RuntimeError):
 
 
 class PlantInputError(PlantError, ValueError):
-    """A value or argument was rejected; nothing was changed."""
+    """A value or argument was rejected; the value was not applied."""
 
 
 class PlantDiverged(PlantError):
@@ -159,17 +158,10 @@ class Plant:
             instanceName=instance_name,
         )
         log = self._log
+        self._log_key = None
         if self.fmi_version == 2:
             self._fmu = FMU2Slave(**kwargs)
-
-            def logger(env, name, status, category, message):
-                log.add(status, category.decode(), message.decode(errors="replace"))
-
-            callbacks = fmi2CallbackFunctions()
-            callbacks.logger = fmi2CallbackLoggerTYPE(logger)
-            callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-            callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-            addLoggerProxy(ctypes.byref(callbacks))  # formats the variadic FMI 2 logger call
+            callbacks, self._log_key = fmi2_logging.callbacks_for(log.add)
             self._callbacks = callbacks  # must outlive the instance
             self._instantiate(lambda: self._fmu.instantiate(callbacks=callbacks))
         else:
@@ -208,6 +200,7 @@ class Plant:
             instantiate()
         except Exception as exc:  # fmpy raises a bare Exception on a NULL instance
             self._fmu.freeLibrary()
+            fmi2_logging.release(self._log_key)
             raise PlantError(
                 f"could not instantiate {self.fmu_path}: {'; '.join(self._log.take()) or exc}",
                 function="instantiate",
@@ -264,13 +257,29 @@ class Plant:
         return dict(self._parameters)
 
     def set_parameters(self, parameters: Mapping[str, float]) -> None:
-        """Stores parameter overrides; they take effect at the next ``reset()``."""
+        """Stores parameter overrides, checked against the model description's ranges; they
+        take effect at the next ``reset()``."""
         not_params = [n for n in parameters if n not in self.parameter_names]
         if not_params:
             raise PlantInputError(
                 f"{not_params} are not FMU parameters; parameters are {list(self.parameter_names)}"
             )
-        self._parameters.update({k: float(v) for k, v in parameters.items()})
+        checked = {k: self._checked_value(k, v) for k, v in parameters.items()}
+        self._parameters.update(checked)
+
+    def _checked_value(self, name: str, value) -> float:
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            raise PlantInputError(f"{name} = {value!r} is not a number") from None
+        var = self.variables[name]
+        lo = float(var.min) if var.min is not None else -math.inf
+        hi = float(var.max) if var.max is not None else math.inf
+        if not math.isfinite(number):
+            raise PlantInputError(f"{name} = {number} is not a finite number")
+        if not lo <= number <= hi:
+            raise PlantInputError(f"{name} = {number:g} is out of range [{lo:g}, {hi:g}]")
+        return number
 
     def reset(
         self,
@@ -285,7 +294,7 @@ class Plant:
         """
         self._ensure_open()
         state = _state_mapping(initial_state)
-        previous = dict(self._parameters)
+        previous = dict(self._parameters)  # the last good reset's (set_parameters checks ranges)
         if parameters:
             self.set_parameters(parameters)
         if not self._first_reset:
@@ -298,7 +307,7 @@ class Plant:
             self._enter_initialization()
             self._check("exitInitializationMode", self._exit_init(self._component))
         except PlantError:
-            # a rejected reset changes nothing: old parameters, clean instantiated FMU
+            # keep the parameters that worked; the FMU goes back to a clean instantiated state
             self._parameters = previous
             self._reset(self._component)
             self._log.take()
@@ -325,6 +334,8 @@ class Plant:
 
         The returned array is a read-only view that the next call overwrites; copy it to keep.
         """
+        if self._closed:  # the library is unloaded: calling into it would crash
+            raise PlantError("the plant is closed")
         h = self.step_size if dt is None else dt
         self._in_val[0] = tau_u
         self._in_val[1] = tau_r
@@ -390,6 +401,7 @@ class Plant:
             )
             self._fmu.freeLibrary()
         finally:
+            fmi2_logging.release(self._log_key)
             shutil.rmtree(self._unzip_dir, ignore_errors=True)
 
     def _ensure_open(self) -> None:

@@ -7,16 +7,11 @@ import ctypes
 import tempfile
 from pathlib import Path
 
-from fmpy import calloc, extract, free, read_model_description
-from fmpy.fmi2 import (
-    FMU2Slave,
-    addLoggerProxy,
-    fmi2CallbackAllocateMemoryTYPE,
-    fmi2CallbackFreeMemoryTYPE,
-    fmi2CallbackFunctions,
-    fmi2CallbackLoggerTYPE,
-)
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
 from fmpy.fmi3 import FMU3Slave, fmi3IntermediateUpdateCallback, fmi3LogMessageCallback
+
+from cdrloa import fmi2_logging
 
 OK, WARNING, DISCARD, ERROR = 0, 1, 2, 3
 
@@ -38,17 +33,13 @@ class RawFmu:
         )
         self.f = self.slave._functions
         self.messages: list[tuple[int, str]] = []
+        self._log_key = None
         if self.version == 2:
 
-            def logger(env, name, status, category, message):
-                self.messages.append((status, message.decode()))
+            def logger(status, category, message):
+                self.messages.append((status, message))
 
-            cb = fmi2CallbackFunctions()
-            cb.logger = fmi2CallbackLoggerTYPE(logger)
-            cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-            cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-            addLoggerProxy(ctypes.byref(cb))
-            self._callbacks = cb
+            self._callbacks, self._log_key = fmi2_logging.callbacks_for(logger)
         else:
 
             def log_message(env, status, category, message):
@@ -87,6 +78,7 @@ class RawFmu:
 
     def close(self) -> None:
         self.slave.freeLibrary()
+        fmi2_logging.release(self._log_key)
         self._dir.cleanup()
 
     # --- calls returning the status ---

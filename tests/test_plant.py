@@ -11,7 +11,7 @@ import pytest
 from fmi_raw import RawFmu
 from fmpy import simulate_fmu
 
-from cdrloa.plant import OUTPUTS, Plant
+from cdrloa.plant import OUTPUTS, Plant, PlantError, PlantInputError
 
 rng = np.random.default_rng(7)
 THRUSTS = rng.uniform([-5, -5], [25, 5], size=(200, 2))
@@ -122,3 +122,42 @@ def test_instantiate_free_cycles_do_not_grow_memory(any_fmu):
     finally:
         fmu.close()
     assert growth < 512 * 1024, f"RSS grew by {growth} bytes over 5,000 instantiate/free cycles"
+
+
+def test_each_plant_gets_its_own_fmu_messages(any_fmu):
+    a, b = Plant(any_fmu, instance_name="a"), Plant(any_fmu, instance_name="b")
+    try:
+        with pytest.raises(PlantInputError, match="tau_u = nan"):
+            a.step(float("nan"), 0.0)
+        with pytest.raises(PlantInputError, match="tau_r = 2000") as info:
+            b.step(0.0, 2000.0)
+        assert "nan" not in str(info.value)  # nothing of a's leaked into b's error
+        b.close()
+        del b
+        gc.collect()
+        with pytest.raises(PlantInputError, match="tau_u = inf"):  # b's callback is gone
+            a.step(float("inf"), 0.0)
+    finally:
+        a.close()
+
+
+def test_closed_plant_refuses_to_step(any_fmu):
+    plant = Plant(any_fmu)
+    plant.close()
+    with pytest.raises(PlantError, match="closed"):
+        plant.step(1.0, 0.0)
+    with pytest.raises(PlantError, match="closed"):
+        plant.reset()
+
+
+def test_rejected_parameters_are_not_kept(any_fmu):
+    with Plant(any_fmu) as plant:
+        with pytest.raises(PlantInputError, match=r"m = -5 is out of range \[0.001, 1e\+06\]"):
+            plant.set_parameters({"m": -5.0})
+        with pytest.raises(PlantInputError, match="Iz = nan is not a finite number"):
+            plant.reset(parameters={"Iz": float("nan")})
+        with pytest.raises(PlantError, match="m11"):
+            plant.reset(parameters={"X_udot": 30.0})  # in range, but M is not positive definite
+        assert plant.parameters == {}
+        plant.reset()  # the last good parameters still work
+        plant.step(1.0, 0.0)
