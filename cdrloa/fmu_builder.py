@@ -160,6 +160,7 @@ def build_fmu(
                 fmu.write(library, f"binaries/{_binary_dir(version)}/{library.name}")
                 for path in sorted(staged.iterdir()):
                     fmu.write(path, f"sources/{path.name}")
+            os.chmod(partial, 0o644)  # mkstemp makes it 0600; an FMU is meant to be shared
             os.replace(partial, output)
         except BaseException:
             Path(partial).unlink(missing_ok=True)

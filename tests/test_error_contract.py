@@ -76,6 +76,13 @@ def test_non_positive_or_non_finite_step(raw, h):
     assert raw.do_step(0.0, 0.1) == OK
 
 
+def test_a_step_needing_too_many_sub_steps_is_rejected(raw):
+    initialized(raw)
+    assert raw.do_step(0.0, 1e300) == ERROR  # would overflow the sub-step count
+    assert "needs more than 1e+07 RK4 sub-steps" in raw.last_message()
+    assert raw.do_step(0.0, 0.1) == OK  # time did not move
+
+
 def test_communication_point_must_match_the_fmu_time(raw):
     initialized(raw)
     assert raw.do_step(0.5, 0.1) == ERROR

@@ -250,7 +250,13 @@ GlueStatus glue_do_step(GlueInstance *inst, const char *fn, double t, double h) 
     }
     char msg[MSG_LEN] = "";
     double t_reached = inst->time;
-    if (MODEL.do_step(inst->data, inst->values, inst->time, h, &t_reached, msg, sizeof msg)) {
+    const int rc = MODEL.do_step(inst->data, inst->values, inst->time, h, &t_reached, msg,
+                                 sizeof msg);
+    if (rc > 0) {
+        glue_log(inst, GLUE_ERROR, "%s: %s", fn, msg);
+        return GLUE_ERROR;
+    }
+    if (rc < 0) {
         inst->time = t_reached;
         inst->terminated = 1;
         glue_log(inst, GLUE_DISCARD, "%s: %s", fn, msg);

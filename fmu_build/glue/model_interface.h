@@ -41,8 +41,9 @@ typedef struct {
 
     /* Validates the parameter set and prepares `data` from `values`; 0 or -1 with msg. */
     int (*initialize)(void *data, const double *values, char *msg, size_t msg_len);
-    /* Advances outputs in `values` from t to t + h; 0, or -1 when the solution diverged,
-     * with the time of the last good state in *t_reached and a reason in msg. */
+    /* Advances outputs in `values` from t to t + h; 0, -1 when the solution diverged (the
+     * time of the last good state in *t_reached), or 1 when the step cannot be taken at all
+     * (values unchanged); a reason in msg for both. */
     int (*do_step)(void *data, double *values, double t, double h, double *t_reached, char *msg,
                    size_t msg_len);
 } ModelDefinition;

@@ -57,5 +57,7 @@ int vessel_advance(const VesselModel *model, double t, double h, const VesselInp
 #define VESSEL_MAX_SPEED 50.0
 #define VESSEL_MAX_YAW_RATE 50.0
 #define VESSEL_MAX_POSITION 1.0e6
+/* Most RK4 sub-steps one communication step may take (1e7 is ~1 s of CPU). */
+#define VESSEL_MAX_SUBSTEPS 1.0e7
 
 #endif

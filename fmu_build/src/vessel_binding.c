@@ -111,6 +111,15 @@ static int initialize(void *data, const double *values, char *msg, size_t msg_le
 static int do_step(void *data, double *values, double t, double h, double *t_reached, char *msg,
                    size_t msg_len) {
     const VesselModel *model = (const VesselModel *)data;
+    /* bound the work of one call: a huge step would otherwise run for minutes (or overflow) */
+    if (h / model->p.integrator_step > VESSEL_MAX_SUBSTEPS) {
+        snprintf(msg, msg_len,
+                 "communicationStepSize = %g needs more than %g RK4 sub-steps of integrator_step"
+                 " = %g s",
+                 h, VESSEL_MAX_SUBSTEPS, model->p.integrator_step);
+        *t_reached = t;
+        return 1;
+    }
     const VesselInput in = {values[VR_TAU_U], values[VR_TAU_R]};
     VesselState s = {values[VR_X], values[VR_Y], values[VR_PSI],
                      values[VR_U], values[VR_V], values[VR_R]};
