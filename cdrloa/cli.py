@@ -23,7 +23,12 @@ def _demo(args: argparse.Namespace) -> int:
 
     from .plant import OUTPUTS, Plant
 
-    fmu = build_fmu(args.fmu, BuildOptions(fmi_version=args.fmi))
+    if not (args.step > 0 and args.duration >= args.step):
+        raise ValueError(f"--step = {args.step} must be positive and at most --duration")
+    fmu_path = args.fmu or (
+        DEFAULT_OUTPUT if args.fmi == 2 else DEFAULT_OUTPUT.with_name("Vessel3.fmu")
+    )
+    fmu = build_fmu(fmu_path, BuildOptions(fmi_version=args.fmi))
     print(f"built {fmu}")
     steps = round(args.duration / args.step)
     with Plant(fmu, step_size=args.step, parameters={"disturbance_gain": 0.0}) as plant:
@@ -110,8 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_build_fmu)
 
     p = sub.add_parser("demo", help="build the FMU, simulate it, train and compare a controller")
-    p.add_argument("--fmi", type=int, choices=(2, 3), default=2)
-    p.add_argument("--fmu", type=Path, default=DEFAULT_OUTPUT, help="where to build the FMU")
+    p.add_argument(
+        "--fmi", type=int, choices=(2, 3), default=2, help="FMI version of the open-loop part"
+    )
+    p.add_argument("--fmu", type=Path, help="where to build the FMU (default build/Vessel.fmu)")
     p.add_argument("--duration", type=float, default=20.0, help="open-loop simulated seconds")
     p.add_argument("--step", type=float, default=0.5, help="communication step in s")
     p.add_argument("--tau-u", type=float, default=10.0, help="open-loop surge thrust in N")

@@ -46,6 +46,6 @@ class RuleBasedController:
             # obstacle in front: turn toward the side whose nearest echo is farther away
             left = ahead & (self._beam_angles > 0)
             right = ahead & (self._beam_angles < 0)
-            return ranges[left].min() >= ranges[right].min()
+            return ranges[left].min(initial=np.inf) >= ranges[right].min(initial=np.inf)
         bearing = math.atan2(frame[f["goal_bearing_sin"]], frame[f["goal_bearing_cos"]])
         return bearing > 0

@@ -107,9 +107,23 @@ class VesselAvoidEnv(gym.Env):
             fmu_path, step_size=self.control_interval,
             parameters={"disturbance_gain": self.disturbance_gain},
         )  # fmt: skip
+        self._check_actuator_limits()
         self._stack = np.zeros(self.observation_space.shape, dtype=np.float32)
         self._renderer = None
         self.scenario: Scenario | None = None
+
+    def _check_actuator_limits(self) -> None:
+        """Fail at construction, not mid-episode, when the actions exceed the FMU's inputs."""
+        for name, lo, hi in (("tau_u", *self.thrust_range),
+                             ("tau_r", -self.rudder_moment, self.rudder_moment)):  # fmt: skip
+            var = self.plant.variables[name]
+            if lo < float(var.min) or hi > float(var.max):
+                setting = "thrust_range" if name == "tau_u" else "rudder_moment"
+                self.plant.close()
+                raise ValueError(
+                    f"{setting} reaches [{lo:g}, {hi:g}] but the FMU's {name} accepts "
+                    f"[{float(var.min):g}, {float(var.max):g}]"
+                )
 
     # --- spaces ---------------------------------------------------------------------------
 

@@ -7,6 +7,7 @@ Layout of ``OUT``: ``runs/<experiment>/seed<k>/`` (one training run each, resuma
 from __future__ import annotations
 
 import csv
+import json
 import math
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -58,9 +59,17 @@ def experiments(calm_episodes: int = 300, disturbed_episodes: int = 1000) -> lis
 
 def _run_one(args: tuple[TrainConfig, Path]) -> Path:
     config, run_dir = args
-    if (run_dir / "summary.json").exists():
-        return run_dir  # finished earlier: reproduce is resumable run by run
-    resume = (run_dir / "checkpoint.pt").exists()
+    summary = run_dir / "summary.json"
+    if summary.exists():
+        done = json.loads(summary.read_text())["episodes"]
+        if done == config.episodes:
+            return run_dir  # finished earlier: reproduce is resumable run by run
+        if done > config.episodes:
+            raise ValueError(
+                f"{run_dir} was trained for {done} episodes, more than the {config.episodes} "
+                "asked for; use another --out"
+            )
+    resume = (run_dir / "checkpoint.pt").exists()  # a longer budget continues the run
     return train(config, run_dir, resume=resume, progress=False).run_dir
 
 

@@ -17,3 +17,8 @@ def test_demo_trains_and_compares(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "DQN: success" in out and "rule-based: success" in out
     assert (tmp_path / "run" / "trajectory.png").stat().st_size > 1000
+
+
+def test_demo_rejects_a_bad_step(tmp_path, capsys):
+    assert main(["demo", "--fmu", str(tmp_path / "V.fmu"), "--step", "0", "--episodes", "0"]) == 1
+    assert "--step = 0.0 must be positive" in capsys.readouterr().err

@@ -27,3 +27,9 @@ def test_rule_based_controller_in_relative_mode_on_random_scenarios():
     assert 0.1 <= rate < 1.0  # a floor, not a solution: the learned policy has room to beat it
     assert np.mean([r.reached for r in results]) > rate - 1e-9
     env.close()
+
+
+def test_rule_based_controller_with_few_beams():
+    env = gym.make(cdrloa.ENV_ID, scenario="random", obs_mode="relative", n_beams=4)
+    evaluate(env, RuleBasedController(env).predict, range(5))  # no empty-side crash
+    env.close()

@@ -251,3 +251,10 @@ def test_bad_actions_and_options_are_named():
     with pytest.raises(ValueError, match="unknown reset options"):
         env.reset(options={"start": (0, 0)})
     env.close()
+
+
+def test_actuator_settings_beyond_the_fmu_inputs_fail_at_construction():
+    with pytest.raises(ValueError, match=r"thrust_range reaches \[-10, 2000\]"):
+        VesselAvoidEnv(thrust_range=(-10.0, 2000.0))
+    with pytest.raises(ValueError, match="rudder_moment reaches"):
+        VesselAvoidEnv(rudder_moment=5000.0)

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import csv
+import json
+
+import pytest
 
 from cdrloa.reproduce import experiments, iqm, report, run_all
 
@@ -28,3 +31,14 @@ def test_tiny_reproduction(tmp_path):
     figures = {p.name for p in (tmp_path / "figures").iterdir()}
     assert {"trajectory_basic.png", "controls_basic.png", "learning_curves.png"} <= figures
     assert all((tmp_path / "figures" / f).stat().st_size > 1000 for f in figures)
+
+
+def test_finished_runs_with_a_larger_budget_are_refused(tmp_path):
+    exps = [e for e in experiments(calm_episodes=2) if e.reward == "basic" and not e.disturbance]
+    run_all(tmp_path, exps, [0], workers=1)
+    longer = [e for e in experiments(calm_episodes=3) if e.reward == "basic" and not e.disturbance]
+    run_all(tmp_path, longer, [0], workers=1)  # continues the 2-episode run to 3
+    summary = json.loads((tmp_path / "runs" / "basic" / "seed0" / "summary.json").read_text())
+    assert summary["episodes"] == 3
+    with pytest.raises(ValueError, match="more than the 2 asked for"):
+        run_all(tmp_path, exps, [0], workers=1)
