@@ -26,19 +26,12 @@ from cdrloa.plant import Plant
 sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402
 
-SET_B = dict(
-    m=23.8, Iz=1.76, xg=0.046, X_udot=-2.0, Y_vdot=-10.0, Y_rdot=0.0, N_vdot=0.0, N_rdot=-1.0,
-    X_u=-0.7225, X_absu_u=-1.3274, X_uuu=-5.8664, Y_v=-0.8612, Y_absv_v=-36.2823,
-    Y_absr_v=-0.805, Y_r=0.1079, Y_absv_r=-0.845, Y_absr_r=-3.45, N_v=0.1052, N_absv_v=5.0437,
-    N_absr_v=0.13, N_r=-1.9, N_absv_r=0.08, N_absr_r=-0.75,
-)  # fmt: skip
-
 
 class NumpyVessel:
     """Eqs. (1)-(11) in numpy, written the way native-Python vessel environments write them."""
 
-    def __init__(self, gain: float = 0.0, sub_step: float = 0.01):
-        p = SET_B
+    def __init__(self, parameters: dict[str, float], gain: float = 0.0, sub_step: float = 0.01):
+        p = parameters
         self.p, self.gain, self.sub_step = p, gain, sub_step
         self.M = np.array(
             [
@@ -100,7 +93,10 @@ class NumpyAvoidEnv:
 
     def __init__(self, env):
         self.ref = env.unwrapped
-        self.vessel = NumpyVessel(gain=self.ref.disturbance_gain)
+        plant = self.ref.plant
+        # the same coefficients the FMU runs with: its parameters' start values
+        parameters = {n: float(plant.variables[n].start) for n in plant.parameter_names}
+        self.vessel = NumpyVessel(parameters, gain=self.ref.disturbance_gain)
         self.tau_u = 0.0
 
     def step(self, action: int):

@@ -44,7 +44,7 @@ class EpisodeResult:
 
 def run_episode(env, policy: Policy, seed: int, keep_arrays: bool = False) -> EpisodeResult:
     obs, info = env.reset(seed=seed)
-    total, steps, reached, collided, drift, first_reach = 0.0, 0, False, False, 0, None
+    total, steps, reached, collided, first_reach = 0.0, 0, False, False, None
     terms: dict[str, float] = {}
     done = False
     while not done:

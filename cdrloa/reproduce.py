@@ -24,7 +24,7 @@ from .config import TrainConfig, preset
 from .controllers import RuleBasedController
 from .evaluation import EpisodeResult, run_episode
 from .render import plot_controls, plot_episode
-from .train import train
+from .train import reliable_episode, train
 
 REWARDS = ("basic", "end_enhancement", "comprehensive")
 
@@ -123,14 +123,14 @@ def iqm(values) -> float:
 
 def summarise(out: Path, exp: Experiment, seeds: list[int]) -> dict:
     runs = [out / "runs" / exp.name / f"seed{s}" for s in seeds]
-    from .train import reliable_episode
-
+    config = exp.config(seeds[0])  # the success rule the runs were trained and judged with
+    threshold, window = config.success_threshold, config.reliable_window
     firsts, reliables, finals, greedy = [], [], [], []
     for run in runs:
         evals = _rows(run / "evaluations.csv")
-        ok = [e for e in evals if e["success_rate"] >= 1.0]
+        ok = [e for e in evals if e["success_rate"] >= threshold]
         firsts.append(int(ok[0]["episode"]) if ok else None)
-        reliables.append(reliable_episode(evals, 1.0, 4))
+        reliables.append(reliable_episode(evals, threshold, window))
         finals.append(evals[-1]["success_rate"] if evals else 0.0)
         greedy.append(greedy_episode(run / "policy.pt", exp))
     base = baseline_episode(exp)

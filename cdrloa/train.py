@@ -193,8 +193,7 @@ def train(
         bar.close()
         metrics.close()
         eval_log.close()
-        if writer is not None:
-            writer.close()
+        writer.close()
         env.close()
         eval_env.close()
     elapsed = time.perf_counter() - start
