@@ -25,13 +25,18 @@ ENV_KEYS = (
 GUIDES = ("rule_based", "none")
 
 # Engineered defaults (see README "Training"): rewards scaled so one step is O(0.5), a shorter
-# horizon than 0.99, and a rule-based controller choosing 80 % of the exploratory actions.
+# horizon than 0.99, a rule-based controller choosing 80 % of the exploratory actions, and a
+# Polyak-averaged target with tau = 1/50 (the time constant of the paper's C = 50) instead of
+# hard copies: in a 5-seed sweep it became reliable sooner and did not relapse afterwards.
 AGENT_DEFAULTS: dict[str, Any] = {
     "reward_scale": 0.03,
     "gamma": 0.95,
     "lr": 1e-3,
-    "eps_decay": 5000,
+    "eps_decay": 3000,
+    "eps_end": 0.02,
     "guide_fraction": 0.8,
+    "target_update": "polyak",
+    "tau": 0.02,
 }
 
 

@@ -24,7 +24,7 @@ from .config import TrainConfig, preset
 from .controllers import RuleBasedController
 from .evaluation import EpisodeResult, run_episode
 from .render import plot_controls, plot_episode
-from .train import reliable_episode, train
+from .train import check_same_run, reliable_episode, train
 
 REWARDS = ("basic", "end_enhancement", "comprehensive")
 
@@ -59,6 +59,7 @@ def experiments(calm_episodes: int = 300, disturbed_episodes: int = 1000) -> lis
 
 def _run_one(args: tuple[TrainConfig, Path]) -> Path:
     config, run_dir = args
+    check_same_run(run_dir, config, "reproduce")  # never reuse a run made with other settings
     summary = run_dir / "summary.json"
     if summary.exists():
         done = json.loads(summary.read_text())["episodes"]

@@ -86,6 +86,21 @@ def resolved(config: TrainConfig) -> TrainConfig:
     return config.replace(env=env, agent=agent)
 
 
+def check_same_run(run_dir: Path, config: TrainConfig, context: str) -> None:
+    """Raise unless ``run_dir/config.toml`` is ``config`` up to the episode budget (a continued
+    run may be longer; every other setting must be the one it started with)."""
+    saved_path = Path(run_dir) / "config.toml"
+    if not saved_path.exists():
+        return
+    saved, wanted = load_config(saved_path).to_dict(), resolved(config).to_dict()
+    changed = sorted(k for k in wanted if k != "episodes" and saved.get(k) != wanted[k])
+    if changed:
+        raise ValueError(
+            f"{context}: {saved_path} was written by a run with other settings "
+            f"(differs in {changed}); use another output directory or delete the old run"
+        )
+
+
 def make_env(config: TrainConfig) -> gym.Env:
     return gym.make(ENV_ID, **config.env)
 
@@ -137,10 +152,7 @@ def train(
     if resume:
         if not checkpoint.exists():
             raise FileNotFoundError(f"--resume: no checkpoint at {checkpoint}")
-        saved = run_dir / "config.toml"
-        # a resumed run may be longer; every other setting must be the one it started with
-        if saved.exists() and load_config(saved).replace(episodes=1) != config.replace(episodes=1):
-            raise ValueError(f"--resume: {saved} differs from this run's config (beyond episodes)")
+        check_same_run(run_dir, config, "--resume")
         agent = DQN.load_checkpoint(checkpoint)
     elif checkpoint.exists():
         raise FileExistsError(f"{run_dir} already holds a run; use --resume or another --out")

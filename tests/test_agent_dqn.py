@@ -99,10 +99,11 @@ def assert_same_training_state(a: DQN, b: DQN):
         assert sa.keys() == sb.keys()
         for k in sa:
             assert torch.equal(sa[k], sb[k]), (net, k)
-    oa, ob = a.optimizer.state_dict()["state"], b.optimizer.state_dict()["state"]
-    for i in oa:
-        for k in oa[i]:
-            assert torch.equal(oa[i][k], ob[i][k]), (i, k)
+    oa, ob = a.optimizer.state_dict(), b.optimizer.state_dict()
+    assert oa.keys() == ob.keys()
+    for k in oa:
+        same = torch.equal(oa[k], ob[k]) if isinstance(oa[k], torch.Tensor) else oa[k] == ob[k]
+        assert same, ("optimizer", k)
     ra, rb = a.replay.state_dict(), b.replay.state_dict()
     for k in ra:
         np.testing.assert_array_equal(ra[k], rb[k], err_msg=k)  # also compares the RNG dicts

@@ -42,3 +42,14 @@ def test_finished_runs_with_a_larger_budget_are_refused(tmp_path):
     assert summary["episodes"] == 3
     with pytest.raises(ValueError, match="more than the 2 asked for"):
         run_all(tmp_path, exps, [0], workers=1)
+
+
+def test_runs_made_with_other_settings_are_refused(tmp_path):
+    exps = [e for e in experiments(calm_episodes=2) if e.reward == "basic" and not e.disturbance]
+    run_all(tmp_path, exps, [0], workers=1)
+    saved = tmp_path / "runs" / "basic" / "seed0" / "config.toml"
+    text = saved.read_text()
+    assert "gamma = 0.95\n" in text
+    saved.write_text(text.replace("gamma = 0.95\n", "gamma = 0.9\n"))  # an older default, say
+    with pytest.raises(ValueError, match=r"other settings \(differs in \['agent'\]\)"):
+        run_all(tmp_path, exps, [0], workers=1)

@@ -59,7 +59,7 @@ def test_existing_run_needs_resume(tmp_path):
     train(SMOKE.replace(episodes=2, checkpoint_every=2), tmp_path, progress=False)
     with pytest.raises(FileExistsError, match="--resume"):
         train(SMOKE, tmp_path, progress=False)
-    with pytest.raises(ValueError, match="differs from this run's config"):
+    with pytest.raises(ValueError, match=r"differs in \['checkpoint_every', 'seed'\]"):
         train(SMOKE.replace(seed=3), tmp_path, resume=True, progress=False)
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         train(SMOKE, tmp_path / "empty", resume=True, progress=False)

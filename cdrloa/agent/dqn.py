@@ -29,6 +29,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .adam import FlatAdam
+from .flat import FlatParameters
 from .network import QNetwork
 from .replay import ReplayBuffer
 from .runtime import atomic_torch_save
@@ -36,7 +38,7 @@ from .runtime import atomic_torch_save
 Guide = Callable[[np.ndarray], int]  # a prior policy (e.g. a rule-based controller)
 
 POLICY_FORMAT = "cdrloa.dqn.policy/1"
-CHECKPOINT_FORMAT = "cdrloa.dqn.checkpoint/1"
+CHECKPOINT_FORMAT = "cdrloa.dqn.checkpoint/2"  # /2: one flat Adam parameter
 
 
 @dataclass
@@ -202,9 +204,10 @@ class DQN:
             )
         self.target_net.load_state_dict(self.q_net.state_dict())  # theta- = theta (line 5)
         self.target_net.requires_grad_(False)
-        self._params = list(self.q_net.parameters())  # cached: .parameters() walks all modules
-        # fused: one kernel for all parameters; ~3x faster than the per-tensor loop on CPU.
-        self.optimizer = torch.optim.Adam(self._params, lr=cfg.lr, fused=True)
+        # One flat tensor per network: Adam, clipping and target updates are single ops.
+        self._online = FlatParameters(self.q_net)
+        self._target = FlatParameters(self.target_net)
+        self.optimizer = FlatAdam(self._online.flat, lr=cfg.lr)
         self.replay = ReplayBuffer(
             cfg.buffer_size, self.obs_shape, n_step=cfg.n_step, gamma=cfg.gamma, seed=cfg.seed
         )
@@ -294,20 +297,17 @@ class DQN:
             )
         q = self.q_net(obs).gather(1, actions.unsqueeze(1)).squeeze(1)
         loss = F.smooth_l1_loss(q, y) if cfg.huber else F.mse_loss(q, y)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        self._online.set_grad_from(loss)
         if cfg.max_grad_norm is not None:
-            torch.nn.utils.clip_grad_norm_(self._params, cfg.max_grad_norm)
+            self._online.clip_grad_norm_(cfg.max_grad_norm)
         self.optimizer.step()
         self.num_updates += 1
 
         if cfg.target_update == "hard":
             if self.num_updates % cfg.target_update_interval == 0:  # line 24, every C updates
-                self.target_net.load_state_dict(self.q_net.state_dict())
+                self._target.copy_from(self._online)
         else:
-            with torch.no_grad():
-                for p_t, p in zip(self.target_net.parameters(), self._params, strict=True):
-                    p_t.lerp_(p, cfg.tau)
+            self._target.lerp_towards(self._online, cfg.tau)
         return loss.item()
 
     def learn(
