@@ -7,9 +7,11 @@ both agents in this process on 1 torch thread, with the same
   features extractor and ``net_arch=[]``, so its Q-network is that extractor + ``Linear(128, 4)``:
   exactly the layers of our ``QNetwork(dueling=False)``, same parameter count;
 - algorithm: plain DQN (no Double DQN, no dueling, 1-step targets), Huber loss, gradient norm
-  clipped at 10, Adam (lr 5e-4), gamma 0.99, batch 64, 1 update per env step, hard target copy
-  every 50 steps/updates, learning_starts 500, buffer 50 000, epsilon fixed at 0.05 (the
-  late-training regime: a greedy forward pass on 95 % of the steps).
+  clipped at 10, Adam with lr 5e-4 (ours: ``FlatAdam``, the update of
+  ``torch.optim.Adam(foreach=False)`` on one flat tensor; SB3: ``torch.optim.Adam``), gamma
+  0.99, batch 64, 1 update per env step, hard target copy every 50 steps/updates,
+  learning_starts 500, buffer 50 000, epsilon fixed at 0.05 (the late-training regime: a greedy
+  forward pass on 95 % of the steps).
 
 Each repeat builds fresh agents, warms them up (learning_starts plus some updates, untimed) and
 times ``--steps`` further env steps per agent, the agents taking turns of ``--chunk`` steps so

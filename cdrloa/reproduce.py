@@ -59,7 +59,6 @@ def experiments(calm_episodes: int = 300, disturbed_episodes: int = 1000) -> lis
 
 def _run_one(args: tuple[TrainConfig, Path]) -> Path:
     config, run_dir = args
-    check_same_run(run_dir, config, "reproduce")  # never reuse a run made with other settings
     summary = run_dir / "summary.json"
     if summary.exists():
         done = json.loads(summary.read_text())["episodes"]
@@ -78,6 +77,8 @@ def run_all(out: Path, exps: list[Experiment], seeds: list[int], workers: int = 
     jobs = [(e.config(s), out / "runs" / e.name / f"seed{s}") for e in exps for s in seeds]
     # longest first so the two workers finish together
     jobs.sort(key=lambda j: -j[0].episodes)
+    for config, run_dir in jobs:  # before any training: never reuse runs with other settings
+        check_same_run(run_dir, config, "reproduce")
     from tqdm import tqdm
 
     with ProcessPoolExecutor(max_workers=workers) as pool:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import inspect
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,7 +28,7 @@ import numpy as np
 from . import ENV_ID
 from .agent import DQN, EpisodeStats, configure_torch_threads
 from .atomic import write_text_atomic
-from .config import TrainConfig, load_config, to_toml
+from .config import TrainConfig, as_toml_data, read_toml, to_toml
 from .controllers import RuleBasedController
 from .env import VesselAvoidEnv
 from .evaluation import evaluate
@@ -78,27 +79,51 @@ def resolved(config: TrainConfig) -> TrainConfig:
         for k, p in signature.items()
         if k not in ("self", "fmu_path", "render_mode") and p.default is not None
     }
-    env.update(config.env)
+    env.update({k: v for k, v in config.env.items() if v is not None})  # None: the default
     env = {k: list(v) if isinstance(v, tuple) else v for k, v in env.items()}
     agent = config.dqn_config().to_dict()
     agent.pop("seed")
-    agent = {k: list(v) if isinstance(v, tuple) else v for k, v in agent.items() if v is not None}
+    if agent["max_grad_norm"] is None:
+        agent["max_grad_norm"] = math.inf  # "no clipping" in a form TOML can hold
+    agent = {k: list(v) if isinstance(v, tuple) else v for k, v in agent.items()}
     return config.replace(env=env, agent=agent)
 
 
 def check_same_run(run_dir: Path, config: TrainConfig, context: str) -> None:
     """Raise unless ``run_dir/config.toml`` is ``config`` up to the episode budget (a continued
-    run may be longer; every other setting must be the one it started with)."""
+    run may be longer; every other setting must be the one it started with). Both sides are
+    compared as TOML, as the file was written."""
     saved_path = Path(run_dir) / "config.toml"
     if not saved_path.exists():
         return
-    saved, wanted = load_config(saved_path).to_dict(), resolved(config).to_dict()
-    changed = sorted(k for k in wanted if k != "episodes" and saved.get(k) != wanted[k])
+    saved, wanted = read_toml(saved_path), as_toml_data(resolved(config))
+    changed = [
+        f"{key}: {old!r} there, {new!r} here"
+        for key, old, new in _differences(saved, wanted)
+        if key != "episodes"
+    ]
     if changed:
         raise ValueError(
-            f"{context}: {saved_path} was written by a run with other settings "
-            f"(differs in {changed}); use another output directory or delete the old run"
+            f"{context}: {saved_path} was written by a run with other settings ("
+            + "; ".join(changed)
+            + "). Use another output directory, or continue that run with "
+            f"--config {saved_path}"
         )
+
+
+_MISSING = "<not set>"
+
+
+def _differences(a: dict, b: dict, prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """(dotted key, value in a, value in b) for every leaf where two nested dicts differ."""
+    out = []
+    for key in sorted(set(a) | set(b)):
+        x, y = a.get(key, _MISSING), b.get(key, _MISSING)
+        if isinstance(x, dict) and isinstance(y, dict):
+            out += _differences(x, y, f"{prefix}{key}.")
+        elif x != y and not (x != x and y != y):  # NaN == NaN here
+            out.append((prefix + key, x, y))
+    return out
 
 
 def make_env(config: TrainConfig) -> gym.Env:

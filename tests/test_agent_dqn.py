@@ -1,5 +1,6 @@
 """DQN: learn loop, seeding, determinism, checkpoint/resume equivalence, save/load, learning."""
 
+import copy
 import math
 import random
 
@@ -225,9 +226,10 @@ def test_same_seed_identical_different_seed_differs():
     assert not torch.equal(a.q_net.trunk[0].weight, c.q_net.trunk[0].weight)
 
 
-def test_checkpoint_resume_equals_straight_run(tmp_path):
+@pytest.mark.parametrize("target_update", ["hard", "polyak"])
+def test_checkpoint_resume_equals_straight_run(tmp_path, target_update):
     env = ChainEnv()
-    cfg = small_config()
+    cfg = small_config(target_update=target_update, tau=0.05)
     n = 6
 
     # Straight run; a callback checkpoints after episode n/2 the way a trainer would.
@@ -322,6 +324,29 @@ def test_save_load_policy_round_trip(tmp_path):
     torch.save({"weights": 1}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="expected"):
         DQN.load(tmp_path / "other.pt")
+
+
+def test_old_format_checkpoints_load_as_policies_but_do_not_resume(tmp_path):
+    env = ChainEnv()
+    agent = DQN.from_env(env, small_config())
+    run(agent, env, 2)
+    state = torch.load(agent.save_checkpoint(tmp_path / "ckpt.pt"), weights_only=True)
+    state["format"] = "cdrloa.dqn.checkpoint/1"  # what the torch.optim.Adam version wrote
+    torch.save(state, tmp_path / "old.pt")
+    obs = np.random.default_rng(2).normal(size=(16, 4, 9)).astype(np.float32)
+    np.testing.assert_array_equal(DQN.load(tmp_path / "old.pt").predict(obs), agent.predict(obs))
+    with pytest.raises(ValueError, match="cannot resume from it.*DQN.load"):
+        DQN.load_checkpoint(tmp_path / "old.pt")
+
+
+def test_a_deep_copied_agent_refuses_to_train_instead_of_training_nothing():
+    env = ChainEnv()
+    agent = DQN.from_env(env, small_config(learning_starts=10))
+    run(agent, env, 1)
+    clone = copy.deepcopy(agent)
+    with pytest.raises(RuntimeError, match="no longer share storage"):
+        run(clone, env, 1)
+    run(agent, env, 1)  # the original is unaffected
 
 
 # -- learning --------------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """Flat parameters and the written-out Adam: same numbers as the per-tensor torch code paths."""
 
 import copy
+import math
 
 import pytest
 import torch
@@ -57,7 +58,44 @@ def test_clip_grad_norm_matches_torch(max_norm):
     assert norm_flat == pytest.approx(float(norm_torch), rel=1e-5)
     expected = torch.cat([p.grad.reshape(-1) for p in plain.parameters()])
     torch.testing.assert_close(flat.flat.grad, expected, rtol=1e-5, atol=1e-9)
-    assert float(torch.linalg.vector_norm(flat.flat.grad)) <= max(max_norm, norm_flat) * 1.0001
+    after = float(torch.linalg.vector_norm(flat.flat.grad))
+    if max_norm < norm_flat:
+        assert after == pytest.approx(max_norm, rel=1e-4)  # clipped to the limit
+    else:
+        assert after == pytest.approx(norm_flat, rel=1e-6)  # untouched
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_clip_grad_norm_refuses_non_finite_gradients(bad):
+    flat = FlatParameters(net())
+    flat.flat.grad[3] = bad
+    with pytest.raises(FloatingPointError, match=f"gradient norm of the QNetwork is {bad}"):
+        flat.clip_grad_norm_(10.0)
+    assert (flat.flat.grad[:3] == 0).all() and flat.flat.grad[3] != 0
+
+
+@pytest.mark.parametrize(
+    "detach",
+    [
+        lambda m: copy.deepcopy(m),
+        lambda m: m.double().float(),
+        lambda m: m.load_state_dict({k: v.clone() for k, v in m.state_dict().items()}, assign=True),
+    ],
+    ids=["deepcopy", "dtype round trip", "assign"],
+)
+def test_parameters_detached_from_the_flat_tensor_are_detected(detach):
+    model = net()
+    flat = FlatParameters(model)
+    flat.set_grad_from(loss_of(model))  # attached: fine
+    result = detach(model)
+    copied = isinstance(result, QNetwork) and result is not model
+    if copied:  # a deep copy of the module *and* of the FlatParameters that points into it
+        clone = copy.deepcopy({"m": model, "f": flat})
+        model, flat = clone["m"], clone["f"]
+    with pytest.raises(RuntimeError, match="no longer share storage"):
+        flat.set_grad_from(loss_of(model))
+    with pytest.raises(RuntimeError, match="no longer share storage"):
+        flat.copy_from(FlatParameters(net(1)))
 
 
 def test_copy_and_lerp_update_the_whole_target_network():

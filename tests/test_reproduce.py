@@ -51,5 +51,5 @@ def test_runs_made_with_other_settings_are_refused(tmp_path):
     text = saved.read_text()
     assert "gamma = 0.95\n" in text
     saved.write_text(text.replace("gamma = 0.95\n", "gamma = 0.9\n"))  # an older default, say
-    with pytest.raises(ValueError, match=r"other settings \(differs in \['agent'\]\)"):
+    with pytest.raises(ValueError, match=r"other settings \(agent\.gamma: 0\.9 there, 0\.95 here"):
         run_all(tmp_path, exps, [0], workers=1)

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 
+import numpy as np
 import pytest
 
 from cdrloa.cli import main
-from cdrloa.config import ConfigError, TrainConfig, load_config, preset
-from cdrloa.train import reliable_episode, train
+from cdrloa.config import PRESETS, ConfigError, TrainConfig, load_config, preset, to_toml
+from cdrloa.train import check_same_run, reliable_episode, resolved, train
 
 SMOKE = preset("smoke").replace(episodes=8, eval_every=2, checkpoint_every=4)
 
@@ -59,7 +61,9 @@ def test_existing_run_needs_resume(tmp_path):
     train(SMOKE.replace(episodes=2, checkpoint_every=2), tmp_path, progress=False)
     with pytest.raises(FileExistsError, match="--resume"):
         train(SMOKE, tmp_path, progress=False)
-    with pytest.raises(ValueError, match=r"differs in \['checkpoint_every', 'seed'\]"):
+    with pytest.raises(
+        ValueError, match="checkpoint_every: 2 there, 4 here; seed: 0 there, 3 here"
+    ):
         train(SMOKE.replace(seed=3), tmp_path, resume=True, progress=False)
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         train(SMOKE, tmp_path / "empty", resume=True, progress=False)
@@ -109,3 +113,26 @@ def test_cli_train_and_resume(tmp_path, capsys):
     assert "--resume" in capsys.readouterr().err
     assert main(["train", "--config", str(config), "--out", str(out), "--resume", "--quiet"]) == 0
     assert len(rows(out / "metrics.csv")) == 2
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_matches_its_own_written_config(tmp_path, name):
+    config = preset(name)
+    (tmp_path / "config.toml").write_text(to_toml(resolved(config)))
+    check_same_run(tmp_path, config, "test")  # no spurious difference after the TOML trip
+    check_same_run(tmp_path, config.replace(episodes=config.episodes + 5), "test")
+
+
+def test_same_run_check_names_nested_keys_and_survives_awkward_values(tmp_path):
+    config = SMOKE.replace(
+        env={"reward_weights": None, "sonar_range": np.float64(3.5)},
+        agent={**SMOKE.agent, "max_grad_norm": None},  # no clipping
+    )
+    written = to_toml(resolved(config))
+    assert "max_grad_norm = inf" in written and "sonar_range = 3.5" in written
+    (tmp_path / "config.toml").write_text(written)
+    check_same_run(tmp_path, config, "test")
+    assert load_config(tmp_path / "config.toml").dqn_config().max_grad_norm == math.inf
+    other = config.replace(agent={**config.agent, "gamma": 0.9})
+    with pytest.raises(ValueError, match=r"agent\.gamma: 0\.95 there, 0\.9 here.*--config"):
+        check_same_run(tmp_path, other, "test")

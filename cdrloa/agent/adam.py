@@ -1,10 +1,10 @@
 """Adam (Kingma & Ba) on one flat parameter tensor, written out.
 
-Why not ``torch.optim.Adam``: its ``step()`` spends most of its time in generic bookkeeping (param
-groups, device/dtype grouping, hooks); for the ~22k-parameter Q-network that is ~3x the cost of
-the arithmetic (measured: 46 us for the fused ``torch.optim.Adam`` vs ~17-40 us for the bare
-update on 1 thread). The update below is the one ``torch.optim.Adam(foreach=False)`` performs,
-operation for operation, so results are bit-identical to it (tested).
+Why not ``torch.optim.Adam``: for the ~22k-parameter Q-network its ``step()`` spends about as
+much time in generic bookkeeping (param groups, grouping tensors by device and dtype, hooks) as
+in the arithmetic. This is the same arithmetic without the bookkeeping: the update
+``torch.optim.Adam(foreach=False)`` performs, operation for operation, so results are
+bit-identical to it (tested); no weight decay, AMSGrad or param groups.
 """
 
 from __future__ import annotations

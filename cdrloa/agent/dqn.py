@@ -38,7 +38,10 @@ from .runtime import atomic_torch_save
 Guide = Callable[[np.ndarray], int]  # a prior policy (e.g. a rule-based controller)
 
 POLICY_FORMAT = "cdrloa.dqn.policy/1"
-CHECKPOINT_FORMAT = "cdrloa.dqn.checkpoint/2"  # /2: one flat Adam parameter
+CHECKPOINT_FORMAT = "cdrloa.dqn.checkpoint/2"  # /2: FlatAdam state instead of torch.optim.Adam
+# /1 checkpoints hold the same policy part, so DQN.load reads them; their optimiser state does
+# not fit FlatAdam, so they cannot be resumed.
+OLD_CHECKPOINT_FORMAT = "cdrloa.dqn.checkpoint/1"
 
 
 @dataclass
@@ -155,6 +158,12 @@ class DQN:
 
     ``obs_scale`` / ``obs_offset`` (per feature or per element) become buffers of the Q-network,
     so normalisation travels with saved policies and ONNX exports.
+
+    The networks' parameters live in one flat tensor each (``cdrloa.agent.flat``) and
+    ``self.optimizer`` is a ``FlatAdam`` on it, not a ``torch.optim`` optimiser: it has no
+    ``param_groups`` for torch LR schedulers (set ``optimizer.lr``), and ``q_net`` parameters'
+    ``.grad`` stay ``None`` (the gradient is ``self._online.flat.grad``). To copy an agent, save
+    and load it; a deep copy of its networks is detected and refused at the next update.
     """
 
     def __init__(
@@ -408,7 +417,8 @@ class DQN:
     @classmethod
     def load(cls, path: str | Path) -> DQN:
         """Policy from a ``save`` file or from a training checkpoint (its policy part)."""
-        return cls._from_policy_state(_load(path, POLICY_FORMAT, CHECKPOINT_FORMAT))
+        formats = (POLICY_FORMAT, CHECKPOINT_FORMAT, OLD_CHECKPOINT_FORMAT)
+        return cls._from_policy_state(_load(path, *formats))
 
     def save_checkpoint(self, path: str | Path) -> Path:
         """Full training state, written atomically; take it between episodes (e.g. in the
@@ -440,7 +450,13 @@ class DQN:
     @classmethod
     def load_checkpoint(cls, path: str | Path) -> DQN:
         """Restore an agent (and the process's torch/python/numpy global RNGs) from a checkpoint."""
-        state = _load(path, CHECKPOINT_FORMAT)
+        state = _load(path, CHECKPOINT_FORMAT, OLD_CHECKPOINT_FORMAT)
+        if state["format"] == OLD_CHECKPOINT_FORMAT:
+            raise ValueError(
+                f"{path} is a {OLD_CHECKPOINT_FORMAT} checkpoint (torch.optim.Adam state, before "
+                "the flat-parameter optimiser); training cannot resume from it. DQN.load reads "
+                "its policy; start a new run to continue training"
+            )
         agent = cls._from_policy_state(state)
         agent.target_net.load_state_dict(state["target_net"])
         agent.optimizer.load_state_dict(state["optimizer"])

@@ -14,19 +14,19 @@ def configure_torch_threads(num_threads: int | None = None) -> int:
     """Set torch's intra-op (and, if still possible, inter-op) thread count; returns it.
 
     Default 1, from measurements on the 2-core CPU target (torch 2.13 CPU, default ``DQNConfig``
-    and ``QNetwork`` of ~22k parameters, medians of repeated runs on a shared VM):
+    and ``QNetwork`` of ~22k parameters, medians of 5 repeats on a shared VM, 2026-12-12):
 
     =============================================  ==========  ===========
     operation                                      1 thread    2 threads
     =============================================  ==========  ===========
-    act, batch 1 (inference)                       ~85 us      ~85 us
-    train step, batch 64 (Double DQN, 3-step)      ~1.9 ms     ~1.8 ms
-    learn, one 50-step episode (1 update/step)     ~97 ms      86-130 ms
-    same, two training processes side by side      ~95-100 ms  750-1300 ms
+    act, batch 1 (inference)                       ~90 us      ~100 us
+    train step, batch 64 (Double DQN, 3-step)      ~1.6 ms     ~1.7 ms
+    learn, one 50-step episode (1 update/step)     ~94 ms      ~103 ms
+    same, two training processes side by side      ~95 ms      1300-1600 ms
     =============================================  ==========  ===========
 
-    The tensors are too small for a second thread to pay off reliably (at best ~10 %), while two
-    processes with two threads each oversubscribe the cores and run 8-12x slower. One thread per
+    The tensors are too small for a second thread to pay off (it measured slower), while two
+    processes with two threads each oversubscribe the cores and run ~15x slower. One thread per
     process leaves the other core to the environment/FMU or to a second seed.
     ``CDRLOA_TORCH_THREADS`` overrides the default. Bit-reproducibility holds at a fixed count.
     """
