@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (BuildError, OSError, ValueError, RuntimeError) as exc:
+    except (BuildError, OSError, ValueError, RuntimeError, ArithmeticError) as exc:
         print(f"cdrloa {args.command}: error: {exc}", file=sys.stderr)
         return 1
 

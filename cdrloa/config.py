@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .agent import DQNConfig
 
 if sys.version_info >= (3, 11):
@@ -29,9 +31,10 @@ GUIDES = ("rule_based", "none")
 # horizon than 0.99, a rule-based controller choosing 80 % of the exploratory actions, a
 # Polyak-averaged target (tau = 1/50: a smooth target that trails the network by ~50 updates,
 # where the paper's copy every C = 50 trails by 0-50) and a shorter, lower epsilon schedule (the
-# guide already makes early exploration useful). Together, in a development sweep (5 seeds x
-# 300 episodes on the paper scenario, against the earlier hard-copy defaults) median episodes to
-# reliable success went from 110 to 90 calm and from 110 to 80 with disturbance.
+# guide already makes early exploration useful). Together, in a development sweep (same code,
+# 5 seeds x 300 episodes on the paper scenario, against the earlier defaults: hard copies,
+# eps_decay 5000, eps_end 0.05) median episodes to reliable success went from 110 to 90 calm
+# and from 110 to 80 with disturbance.
 AGENT_DEFAULTS: dict[str, Any] = {
     "reward_scale": 0.03,
     "gamma": 0.95,
@@ -171,7 +174,7 @@ def load_config(path: str | os.PathLike) -> TrainConfig:
 
 
 def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
+    if isinstance(value, bool | np.bool_):
         return "true" if value else "false"
     if isinstance(value, numbers.Integral):  # also numpy integers
         return str(int(value))

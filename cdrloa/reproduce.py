@@ -78,7 +78,9 @@ def run_all(out: Path, exps: list[Experiment], seeds: list[int], workers: int = 
     # longest first so the two workers finish together
     jobs.sort(key=lambda j: -j[0].episodes)
     for config, run_dir in jobs:  # before any training: never reuse runs with other settings
-        check_same_run(run_dir, config, "reproduce")
+        check_same_run(
+            run_dir, config, "reproduce", hint="Use another --out, or delete that run directory"
+        )
     from tqdm import tqdm
 
     with ProcessPoolExecutor(max_workers=workers) as pool:

@@ -89,7 +89,7 @@ def resolved(config: TrainConfig) -> TrainConfig:
     return config.replace(env=env, agent=agent)
 
 
-def check_same_run(run_dir: Path, config: TrainConfig, context: str) -> None:
+def check_same_run(run_dir: Path, config: TrainConfig, context: str, hint: str = "") -> None:
     """Raise unless ``run_dir/config.toml`` is ``config`` up to the episode budget (a continued
     run may be longer; every other setting must be the one it started with). Both sides are
     compared as TOML, as the file was written."""
@@ -106,8 +106,8 @@ def check_same_run(run_dir: Path, config: TrainConfig, context: str) -> None:
         raise ValueError(
             f"{context}: {saved_path} was written by a run with other settings ("
             + "; ".join(changed)
-            + "). Use another output directory, or continue that run with "
-            f"--config {saved_path}"
+            + "). "
+            + (hint or f"Use another --out, or continue that run with --config {saved_path}")
         )
 
 
@@ -121,9 +121,16 @@ def _differences(a: dict, b: dict, prefix: str = "") -> list[tuple[str, Any, Any
         x, y = a.get(key, _MISSING), b.get(key, _MISSING)
         if isinstance(x, dict) and isinstance(y, dict):
             out += _differences(x, y, f"{prefix}{key}.")
-        elif x != y and not (x != x and y != y):  # NaN == NaN here
+        elif not _same(x, y):
             out.append((prefix + key, x, y))
     return out
+
+
+def _same(x: Any, y: Any) -> bool:
+    """Equality in which NaN equals NaN, also inside lists."""
+    if isinstance(x, list) and isinstance(y, list):
+        return len(x) == len(y) and all(_same(a, b) for a, b in zip(x, y, strict=True))
+    return x == y or (x != x and y != y)
 
 
 def make_env(config: TrainConfig) -> gym.Env:
@@ -179,6 +186,11 @@ def train(
             raise FileNotFoundError(f"--resume: no checkpoint at {checkpoint}")
         check_same_run(run_dir, config, "--resume")
         agent = DQN.load_checkpoint(checkpoint)
+        if agent.num_episodes > config.episodes:  # before config.toml is rewritten
+            raise ValueError(
+                f"--resume: the checkpoint already holds {agent.num_episodes} episodes, more "
+                f"than the {config.episodes} asked for"
+            )
     elif checkpoint.exists():
         raise FileExistsError(f"{run_dir} already holds a run; use --resume or another --out")
     write_text_atomic(run_dir / "config.toml", config_text)

@@ -203,6 +203,9 @@ def test_config_validation_names_the_field():
         DQNConfig(lr=0)
     with pytest.raises(ValueError, match="target_update"):
         DQNConfig(target_update="soft")
+    for bad in ({"lr": math.inf}, {"eps_decay": math.inf}, {"max_grad_norm": "inf"}):
+        with pytest.raises(ValueError, match=f"DQNConfig.{next(iter(bad))} has invalid value"):
+            DQNConfig(**bad)
     with pytest.raises(ValueError, match="bogus"):
         DQNConfig.from_dict({**DQNConfig().to_dict(), "bogus": 1})
     with pytest.raises(TypeError, match="Discrete"):
@@ -337,6 +340,16 @@ def test_old_format_checkpoints_load_as_policies_but_do_not_resume(tmp_path):
     np.testing.assert_array_equal(DQN.load(tmp_path / "old.pt").predict(obs), agent.predict(obs))
     with pytest.raises(ValueError, match="cannot resume from it.*DQN.load"):
         DQN.load_checkpoint(tmp_path / "old.pt")
+
+
+@pytest.mark.parametrize("max_grad_norm", [None, 10.0])
+def test_non_finite_gradients_stop_training_with_or_without_clipping(max_grad_norm):
+    env = ChainEnv()
+    agent = DQN.from_env(env, small_config(learning_starts=10, max_grad_norm=max_grad_norm))
+    with torch.no_grad():
+        agent.q_net.trunk[0].weight[0, 0] = math.nan
+    with pytest.raises(FloatingPointError, match="gradient norm of the QNetwork is nan"):
+        run(agent, env, 1)
 
 
 def test_a_deep_copied_agent_refuses_to_train_instead_of_training_nothing():

@@ -98,6 +98,17 @@ def test_parameters_detached_from_the_flat_tensor_are_detected(detach):
         flat.copy_from(FlatParameters(net(1)))
 
 
+def test_moves_that_keep_the_storage_shared_are_accepted():
+    model = net()
+    flat = FlatParameters(model)
+    model.share_memory()  # moves flat's storage, with every view in it
+    model.to("cpu").float().eval()
+    other = net(3)
+    model.load_state_dict(other.state_dict())  # copies into the views
+    flat.set_grad_from(loss_of(model))  # no "no longer share storage" error
+    assert torch.equal(flat.flat, torch.cat([p.detach().reshape(-1) for p in other.parameters()]))
+
+
 def test_copy_and_lerp_update_the_whole_target_network():
     online_net, target_net = net(0), net(1)
     online, target = FlatParameters(online_net), FlatParameters(target_net)

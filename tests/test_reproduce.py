@@ -44,12 +44,18 @@ def test_finished_runs_with_a_larger_budget_are_refused(tmp_path):
         run_all(tmp_path, exps, [0], workers=1)
 
 
-def test_runs_made_with_other_settings_are_refused(tmp_path):
+def test_runs_made_with_other_settings_are_refused_before_any_training(tmp_path):
     exps = [e for e in experiments(calm_episodes=2) if e.reward == "basic" and not e.disturbance]
-    run_all(tmp_path, exps, [0], workers=1)
-    saved = tmp_path / "runs" / "basic" / "seed0" / "config.toml"
+    run_all(tmp_path, exps, [0, 1], workers=1)
+    runs = tmp_path / "runs" / "basic"
+    saved = runs / "seed1" / "config.toml"
     text = saved.read_text()
     assert "gamma = 0.95\n" in text
     saved.write_text(text.replace("gamma = 0.95\n", "gamma = 0.9\n"))  # an older default, say
-    with pytest.raises(ValueError, match=r"other settings \(agent\.gamma: 0\.9 there, 0\.95 here"):
-        run_all(tmp_path, exps, [0], workers=1)
+    longer = [e for e in experiments(calm_episodes=3) if e.reward == "basic" and not e.disturbance]
+    with pytest.raises(
+        ValueError, match=r"other settings \(agent\.gamma: 0\.9 there, 0\.95 here.*delete"
+    ):
+        run_all(tmp_path, longer, [0, 1], workers=1)
+    # seed 0 comes first and would have been continued to 3 episodes had the check run late
+    assert json.loads((runs / "seed0" / "summary.json").read_text())["episodes"] == 2

@@ -113,6 +113,22 @@ def test_cli_train_and_resume(tmp_path, capsys):
     assert "--resume" in capsys.readouterr().err
     assert main(["train", "--config", str(config), "--out", str(out), "--resume", "--quiet"]) == 0
     assert len(rows(out / "metrics.csv")) == 2
+    # a shorter budget than the checkpoint holds: refused, and the run's config left as it was
+    saved = (out / "config.toml").read_text()
+    args = ["train", "--config", str(config), "--out", str(out), "--resume", "--quiet"]
+    assert main([*args, "--episodes", "1"]) == 1
+    assert "already holds 2 episodes, more than the 1 asked for" in capsys.readouterr().err
+    assert (out / "config.toml").read_text() == saved
+
+
+def test_cli_reports_a_diverging_run_as_an_error(tmp_path, capsys):
+    config = tmp_path / "run.toml"
+    config.write_text(
+        'name = "diverge"\nepisodes = 3\n[agent]\nlr = 1e30\nlearning_starts = 20\n'
+        "max_grad_norm = inf\n"
+    )
+    assert main(["train", "--config", str(config), "--out", str(tmp_path / "o"), "--quiet"]) == 1
+    assert "gradient norm of the QNetwork is nan" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -125,14 +141,19 @@ def test_every_preset_matches_its_own_written_config(tmp_path, name):
 
 def test_same_run_check_names_nested_keys_and_survives_awkward_values(tmp_path):
     config = SMOKE.replace(
-        env={"reward_weights": None, "sonar_range": np.float64(3.5)},
+        env={"reward_weights": None, "sonar_range": np.float64(3.5), "disturbance": np.bool_(1)},
         agent={**SMOKE.agent, "max_grad_norm": None},  # no clipping
     )
     written = to_toml(resolved(config))
     assert "max_grad_norm = inf" in written and "sonar_range = 3.5" in written
+    assert "disturbance = true" in written
     (tmp_path / "config.toml").write_text(written)
     check_same_run(tmp_path, config, "test")
     assert load_config(tmp_path / "config.toml").dqn_config().max_grad_norm == math.inf
+    nan_range = config.replace(env={**config.env, "thrust_range": [-10.0, math.nan]})
+    (tmp_path / "config.toml").write_text(to_toml(resolved(nan_range)))
+    check_same_run(tmp_path, nan_range, "test")  # NaN inside a list equals itself here
+    (tmp_path / "config.toml").write_text(written)
     other = config.replace(agent={**config.agent, "gamma": 0.9})
     with pytest.raises(ValueError, match=r"agent\.gamma: 0\.95 there, 0\.9 here.*--config"):
         check_same_run(tmp_path, other, "test")

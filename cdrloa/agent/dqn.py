@@ -81,28 +81,34 @@ class DQNConfig:
     def __post_init__(self) -> None:
         self.conv_channels = tuple(int(c) for c in self.conv_channels)
         self.kernel_sizes = tuple(int(k) for k in self.kernel_sizes)
+        finite = math.isfinite
         checks = {
-            "lr": self.lr > 0,
-            "reward_scale": self.reward_scale > 0 and math.isfinite(self.reward_scale),
-            "guide_fraction": 0.0 <= self.guide_fraction <= 1.0,
-            "gamma": 0.0 <= self.gamma <= 1.0,
-            "batch_size": self.batch_size >= 1,
-            "buffer_size": self.buffer_size >= 1,
-            "learning_starts": self.learning_starts >= 0,
-            "train_freq": self.train_freq >= 1,
-            "gradient_steps": self.gradient_steps >= 1,
-            "target_update": self.target_update in ("hard", "polyak"),
-            "target_update_interval": self.target_update_interval >= 1,
-            "tau": 0.0 < self.tau <= 1.0,
-            "eps_start": 0.0 <= self.eps_start <= 1.0,
-            "eps_end": 0.0 <= self.eps_end <= 1.0,
-            "eps_decay": self.eps_decay >= 0,
-            "eps_decay_unit": self.eps_decay_unit in ("steps", "episodes"),
-            "max_grad_norm": self.max_grad_norm is None or self.max_grad_norm > 0,
-            "n_step": self.n_step >= 1,
-            "hidden": self.hidden >= 1,
+            "lr": lambda: self.lr > 0 and finite(self.lr),
+            "reward_scale": lambda: self.reward_scale > 0 and finite(self.reward_scale),
+            "guide_fraction": lambda: 0.0 <= self.guide_fraction <= 1.0,
+            "gamma": lambda: 0.0 <= self.gamma <= 1.0,
+            "batch_size": lambda: self.batch_size >= 1,
+            "buffer_size": lambda: self.buffer_size >= 1,
+            "learning_starts": lambda: self.learning_starts >= 0,
+            "train_freq": lambda: self.train_freq >= 1,
+            "gradient_steps": lambda: self.gradient_steps >= 1,
+            "target_update": lambda: self.target_update in ("hard", "polyak"),
+            "target_update_interval": lambda: self.target_update_interval >= 1,
+            "tau": lambda: 0.0 < self.tau <= 1.0,
+            "eps_start": lambda: 0.0 <= self.eps_start <= 1.0,
+            "eps_end": lambda: 0.0 <= self.eps_end <= 1.0,
+            "eps_decay": lambda: self.eps_decay >= 0 and finite(self.eps_decay),
+            "eps_decay_unit": lambda: self.eps_decay_unit in ("steps", "episodes"),
+            # None or inf: no clipping (the gradient is still checked for NaN/inf)
+            "max_grad_norm": lambda: self.max_grad_norm is None or self.max_grad_norm > 0,
+            "n_step": lambda: self.n_step >= 1,
+            "hidden": lambda: self.hidden >= 1,
         }
-        for name, ok in checks.items():
+        for name, check in checks.items():
+            try:
+                ok = bool(check())
+            except TypeError:  # e.g. a string from a config file
+                ok = False
             if not ok:
                 raise ValueError(f"DQNConfig.{name} has invalid value {getattr(self, name)!r}")
 
@@ -162,8 +168,10 @@ class DQN:
     The networks' parameters live in one flat tensor each (``cdrloa.agent.flat``) and
     ``self.optimizer`` is a ``FlatAdam`` on it, not a ``torch.optim`` optimiser: it has no
     ``param_groups`` for torch LR schedulers (set ``optimizer.lr``), and ``q_net`` parameters'
-    ``.grad`` stay ``None`` (the gradient is ``self._online.flat.grad``). To copy an agent, save
-    and load it; a deep copy of its networks is detected and refused at the next update.
+    ``.grad`` stay ``None`` (the gradient is ``self._online.flat.grad``). A deep copy of the
+    agent is refused at its next update; copy the training state with ``save_checkpoint`` /
+    ``load_checkpoint`` (which also restores the process's global RNGs) or the policy with
+    ``save`` / ``load``.
     """
 
     def __init__(
@@ -307,8 +315,8 @@ class DQN:
         q = self.q_net(obs).gather(1, actions.unsqueeze(1)).squeeze(1)
         loss = F.smooth_l1_loss(q, y) if cfg.huber else F.mse_loss(q, y)
         self._online.set_grad_from(loss)
-        if cfg.max_grad_norm is not None:
-            self._online.clip_grad_norm_(cfg.max_grad_norm)
+        # always called: it also refuses a non-finite gradient before it reaches the weights
+        self._online.clip_grad_norm_(math.inf if cfg.max_grad_norm is None else cfg.max_grad_norm)
         self.optimizer.step()
         self.num_updates += 1
 

@@ -12,7 +12,7 @@ The module keeps its ``nn.Parameter`` objects, names and shapes (``state_dict``,
 
 - ``param.grad`` stays ``None``: gradients are written into ``flat.grad`` by ``set_grad_from``
   (``torch.autograd.grad``), so nothing depends on what ``.grad`` a user left behind.
-- Anything that gives a parameter storage of its own (``copy.deepcopy``/pickling of the module,
+- Anything that gives a parameter storage of its own (``copy.deepcopy`` of the module,
   ``.double()``, ``load_state_dict(assign=True)``) detaches it from ``flat``; updates would then
   no longer reach the network. ``check_attached`` (called by every update) raises instead.
 """
@@ -40,7 +40,7 @@ class FlatParameters:
         self.params = [m._parameters[name] for m, name in self._slots]
         if len({id(p) for p in self.params}) != len(self.params):
             raise ValueError(f"{self.module_name} shares parameters between layers; not supported")
-        if not self.params:
+        if sum(p.numel() for p in self.params) == 0:
             raise ValueError(f"{self.module_name} has no parameters to flatten")
         dtypes = {p.dtype for p in self.params}
         if len(dtypes) != 1:
@@ -54,13 +54,16 @@ class FlatParameters:
             offset += n
         self.flat = nn.Parameter(flat, requires_grad=any(p.requires_grad for p in self.params))
         self.flat.grad = torch.zeros_like(flat)
-        self._pointers = [p.data_ptr() for p in self.params]
+        self._offsets = [p.storage_offset() for p in self.params]
 
     def check_attached(self) -> None:
         """Raise if a parameter no longer lives in ``flat`` (see the module docstring)."""
-        if self.flat.data_ptr() != self._pointers[0] or any(
-            m._parameters.get(name) is not p or p.data_ptr() != ptr
-            for (m, name), p, ptr in zip(self._slots, self.params, self._pointers, strict=True)
+        storage = self.flat.untyped_storage().data_ptr()  # may move (share_memory_) with them
+        if any(
+            m._parameters.get(name) is not p
+            or p.untyped_storage().data_ptr() != storage
+            or p.storage_offset() != offset
+            for (m, name), p, offset in zip(self._slots, self.params, self._offsets, strict=True)
         ):
             raise RuntimeError(
                 f"the {self.module_name}'s parameters no longer share storage with its flat "
