@@ -67,9 +67,9 @@ class FlatParameters:
         ):
             raise RuntimeError(
                 f"the {self.module_name}'s parameters no longer share storage with its flat "
-                "parameter tensor (was the network deep-copied, pickled, converted or loaded with "
-                "assign=True?), so "
-                "updates would not reach it; build a new agent, or DQN.load a saved policy"
+                "parameter tensor (was the network deep-copied, pickled, converted or loaded "
+                "with assign=True?), so updates would not reach it; build a new agent, or "
+                "DQN.load a saved policy"
             )
 
     def set_grad_from(self, loss: torch.Tensor) -> None:
