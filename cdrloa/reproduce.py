@@ -62,14 +62,17 @@ def _run_one(args: tuple[TrainConfig, Path]) -> Path:
     summary = run_dir / "summary.json"
     if summary.exists():
         done = json.loads(summary.read_text())["episodes"]
-        if done == config.episodes:
-            return run_dir  # finished earlier: reproduce is resumable run by run
         if done > config.episodes:
             raise ValueError(
                 f"{run_dir} was trained for {done} episodes, more than the {config.episodes} "
                 "asked for; use another --out"
             )
-    resume = (run_dir / "checkpoint.pt").exists()  # a longer budget continues the run
+        if done == config.episodes and (run_dir / "policy.pt").exists():
+            return run_dir  # finished earlier: reproduce is resumable run by run
+    # A longer budget continues the run from its checkpoint. Without one (a fresh clone holds
+    # the text outputs and policies, not checkpoints) the run is trained again from the start,
+    # which gives the same result: training is deterministic and resume-equivalent.
+    resume = (run_dir / "checkpoint.pt").exists()
     return train(config, run_dir, resume=resume, progress=False).run_dir
 
 

@@ -59,3 +59,15 @@ def test_runs_made_with_other_settings_are_refused_before_any_training(tmp_path)
         run_all(tmp_path, longer, [0, 1], workers=1)
     # seed 0 comes first and would have been continued to 3 episodes had the check run late
     assert json.loads((runs / "seed0" / "summary.json").read_text())["episodes"] == 2
+
+
+def test_a_fresh_clone_without_checkpoints_or_policies_retrains_to_the_same_result(tmp_path):
+    exps = [e for e in experiments(calm_episodes=2) if e.reward == "basic" and not e.disturbance]
+    run_all(tmp_path, exps, [0], workers=1)
+    run = tmp_path / "runs" / "basic" / "seed0"
+    metrics = (run / "metrics.csv").read_text()
+    (run / "checkpoint.pt").unlink()  # what git does not carry
+    (run / "policy.pt").unlink()
+    run_all(tmp_path, exps, [0], workers=1)
+    assert (run / "policy.pt").exists() and (run / "metrics.csv").read_text() == metrics
+    report(tmp_path, exps, [0])  # reads the policy: works again
