@@ -20,7 +20,7 @@ from cdrloa.agent import DQN
 from cdrloa.config import preset
 from cdrloa.controllers import RuleBasedController
 from cdrloa.evaluation import evaluate
-from cdrloa.train import check_same_run, train
+from cdrloa.train import check_same_run, train_or_reuse
 
 sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402
@@ -51,8 +51,7 @@ def main() -> None:
     config = preset("random-relative").replace(episodes=args.episodes, seed=args.seed)
     run = args.out / f"seed{args.seed}"
     check_same_run(run, config, "bench_generalisation", hint="Use another --out or delete it")
-    if not ((run / "summary.json").exists() and (run / "policy.pt").exists()):
-        train(config, run, resume=(run / "checkpoint.pt").exists(), progress=True)
+    train_or_reuse(config, run, progress=True)
     agent = DQN.load(run / "policy.pt")
 
     lines = [

@@ -7,7 +7,6 @@ Layout of ``OUT``: ``runs/<experiment>/seed<k>/`` (one training run each, resuma
 from __future__ import annotations
 
 import csv
-import json
 import math
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -24,7 +23,7 @@ from .config import TrainConfig, preset
 from .controllers import RuleBasedController
 from .evaluation import EpisodeResult, run_episode
 from .render import plot_controls, plot_episode
-from .train import check_same_run, reliable_episode, train
+from .train import check_same_run, reliable_episode, train_or_reuse
 
 REWARDS = ("basic", "end_enhancement", "comprehensive")
 
@@ -57,25 +56,6 @@ def experiments(calm_episodes: int = 300, disturbed_episodes: int = 1000) -> lis
     ]
 
 
-def _run_one(args: tuple[TrainConfig, Path]) -> Path:
-    config, run_dir = args
-    summary = run_dir / "summary.json"
-    if summary.exists():
-        done = json.loads(summary.read_text())["episodes"]
-        if done > config.episodes:
-            raise ValueError(
-                f"{run_dir} was trained for {done} episodes, more than the {config.episodes} "
-                "asked for; use another --out"
-            )
-        if done == config.episodes and (run_dir / "policy.pt").exists():
-            return run_dir  # finished earlier: reproduce is resumable run by run
-    # A longer budget continues the run from its checkpoint. Without one (a fresh clone holds
-    # the text outputs and policies, not checkpoints) the run is trained again from the start,
-    # which gives the same result: training is deterministic and resume-equivalent.
-    resume = (run_dir / "checkpoint.pt").exists()
-    return train(config, run_dir, resume=resume, progress=False).run_dir
-
-
 def run_all(out: Path, exps: list[Experiment], seeds: list[int], workers: int = 2) -> None:
     jobs = [(e.config(s), out / "runs" / e.name / f"seed{s}") for e in exps for s in seeds]
     # longest first so the two workers finish together
@@ -87,7 +67,12 @@ def run_all(out: Path, exps: list[Experiment], seeds: list[int], workers: int = 
     from tqdm import tqdm
 
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        for _ in tqdm(pool.map(_run_one, jobs), total=len(jobs), unit="run", desc="training"):
+        for _ in tqdm(
+            pool.map(train_or_reuse, [c for c, _ in jobs], [d for _, d in jobs]),
+            total=len(jobs),
+            unit="run",
+            desc="training",
+        ):
             pass
 
 

@@ -263,6 +263,29 @@ def train(
     return TrainResult(run_dir, agent, first, reliable, final)
 
 
+def train_or_reuse(config: TrainConfig, run_dir: str | Path, *, progress: bool = False) -> Path:
+    """The run directory of ``config`` trained to its budget: a finished run (summary and
+    policy present) is reused, a shorter one continued, a longer one refused. Settings are not
+    compared here; call ``check_same_run`` first.
+
+    Without a checkpoint (a fresh clone holds the text outputs and policies, not checkpoints)
+    the run is trained again from the start, which gives the same result: training is
+    deterministic and resume-equivalent."""
+    run_dir = Path(run_dir)
+    summary = run_dir / "summary.json"
+    if summary.exists():
+        done = json.loads(summary.read_text())["episodes"]
+        if done > config.episodes:
+            raise ValueError(
+                f"{run_dir} was trained for {done} episodes, more than the {config.episodes} "
+                "asked for; use another --out"
+            )
+        if done == config.episodes and (run_dir / "policy.pt").exists():
+            return run_dir
+    resume = (run_dir / "checkpoint.pt").exists()
+    return train(config, run_dir, resume=resume, progress=progress).run_dir
+
+
 def _evaluation_row(episode: int, results) -> dict[str, Any]:
     def mean(attr):
         return float(np.mean([getattr(r, attr) for r in results]))
