@@ -31,10 +31,9 @@ GUIDES = ("rule_based", "none")
 # horizon than 0.99, a rule-based controller choosing 80 % of the exploratory actions, a
 # Polyak-averaged target (tau = 1/50: a smooth target that trails the network by ~50 updates,
 # where the paper's copy every C = 50 trails by 0-50) and a shorter, lower epsilon schedule (the
-# guide already makes early exploration useful). Together, in a development sweep (same code,
-# 5 seeds x 300 episodes on the paper scenario, against the earlier defaults: hard copies,
-# eps_decay 5000, eps_end 0.05) median episodes to reliable success went from 110 to 90 calm
-# and from 110 to 80 with disturbance.
+# guide already makes early exploration useful). Against the earlier defaults (hard copies,
+# eps_decay 5000, eps_end 0.05), median episodes to reliable success over 5 seeds went from 110
+# to 90 calm and from 110 to 80 with disturbance (benchmarks/bench_defaults.py).
 AGENT_DEFAULTS: dict[str, Any] = {
     "reward_scale": 0.03,
     "gamma": 0.95,

@@ -3,8 +3,9 @@
 Why: the Q-network has 10 small parameter tensors, and on CPU every per-tensor step of an update
 (the gradient norm, Adam, the target-network copy or Polyak average) pays its dispatch overhead
 once per tensor, inside torch's generic per-tensor code. With the parameters stored in one flat
-tensor each of those is a single operation on ~22k floats; together with ``FlatAdam`` this took
-the plain-DQN update on the 2-core target from ~1.55 to ~1.28 ms (1 thread, batch 64).
+tensor each of those is a single operation on ~22k floats; together with ``FlatAdam`` this
+raised training throughput from 1.48x to 1.65x Stable-Baselines3's
+(``benchmarks/bench_train.py`` before and after; see the README).
 
 The module keeps its ``nn.Parameter`` objects, names and shapes (``state_dict``,
 ``load_state_dict`` and ONNX export work as before); their storage is now shared with

@@ -13,21 +13,11 @@ from ..atomic import atomic_open
 def configure_torch_threads(num_threads: int | None = None) -> int:
     """Set torch's intra-op (and, if still possible, inter-op) thread count; returns it.
 
-    Default 1, from measurements on the 2-core CPU target (torch 2.13 CPU, default ``DQNConfig``
-    and ``QNetwork`` of ~22k parameters, medians of 5 repeats on a shared VM, 2026-12-12):
-
-    =============================================  ==========  ===========
-    operation                                      1 thread    2 threads
-    =============================================  ==========  ===========
-    act, batch 1 (inference)                       ~90 us      ~100 us
-    train step, batch 64 (Double DQN, 3-step)      ~1.6 ms     ~1.7 ms
-    learn, one 50-step episode (1 update/step)     ~94 ms      ~103 ms
-    same, two training processes side by side      ~95 ms      1300-1600 ms
-    =============================================  ==========  ===========
-
-    The tensors are too small for a second thread to pay off (it measured slower), while two
-    processes with two threads each oversubscribe the cores and run ~15x slower. One thread per
-    process leaves the other core to the environment/FMU or to a second seed.
+    Default 1, from ``benchmarks/bench_threads.py`` on the 2-core CPU target (results in
+    BENCHMARKS.md): with the ~22k-parameter ``QNetwork`` a second intra-op thread makes acting,
+    an update and a training episode no faster (within noise), while two training processes
+    with two threads each oversubscribe the cores and run ~10x slower than with one each. One
+    thread per process leaves the other core to the environment/FMU or to a second seed.
     ``CDRLOA_TORCH_THREADS`` overrides the default. Bit-reproducibility holds at a fixed count.
     """
     if num_threads is None:
