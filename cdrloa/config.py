@@ -19,6 +19,7 @@ ENV_KEYS = (
     "scenario", "disturbance", "reward", "reward_weights", "obs_mode", "control_interval",
     "max_steps", "history", "sonar_range", "n_beams", "delta_thrust", "rudder_moment",
     "thrust_range", "end_speed_floor", "terminate_on_collision", "terminate_on_goal",
+    "shaping_gamma",
 )  # fmt: skip
 GUIDES = ("rule_based", "none")
 MAX_SEED = 2**63
@@ -59,6 +60,13 @@ class TrainConfig:
     success_threshold: float = 1.0  # success rate an evaluation needs to count as a success
     reliable_window: int = 4  # consecutive successful evaluations that make "reliable"
     checkpoint_every: int = 50  # episodes between checkpoints (and always at the end)
+    # Policy selection: at every evaluation the greedy policy also runs one episode per
+    # selection seed, and the best one (selection success, then mean return) becomes policy.pt
+    # (the last weights stay in last_policy.pt). Empty: policy.pt is the last weights.
+    selection_seeds: list[int] = field(default_factory=list)
+    # Start perturbation of the selection episodes on a fixed scenario: uniform within
+    # +-[0] m in x and y and +-[1] rad in psi (a random scenario is new per seed anyway).
+    selection_start_noise: list[float] = field(default_factory=lambda: [0.0, 0.0])
 
     def __post_init__(self) -> None:
         _check_name(self.name)
@@ -103,6 +111,27 @@ class TrainConfig:
             raise ConfigError(
                 f"eval_seeds = {seeds!r} must be a non-empty list of integers >= 0 (the reset "
                 "seeds of the greedy evaluation episodes)"
+            )
+        selection = self.selection_seeds
+        if not isinstance(selection, list | tuple) or not all(
+            isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in selection
+        ):
+            raise ConfigError(
+                f"selection_seeds = {selection!r} must be a list of integers >= 0 (reset seeds "
+                "of the policy-selection episodes; empty for none)"
+            )
+        noise = self.selection_start_noise
+        if (
+            not isinstance(noise, list | tuple)
+            or len(noise) != 2
+            or not all(
+                isinstance(n, int | float) and not isinstance(n, bool) and 0 <= n < math.inf
+                for n in noise
+            )
+        ):
+            raise ConfigError(
+                f"selection_start_noise = {noise!r} must be [position m, heading rad], both "
+                "finite and >= 0"
             )
         if not (
             isinstance(self.success_threshold, int | float) and 0 < self.success_threshold <= 1
@@ -161,19 +190,36 @@ def _check_name(name: object) -> None:
         )
 
 
+# Reset seeds of validation layouts: far above any training episode's seed (seed + episode),
+# so the layouts a policy is selected on are never trained on.
+VALIDATION_SEED = 1_000_000_000
+
+
 def _preset(name: str, episodes: int, **kwargs: Any) -> TrainConfig:
     return TrainConfig(name=name, episodes=episodes, **kwargs)
 
 
+# The paper presets keep the best-evaluated policy: nominal success first, then success from 20
+# perturbed starts (+-0.3 m, +-0.2 rad), so a final policy that only just found the nominal route
+# (or lost it late) is not the one kept.
+def _paper_selection() -> dict[str, Any]:
+    return {"selection_seeds": list(range(20)), "selection_start_noise": [0.3, 0.2]}
+
+
 PRESETS = {
-    "paper": lambda: _preset("paper", 300, env={"reward": "basic"}),
-    "paper-end": lambda: _preset("paper-end", 300, env={"reward": "end_enhancement"}),
+    "paper": lambda: _preset("paper", 300, env={"reward": "basic"}, **_paper_selection()),
+    "paper-end": lambda: _preset(
+        "paper-end", 300, env={"reward": "end_enhancement"}, **_paper_selection()
+    ),
     "paper-comprehensive": lambda: _preset(
-        "paper-comprehensive", 300, env={"reward": "comprehensive"}
+        "paper-comprehensive", 300, env={"reward": "comprehensive"}, **_paper_selection()
     ),
     "paper-disturbed": lambda: _preset(
-        "paper-disturbed", 1000, env={"reward": "basic", "disturbance": True}
-    ),
+        "paper-disturbed",
+        1000,
+        env={"reward": "basic", "disturbance": True},
+        **_paper_selection(),
+    ),  # fmt: skip
     "random-relative": lambda: _preset(
         "random-relative",
         1500,
@@ -188,6 +234,43 @@ PRESETS = {
         eval_seeds=list(range(10_000, 10_020)),
         success_threshold=0.8,
         reliable_window=3,
+    ),  # fmt: skip
+    # Not the paper: a policy for layouts it has never seen (README "Generalisation"). The
+    # mission ends at the goal or at a collision; the reward is the goal bonus, the collision
+    # penalty and potential-based progress shaping; exploration is ez-greedy, no guide; the
+    # kept policy is the best on 100 validation layouts (seeds far above any training seed;
+    # the held-out test sets of `cdrloa validate` come from another stream altogether).
+    "generalise": lambda: _preset(
+        "generalise",
+        12000,
+        env={
+            "scenario": "random",
+            "obs_mode": "relative",
+            "reward": "goal",
+            "terminate_on_goal": True,
+            "terminate_on_collision": True,
+        },
+        agent={
+            **AGENT_DEFAULTS,
+            "reward_scale": 1.0,
+            "gamma": 0.97,
+            "lr": 5e-4,
+            "buffer_size": 300_000,
+            "batch_size": 128,
+            "train_freq": 2,
+            "eps_decay": 150_000,
+            "eps_end": 0.02,
+            "explore_repeat": "zeta",
+            "guide_fraction": 0.0,
+            "tau": 0.01,
+        },
+        guide="none",
+        eval_every=250,
+        eval_seeds=list(range(VALIDATION_SEED, VALIDATION_SEED + 100)),
+        selection_seeds=list(range(VALIDATION_SEED, VALIDATION_SEED + 100)),
+        success_threshold=0.9,
+        reliable_window=3,
+        checkpoint_every=250,
     ),  # fmt: skip
     "smoke": lambda: _preset(
         "smoke",
@@ -240,8 +323,17 @@ def _toml_value(value: Any) -> str:
     raise ConfigError(f"cannot write {type(value).__name__} to TOML")
 
 
+# Settings added after runs were committed: left out of config.toml at their default, so the
+# resolved config (and its hash in exported policies) of a run that does not use them is the
+# text it always was.
+LATER_DEFAULTS: dict[str, Any] = {"selection_seeds": [], "selection_start_noise": [0.0, 0.0]}
+
+
 def to_toml(config: TrainConfig) -> str:
     data = config.to_dict()
+    for key, default in LATER_DEFAULTS.items():
+        if list(data[key]) == default:
+            del data[key]
     lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
     for table in ("env", "agent"):
         lines += ["", f"[{table}]"]

@@ -74,12 +74,16 @@ class VesselAvoidEnv(gym.Env):
         end_speed_floor: float = 0.1,
         terminate_on_collision: bool = False,
         terminate_on_goal: bool = False,
+        shaping_gamma: float | None = None,
         fmu_path: str | None = None,
         render_mode: str | None = None,
     ):
         self._scenario_spec = resolve_scenario(scenario)
         self.disturbance_gain = _disturbance_gain(disturbance)
-        self.reward_fn = make_reward(reward, reward_weights, end_speed_floor)
+        # shaping_gamma: the discount of the potential-based progress term (reward "goal");
+        # training sets it to the learner's gamma, None means 1
+        gamma_s = 1.0 if shaping_gamma is None else shaping_gamma
+        self.reward_fn = make_reward(reward, reward_weights, end_speed_floor, gamma_s)
         config = ObservationConfig(
             obs_mode=obs_mode, history=history, sonar_range=sonar_range, n_beams=n_beams,
             delta_thrust=delta_thrust, rudder_moment=rudder_moment, thrust_range=thrust_range,
@@ -167,19 +171,21 @@ class VesselAvoidEnv(gym.Env):
         self._controls.append((tau_u, tau_r))
         self._path_length += math.hypot(state[0] - x0, state[1] - y0)
 
+        previous_distance = self._distance
         obs, info = self._observe(state)
-        terms = self.reward_fn.terms(
-            info["distance_to_goal"], info["collided"], info["reached"], state[3], state[4]
+        terminated = (self.terminate_on_collision and info["collided"]) or (
+            self.terminate_on_goal and info["reached"]
         )
+        terms = self.reward_fn.terms(
+            info["distance_to_goal"], info["collided"], info["reached"], state[3], state[4],
+            previous_distance=previous_distance, terminal=terminated,
+        )  # fmt: skip
         reward = self.reward_fn.total(terms)
         info.update(
             reward_terms=terms,
             reward_weights=dict(self.reward_fn.weights),
             thrust_saturated=saturated,
             path_length=self._path_length,
-        )
-        terminated = (self.terminate_on_collision and info["collided"]) or (
-            self.terminate_on_goal and info["reached"]
         )
         truncated = self._steps >= self.max_steps and not terminated
         return obs, float(reward), bool(terminated), bool(truncated), info
@@ -193,6 +199,7 @@ class VesselAvoidEnv(gym.Env):
         )  # fmt: skip
         obs = self._pipeline.observe(m.sensors)
         self._sonar_flags.append(m.sigma)
+        self._distance = m.distance_to_goal  # the progress term's d(s) on the next step
         info = {
             "distance_to_goal": m.distance_to_goal,
             "min_clearance": m.min_clearance,

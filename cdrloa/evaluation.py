@@ -42,8 +42,13 @@ class EpisodeResult:
         return row
 
 
-def run_episode(env, policy: Policy, seed: int, keep_arrays: bool = False) -> EpisodeResult:
-    obs, info = env.reset(seed=seed)
+def run_episode(
+    env, policy: Policy, seed: int, keep_arrays: bool = False, scenario=None
+) -> EpisodeResult:
+    """One greedy episode from ``env.reset(seed=seed)``, on ``scenario`` instead of the env's
+    own when given."""
+    options = {"scenario": scenario} if scenario is not None else None
+    obs, info = env.reset(seed=seed, options=options)
     total, steps, reached, collided, first_reach = 0.0, 0, False, False, None
     terms: dict[str, float] = {}
     done = False

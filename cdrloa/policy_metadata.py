@@ -49,6 +49,9 @@ class PolicyMetadata:
     run_name: str
     versions: dict[str, str] = field(default_factory=dict)
     exporter: str = ""
+    # the mission ends on entering the goal disc (trained with terminate_on_goal): validators
+    # judge an episode up to that step
+    ends_at_goal: bool = False
     stack_order: str = STACK_ORDER
     padding: str = PADDING
     normalisation: str = NORMALISATION
@@ -75,6 +78,8 @@ class PolicyMetadata:
             raise PolicyMetadataError(
                 "sonar_range, delta_thrust, rudder_moment and control_interval must be positive"
             )
+        if not isinstance(self.ends_at_goal, bool):
+            raise PolicyMetadataError(f"ends_at_goal = {self.ends_at_goal!r} must be true/false")
         lo, hi = self.thrust_range
         if not lo <= 0.0 <= hi:
             raise PolicyMetadataError(f"thrust_range = {self.thrust_range} must contain 0")

@@ -22,7 +22,7 @@ from .config import ConfigError, TrainConfig, preset
 from .controllers import RuleBasedController
 from .evaluation import EpisodeResult, run_episode
 from .render import plot_controls, plot_episode
-from .train import EVAL_FIELDS, check_same_run, read_history, reliable_episode, train_or_reuse
+from .train import check_same_run, eval_fields, read_history, reliable_episode, train_or_reuse
 
 REWARDS = ("basic", "end_enhancement", "comprehensive")
 
@@ -92,7 +92,40 @@ def evaluations(out: Path, exp: Experiment, seed: int) -> list[dict[str, float]]
     path = out / "runs" / exp.name / f"seed{seed}" / "evaluations.csv"
     claim = f"the run was trained for {exp.episodes} episodes with an evaluation every {every}"
     expected = list(range(every, exp.episodes + 1, every))
-    return read_history(path, EVAL_FIELDS, expected, claim, every)[1]
+    return read_history(path, eval_fields(exp.config(seed)), expected, claim, every)[1]
+
+
+# The check of each final policy: 20 perturbed starts from a stream of their own (the runs
+# select their policy on starts drawn with train.SELECTION_TAG, so these are held out).
+CHECK_STARTS, CHECK_TAG, CHECK_NOISE = 20, 0xC4EC4, (0.3, 0.2)
+CHECK_PASS = 0.8  # share of perturbed starts a final policy must succeed from
+
+
+def perturbed_starts(n: int = CHECK_STARTS) -> list:
+    """The paper scenario from ``n`` starts uniform within +-0.3 m (x, y) and +-0.2 rad."""
+    from dataclasses import replace
+
+    from .scenario import paper_scenario
+
+    base, out = paper_scenario(), []
+    for i in range(n):
+        dx, dy, dpsi = np.random.default_rng([i, CHECK_TAG]).uniform(-1, 1, 3)
+        x, y, psi = base.start
+        start = (x + CHECK_NOISE[0] * dx, y + CHECK_NOISE[0] * dy, psi + CHECK_NOISE[1] * dpsi)
+        out.append(replace(base, name=f"paper-check-{i}", start=start))
+    return out
+
+
+def perturbed_success(policy_path: Path, exp: Experiment) -> float:
+    """Share of the held-out perturbed starts from which the policy succeeds."""
+    env = gym.make(ENV_ID, **exp.env)
+    try:
+        agent = DQN.load(policy_path)
+        results = [run_episode(env, agent.predict, seed=0, scenario=sc)
+                   for sc in perturbed_starts()]  # fmt: skip
+        return float(np.mean([r.success for r in results]))
+    finally:
+        env.close()
 
 
 def greedy_episode(policy_path: Path, exp: Experiment) -> EpisodeResult:
@@ -133,7 +166,7 @@ def summarise(out: Path, exp: Experiment, seeds: list[int]) -> dict:
     runs = [out / "runs" / exp.name / f"seed{s}" for s in seeds]
     config = exp.config(seeds[0])  # the success rule the runs were trained and judged with
     threshold, window = config.success_threshold, config.reliable_window
-    firsts, reliables, finals, greedy = [], [], [], []
+    firsts, reliables, finals, greedy, perturbed = [], [], [], [], []
     for seed, run in zip(seeds, runs, strict=True):
         evals = evaluations(out, exp, seed)
         ok = [e for e in evals if e["success_rate"] >= threshold]
@@ -141,6 +174,8 @@ def summarise(out: Path, exp: Experiment, seeds: list[int]) -> dict:
         reliables.append(reliable_episode(evals, threshold, window))
         finals.append(evals[-1]["success_rate"] if evals else 0.0)
         greedy.append(greedy_episode(run / "policy.pt", exp))
+        perturbed.append(perturbed_success(run / "policy.pt", exp))
+    passing = [g.success and p >= CHECK_PASS for g, p in zip(greedy, perturbed, strict=True)]
     base = baseline_episode(exp)
     censored = [r if r is not None else exp.episodes + 1 for r in reliables]  # not reached
     return {
@@ -152,6 +187,9 @@ def summarise(out: Path, exp: Experiment, seeds: list[int]) -> dict:
         "reliable_success_iqm": iqm(censored),
         "reliable_per_seed": reliables,
         "final_success_rate": float(np.mean(finals)),
+        "policy_success": float(np.mean([g.success for g in greedy])),
+        "perturbed_per_seed": [round(p, 2) for p in perturbed],
+        "policies_passing": f"{sum(passing)}/{len(passing)}",
         "path_length": float(np.mean([g.path_length for g in greedy])),
         "final_distance": float(np.mean([g.final_distance for g in greedy])),
         "terminal_speed": float(np.mean([g.terminal_speed for g in greedy])),
@@ -224,7 +262,10 @@ TABLE_COLUMNS = (
     ("reliable_success_median", "episodes to reliable success (median)", "{:.0f}"),
     ("reliable_success_iqm", "reliable (IQM)", "{:.0f}"),
     ("reliable_per_seed", "reliable per seed", "{}"),
-    ("final_success_rate", "final success rate", "{:.2f}"),
+    ("final_success_rate", "last evaluation success", "{:.2f}"),
+    ("policy_success", "kept policy: success", "{:.2f}"),
+    ("perturbed_per_seed", "kept policy: success from 20 perturbed starts, per seed", "{}"),
+    ("policies_passing", "kept policies passing", "{}"),
     ("path_length", "path length [m]", "{:.1f}"),
     ("final_distance", "final distance [m]", "{:.2f}"),
     ("terminal_speed", "terminal speed [m/s]", "{:.2f}"),
@@ -300,8 +341,13 @@ def report(out: Path, exps: list[Experiment], seeds: list[int]) -> dict[str, dic
         f"Seeds: {seeds}. Greedy evaluation on the paper scenario every 10 episodes; *reliable*"
         " success = the first of 4 consecutive successful evaluations (reached the goal disc,"
         " no collision). Runs that never got there count as budget + 1 in the median/IQM."
-        " Path length, final distance, terminal speed and drift are from each seed's final"
-        " greedy policy (mean over seeds); the rule-based controller runs the same scenario.",
+        " Each run keeps its best-evaluated policy (nominal success, then success from 20"
+        " perturbed starts, then return; `policy.pt`, the last weights are `last_policy.pt`)."
+        " The kept policy is checked on the paper scenario and on 20 other perturbed starts"
+        " (±0.3 m, ±0.2 rad, a stream the selection never saw); it *passes* when it succeeds"
+        f" on the first and on ≥ {CHECK_PASS:.0%} of the second. Path length, final distance,"
+        " terminal speed and drift are from each seed's kept greedy policy (mean over seeds);"
+        " the rule-based controller runs the same scenario.",
         "",
         header,
         "|" + "---|" * len(TABLE_COLUMNS),

@@ -32,6 +32,7 @@ Integrity (the files resume and reproduce read back):
 from __future__ import annotations
 
 import csv
+import dataclasses
 import inspect
 import io
 import json
@@ -55,13 +56,30 @@ from .atomic import remove_stale_temp_files, write_bytes_atomic, write_text_atom
 from .config import ConfigError, TrainConfig, as_toml_data, read_toml, to_toml
 from .controllers import RuleBasedController
 from .env import VesselAvoidEnv
-from .evaluation import evaluate
-from .reward import TERMS
+from .evaluation import evaluate, run_episode
+from .reward import PAPER_TERMS, Reward, make_reward
 
 METRIC_FIELDS = (
     "episode", "return", "steps", "reached", "collided", "final_distance", "path_length",
-    "epsilon", "mean_loss", *(f"term_{t}" for t in TERMS),
+    "epsilon", "mean_loss", *(f"term_{t}" for t in PAPER_TERMS),
 )  # fmt: skip
+SELECTION_FIELDS = ("selection_success_rate", "selection_mean_return")
+# Separates the selection episodes' start perturbations from every other random stream.
+SELECTION_TAG = 0x5E1EC7
+
+
+def eval_fields(config: TrainConfig) -> tuple[str, ...]:
+    """``EVAL_FIELDS``, and the selection columns when the run selects its policy."""
+    return (*EVAL_FIELDS, *SELECTION_FIELDS) if config.selection_seeds else EVAL_FIELDS
+
+
+def metric_fields(config: TrainConfig) -> tuple[str, ...]:
+    """``METRIC_FIELDS`` and a column for each shaping term the run's reward weights."""
+    reward = _reward_of(config.env)
+    extra = reward.term_names[len(PAPER_TERMS) :] if reward is not None else ()
+    return (*METRIC_FIELDS, *(f"term_{t}" for t in extra))
+
+
 EVAL_FIELDS = (
     "episode", "success_rate", "reached_rate", "collided_rate", "mean_return",
     "mean_final_distance", "mean_path_length", "mean_terminal_speed", "mean_drift_fraction",
@@ -73,7 +91,7 @@ class EpisodeRecorder(gym.Wrapper):
 
     def reset(self, **kwargs):
         self.reached = self.collided = False
-        self.terms = dict.fromkeys(TERMS, 0.0)
+        self.terms = dict.fromkeys(self.env.unwrapped.reward_fn.term_names, 0.0)
         return self.env.reset(**kwargs)
 
     def step(self, action):
@@ -114,6 +132,10 @@ def resolved(config: TrainConfig) -> TrainConfig:
         if k not in ("self", "fmu_path", "render_mode") and p.default is not None
     }
     env.update({k: v for k, v in config.env.items() if v is not None})  # None: the default
+    reward = _reward_of(env)
+    if reward is not None and "progress" in reward.weights:
+        # potential-based shaping leaves the optimum alone only at the learner's own discount
+        env.setdefault("shaping_gamma", config.dqn_config().gamma)
     env = {k: list(v) if isinstance(v, tuple) else v for k, v in env.items()}
     agent = config.dqn_config().to_dict()
     agent.pop("seed")
@@ -121,6 +143,15 @@ def resolved(config: TrainConfig) -> TrainConfig:
         agent["max_grad_norm"] = math.inf  # "no clipping" in a form TOML can hold
     agent = {k: list(v) if isinstance(v, tuple) else v for k, v in agent.items()}
     return config.replace(env=env, agent=agent)
+
+
+def _reward_of(env: dict) -> Reward | None:
+    """The reward an [env] table asks for; None for a bad setting, which the env refuses with
+    its own message when it is built."""
+    try:
+        return make_reward(env.get("reward", "basic"), env.get("reward_weights"))
+    except (ValueError, TypeError):
+        return None
 
 
 def check_same_run(run_dir: Path, config: TrainConfig, context: str, hint: str = "") -> None:
@@ -412,12 +443,13 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
         raise FileExistsError(f"{run_dir} already holds a run; use --resume or another --out")
     # the history the checkpoint covers, checked before anything is written
     claim, every = f"{checkpoint} holds {done} episodes", config.eval_every
+    fields = metric_fields(config)
     metrics_prefix, _ = read_history(
-        run_dir / "metrics.csv", METRIC_FIELDS, list(range(1, done + 1)), claim, required=resume
+        run_dir / "metrics.csv", fields, list(range(1, done + 1)), claim, required=resume
     )
     eval_prefix, evaluations = read_history(
-        run_dir / "evaluations.csv", EVAL_FIELDS, list(range(every, done + 1, every)), claim,
-        every, required=resume,
+        run_dir / "evaluations.csv", eval_fields(config), list(range(every, done + 1, every)),
+        claim, every, required=resume,
     )  # fmt: skip
 
     with ExitStack() as stack:
@@ -425,9 +457,9 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
         env = stack.enter_context(closing(EpisodeRecorder(_make_train_env(config))))
         eval_env = stack.enter_context(closing(_make_train_env(config)))
         write_text_atomic(run_dir / "config.toml", config_text)
-        metrics = _CsvLog(run_dir / "metrics.csv", METRIC_FIELDS, metrics_prefix)
+        metrics = _CsvLog(run_dir / "metrics.csv", fields, metrics_prefix)
         stack.callback(metrics.close)
-        eval_log = _CsvLog(run_dir / "evaluations.csv", EVAL_FIELDS, eval_prefix)
+        eval_log = _CsvLog(run_dir / "evaluations.csv", eval_fields(config), eval_prefix)
         stack.callback(eval_log.close)
         if not resume:
             scale = env.unwrapped.observation_scale
@@ -437,6 +469,7 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
         stack.callback(writer.close)
         bar = _progress(config.episodes, done, progress)
         stack.callback(bar.close)
+        selector = PolicySelector(config, run_dir, evaluations) if config.selection_seeds else None
         start = time.perf_counter()
         steps_before = agent.num_timesteps
 
@@ -455,6 +488,8 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
             if episode % config.eval_every == 0:
                 results = evaluate(eval_env, agent.predict, config.eval_seeds)
                 ev = _evaluation_row(episode, results)
+                if selector is not None:
+                    ev.update(selector.evaluate(agent, eval_env, ev, results))
                 eval_log.write(ev)
                 evaluations.append(ev)
                 _scalars(writer, "eval", ev, episode)
@@ -470,7 +505,11 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
 
         agent.learn(env, config.episodes - done, callback=on_episode, guide=guide)
     elapsed = time.perf_counter() - start
-    agent.save(run_dir / "policy.pt")
+    if selector is None or selector.best_episode is None:  # no evaluation to select by
+        agent.save(run_dir / "policy.pt")
+    else:
+        agent.save(run_dir / "last_policy.pt")
+        write_bytes_atomic(run_dir / "policy.pt", selector.best_path.read_bytes())
 
     successes = [e for e in evaluations if e["success_rate"] >= config.success_threshold]
     first = int(successes[0]["episode"]) if successes else None
@@ -483,8 +522,74 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
         "wall_seconds_this_session": round(elapsed, 2),
         "env_steps_per_second": round((agent.num_timesteps - steps_before) / max(elapsed, 1e-9), 1),
     }  # fmt: skip
+    if selector is not None:
+        summary.update(selected_episode=selector.best_episode,
+                       selected_selection_success_rate=selector.best_score[1])  # fmt: skip
     write_text_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     return TrainResult(run_dir, agent, first, reliable, final)
+
+
+class PolicySelector:
+    """Keeps the best policy seen at the evaluations: the evaluation's success rate first, the
+    selection episodes' success rate second and their mean return third, the earlier evaluation
+    on a tie. ``best_policy.pt`` is rewritten whenever it
+    improves; a resumed run recomputes the best so far from evaluations.csv and, training being
+    deterministic, writes the same file again when it passes the same evaluation."""
+
+    def __init__(self, config: TrainConfig, run_dir: Path, evaluations: list[dict]):
+        self.config, self.best_path = config, run_dir / "best_policy.pt"
+        self.best_score, self.best_episode = (-math.inf,) * 3, None
+        for row in evaluations:
+            self._consider(row)
+        self._scenarios = self._perturbed_starts()
+
+    def _consider(self, row: dict) -> bool:
+        score = (row["success_rate"], row["selection_success_rate"], row["selection_mean_return"])
+        if score > self.best_score:
+            self.best_score, self.best_episode = score, int(row["episode"])
+            return True
+        return False
+
+    def _perturbed_starts(self) -> list | None:
+        """One start-perturbed copy of the run's fixed scenario per seed; None when the
+        episodes start as the scenario says."""
+        position, heading = self.config.selection_start_noise
+        if position == 0 and heading == 0:
+            return None
+        from .scenario import Scenario, resolve_scenario
+
+        base = resolve_scenario(self.config.env.get("scenario", "paper"))
+        if not isinstance(base, Scenario):
+            raise ConfigError(
+                "selection_start_noise perturbs the start of a fixed scenario; "
+                f"scenario = {self.config.env.get('scenario')!r} draws a new one per episode"
+            )
+        out = []
+        for seed in self.config.selection_seeds:
+            dx, dy, dpsi = np.random.default_rng([seed, SELECTION_TAG]).uniform(-1, 1, 3)
+            x, y, psi = base.start
+            start = (x + position * dx, y + position * dy, psi + heading * dpsi)
+            out.append(dataclasses.replace(base, name=f"{base.name}-start-{seed}", start=start))
+        return out
+
+    def evaluate(self, agent: DQN, env: gym.Env, ev: dict, results) -> dict[str, float]:
+        """The selection columns of evaluation row ``ev`` (whose episodes are ``results``);
+        saves the policy when it is the best so far."""
+        seeds = self.config.selection_seeds
+        if self._scenarios is None and list(seeds) == list(self.config.eval_seeds):
+            chosen = results  # the evaluation's own episodes
+        elif self._scenarios is None:
+            chosen = evaluate(env, agent.predict, seeds)
+        else:
+            chosen = [run_episode(env, agent.predict, seed, scenario=sc)
+                      for seed, sc in zip(seeds, self._scenarios, strict=True)]  # fmt: skip
+        row = {
+            "selection_success_rate": float(np.mean([r.success for r in chosen])),
+            "selection_mean_return": float(np.mean([r.episode_return for r in chosen])),
+        }
+        if self._consider({**ev, **row}):
+            agent.save(self.best_path)
+        return row
 
 
 def _make_train_env(config: TrainConfig) -> gym.Env:

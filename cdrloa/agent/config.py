@@ -33,6 +33,19 @@ class DQNConfig:
     # share of exploratory actions taken from the ``guide`` policy passed to ``learn`` instead of
     # uniformly at random: exploration that actually leaves the start area
     guide_fraction: float = 0.0
+    # "zeta": temporally-extended epsilon-greedy (Dabney et al. 2021, "ez-greedy"): an
+    # exploratory random action is held for n ~ Zipf(repeat_exponent) steps (at most
+    # repeat_max), so the integrated thrust actually builds up instead of random-walking
+    # around 0 N; "none": the paper's one-step epsilon-greedy. Needs no privileged guide.
+    explore_repeat: Literal["none", "zeta"] = "none"
+    repeat_exponent: float = 2.0
+    repeat_max: int = 20
+    # count-based exploration bonus (cdrloa.agent.novelty): beta / sqrt(visits) added to the
+    # learner's reward for the cell of the newest frame's features ``novelty_features`` (indices
+    # into the frame, e.g. the paper observation's x, y = 4, 5) on a grid of ``novelty_cell``
+    novelty_bonus: float = 0.0
+    novelty_features: tuple[int, ...] = ()
+    novelty_cell: float = 1.0
     huber: bool = True  # smooth L1 (delta = 1) instead of the paper's squared error, eq. 34
     max_grad_norm: float | None = 10.0
     double_dqn: bool = True
@@ -47,11 +60,21 @@ class DQNConfig:
     def __post_init__(self) -> None:
         self.conv_channels = tuple(int(c) for c in self.conv_channels)
         self.kernel_sizes = tuple(int(k) for k in self.kernel_sizes)
+        self.novelty_features = tuple(int(i) for i in self.novelty_features)
         finite = math.isfinite
         checks = {
             "lr": lambda: self.lr > 0 and finite(self.lr),
             "reward_scale": lambda: self.reward_scale > 0 and finite(self.reward_scale),
             "guide_fraction": lambda: 0.0 <= self.guide_fraction <= 1.0,
+            "explore_repeat": lambda: self.explore_repeat in ("none", "zeta"),
+            "repeat_exponent": lambda: self.repeat_exponent > 1 and finite(self.repeat_exponent),
+            "repeat_max": lambda: self.repeat_max >= 1,
+            "novelty_bonus": lambda: self.novelty_bonus >= 0 and finite(self.novelty_bonus),
+            "novelty_cell": lambda: self.novelty_cell > 0 and finite(self.novelty_cell),
+            "novelty_features": lambda: (
+                (self.novelty_bonus == 0)
+                or (len(self.novelty_features) > 0 and min(self.novelty_features) >= 0)
+            ),
             "gamma": lambda: 0.0 <= self.gamma <= 1.0,
             "batch_size": lambda: self.batch_size >= 1,
             "buffer_size": lambda: self.buffer_size >= 1,

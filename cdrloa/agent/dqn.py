@@ -33,6 +33,7 @@ from .adam import FlatAdam
 from .config import DQNConfig
 from .flat import FlatParameters
 from .network import QNetwork
+from .novelty import VisitCounts
 from .replay import ReplayBuffer
 from .runtime import atomic_torch_save
 
@@ -161,6 +162,16 @@ class DQN:
         self.num_timesteps = 0
         self.num_episodes = 0
         self.num_updates = 0
+        self._repeat_action, self._repeat_left = 0, 0  # the running ez-greedy segment
+        self.novelty = None
+        if cfg.novelty_bonus > 0:
+            frame = self.obs_shape[-1]
+            if max(cfg.novelty_features) >= frame:
+                raise ValueError(
+                    f"DQNConfig.novelty_features {cfg.novelty_features} index past the "
+                    f"{frame} features of a frame"
+                )
+            self.novelty = VisitCounts(cfg.novelty_bonus, cfg.novelty_features, cfg.novelty_cell)
         # Act path: one preallocated input tensor sharing memory with a numpy array.
         self._act_np = np.zeros((1, *self.obs_shape), dtype=np.float32)
         self._act_t = torch.from_numpy(self._act_np)
@@ -194,11 +205,29 @@ class DQN:
             self.rng.random() < self.config.guide_fraction,
         )
         random_action = int(self.rng.integers(self.n_actions))
+        if self.config.explore_repeat == "zeta":
+            return self._act_repeating(obs, explore, random_action, guide if guided else None)
         if not explore:
             return self._greedy(obs)
         return (
             int(guide(obs)) - self._action_start if guide is not None and guided else random_action
         )
+
+    def _act_repeating(
+        self, obs: np.ndarray, explore: bool, random_action: int, guide: Guide | None
+    ) -> int:
+        """ez-greedy: a running exploratory segment continues; otherwise epsilon starts one (a
+        guided exploratory action is a segment of one step)."""
+        duration = min(int(self.rng.zipf(self.config.repeat_exponent)), self.config.repeat_max)
+        if self._repeat_left > 0:
+            self._repeat_left -= 1
+            return self._repeat_action
+        if not explore:
+            return self._greedy(obs)
+        if guide is not None:
+            return int(guide(obs)) - self._action_start
+        self._repeat_action, self._repeat_left = random_action, duration - 1
+        return random_action
 
     def predict(self, obs, deterministic: bool = True):
         """Greedy action for one observation (-> int) or a batch (-> np.ndarray of ints).
@@ -284,6 +313,7 @@ class DQN:
         first = self.num_episodes if start_episode is None else int(start_episode)
         for episode in range(first, first + episodes):
             obs, info = env.reset(seed=cfg.seed + episode)
+            self._repeat_left = 0  # exploratory segments end with the episode (and checkpoint)
             ep_return, length, losses = 0.0, 0, []
             terminated = truncated = False
             while not (terminated or truncated):
@@ -292,8 +322,9 @@ class DQN:
                 next_obs, reward, terminated, truncated, info = env.step(
                     action + self._action_start
                 )
+                learned = reward + self.novelty.bonus(next_obs) if self.novelty else reward
                 self.replay.add(
-                    obs, action, cfg.reward_scale * reward, next_obs, terminated, truncated
+                    obs, action, cfg.reward_scale * learned, next_obs, terminated, truncated
                 )
                 self.num_timesteps += 1
                 ep_return += float(reward)
@@ -394,6 +425,8 @@ class DQN:
                 "num_updates": self.num_updates,
             },
         }
+        if self.novelty is not None:
+            state["novelty"] = self.novelty.state_dict()
         if run_config is not None:
             state["run_config"] = str(run_config)
         return atomic_torch_save(state, path)
@@ -432,6 +465,10 @@ class DQN:
             counters = {name: int(value) for name, value in state["counters"].items()}
             if set(counters) != {"num_timesteps", "num_episodes", "num_updates"}:
                 raise KeyError(f"counters {sorted(counters)}")
+            if agent.novelty is not None:
+                if "novelty" not in state:
+                    raise KeyError("novelty (the visit counts of the exploration bonus)")
+                agent.novelty.load_state_dict(state["novelty"])
             agent.rng.bit_generator.state = explore
             agent.predict_rng.bit_generator.state = predict
             # the process-wide RNGs last: a damaged file leaves them as they were

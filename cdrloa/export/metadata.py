@@ -62,4 +62,5 @@ def metadata_for(run: TrainedRun) -> PolicyMetadata:
             "onnx": onnx.__version__,
         },
         exporter=EXPORTER,
+        ends_at_goal=bool(env.get("terminate_on_goal", False)),
     )

@@ -3,7 +3,8 @@
 Outcomes follow the training code's evaluation (``cdrloa.evaluation``): the start state is not
 judged; an episode is a *success* when the vessel enters the goal disc at some step and never
 enters a collision disc, a *collision* when it enters one at any step, and a *timeout* when it
-does neither.
+does neither. For a policy whose mission ends at the goal (metadata ``ends_at_goal``: trained
+with the episode ending there) the episode is judged up to its first entry into the goal disc.
 """
 
 from __future__ import annotations
@@ -36,7 +37,13 @@ class EpisodeMetrics:
         return asdict(self)
 
 
-def episode_metrics(trace: EpisodeTrace, scenario: str, control_interval: float) -> EpisodeMetrics:
+def episode_metrics(
+    trace: EpisodeTrace, scenario: str, control_interval: float, *, until_goal: bool = False
+) -> EpisodeMetrics:
+    """``until_goal``: the mission ends on entering the goal disc (a policy trained with the
+    episode ending there), so the episode is judged up to that step."""
+    if until_goal and trace.reached[1:].any():
+        trace = trace.until(int(np.argmax(trace.reached[1:])) + 1)
     judged = slice(1, None)  # states after each step
     reached, collided = trace.reached[judged], trace.collided[judged]
     first = int(np.argmax(reached)) + 1 if reached.any() else None

@@ -95,11 +95,13 @@ def plan(scenarios: list[Scenario], base: Conditions, families: Sequence[str]):
     return runs
 
 
-def validate_runs(runner: Runner, runs, control_interval: float) -> list[RunResult]:
+def validate_runs(
+    runner: Runner, runs, control_interval: float, *, until_goal: bool = False
+) -> list[RunResult]:
     results = []
     for family, label, scenarios, conditions in runs:
         traces = runner(scenarios, conditions)
-        episodes = [episode_metrics(t, s.name, control_interval)
+        episodes = [episode_metrics(t, s.name, control_interval, until_goal=until_goal)
                     for t, s in zip(traces, scenarios, strict=True)]  # fmt: skip
         results.append(RunResult(family, label, conditions, list(scenarios), traces, episodes,
                                  aggregate(episodes)))  # fmt: skip

@@ -18,3 +18,11 @@ class EpisodeTrace:
     min_clearance: np.ndarray  # (T + 1,)
     distance_to_goal: np.ndarray  # (T + 1,)
     order: str = "gauss-seidel"
+
+    def until(self, steps: int) -> EpisodeTrace:
+        """The first ``steps`` steps of the episode (the mission ended there)."""
+        n = steps + 1
+        return EpisodeTrace(
+            self.states[:n], self.actions[:steps], self.taus[:steps], self.collided[:n],
+            self.reached[:n], self.min_clearance[:n], self.distance_to_goal[:n], self.order,
+        )  # fmt: skip

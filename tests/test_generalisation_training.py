@@ -1,0 +1,243 @@
+"""What the generalisation preset trains with: potential-based progress shaping, missions that end
+at the goal, ez-greedy exploration, and keeping the best policy by a validation set."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import cdrloa
+from cdrloa.agent import DQN
+from cdrloa.agent.dqn import DQNConfig
+from cdrloa.config import ConfigError, preset, to_toml
+from cdrloa.controllers import RuleBasedController
+from cdrloa.reward import make_reward
+from cdrloa.train import resolved, train
+from cdrloa.validate.metrics import episode_metrics
+from cdrloa.validate.trace import EpisodeTrace
+
+pytestmark = pytest.mark.usefixtures("library_fmu")
+
+GOAL_ENV = dict(
+    scenario="random", obs_mode="relative", reward="goal", terminate_on_goal=True,
+    terminate_on_collision=True,
+)  # fmt: skip
+
+
+def discounted_terms(env, seed, gamma, actions):
+    """Discounted sums of every reward term over one episode, and the start distance;
+    ``actions`` is a cycle of actions or "rule" (the rule-based controller)."""
+    obs, _ = env.reset(seed=seed)
+    rule = RuleBasedController(env)
+    d0 = env.unwrapped._distance
+    sums, g = {}, 1.0
+    for t in range(env.unwrapped.max_steps):
+        action = rule.predict(obs) if actions == "rule" else actions[t % len(actions)]
+        obs, _, terminated, truncated, info = env.step(action)
+        for k, v in info["reward_terms"].items():
+            sums[k] = sums.get(k, 0.0) + g * v
+        g *= gamma
+        if terminated or truncated:
+            return sums, d0, terminated, g / gamma
+    raise AssertionError("the episode did not end")
+
+
+@pytest.mark.parametrize("actions", ["rule", [0, 1]])
+def test_progress_shaping_telescopes_to_the_start_distance(actions):
+    """Potential-based: over an episode that ends (goal or collision) the discounted progress
+    sums to d(s0) whatever was done, so it cannot change which policy is best."""
+    gamma = 0.9
+    env = gym.make(cdrloa.ENV_ID, **GOAL_ENV, shaping_gamma=gamma, max_steps=400)
+    ended = 0
+    for seed in range(6):
+        sums, d0, terminated, _ = discounted_terms(env, seed, gamma, actions)
+        if terminated:
+            assert sums["progress"] == pytest.approx(d0, rel=1e-12)
+            ended += 1
+    env.close()
+    assert ended >= 3
+
+
+def test_progress_on_a_truncated_episode_keeps_the_last_potential():
+    gamma = 0.95
+    env = gym.make(cdrloa.ENV_ID, **GOAL_ENV, shaping_gamma=gamma, max_steps=3)
+    sums, d0, terminated, last = discounted_terms(env, 0, gamma, [2, 3])
+    assert not terminated
+    d_end = env.unwrapped._distance
+    assert sums["progress"] == pytest.approx(d0 - last * gamma * d_end, rel=1e-12)
+    env.close()
+
+
+def test_goal_reward_terms_and_checks():
+    reward = make_reward("goal", shaping_gamma=0.5)
+    assert reward.term_names == ("distance", "obstacles", "end", "drift", "goal", "progress")
+    terms = reward.terms(2.0, False, True, 1.0, 0.0, previous_distance=3.0)
+    assert terms["goal"] == 1.0 and terms["progress"] == 3.0 - 0.5 * 2.0
+    assert (
+        reward.terms(2.0, False, True, 1.0, 0.0, previous_distance=3.0, terminal=True)["progress"]
+        == 3.0
+    )
+    assert make_reward("basic").term_names == ("distance", "obstacles", "end", "drift")
+    with pytest.raises(ValueError, match="needs previous_distance"):
+        reward.terms(2.0, False, False, 1.0, 0.0)
+    for bad in (1.5, -0.1, True, "0.9"):
+        with pytest.raises(ValueError, match="shaping_gamma"):
+            make_reward("goal", shaping_gamma=bad)
+
+
+def test_shaping_gamma_follows_the_learner_and_stays_out_of_paper_configs():
+    config = resolved(preset("generalise"))
+    assert config.env["shaping_gamma"] == config.agent["gamma"] == 0.97
+    mine = resolved(preset("generalise").replace(env={**preset("generalise").env,
+                                                      "shaping_gamma": 0.5}))  # fmt: skip
+    assert mine.env["shaping_gamma"] == 0.5
+    assert "shaping_gamma" not in to_toml(resolved(preset("paper")))
+    # settings added later stay out of the file when unused: older runs' configs read the same
+    assert "selection_" not in to_toml(resolved(preset("smoke")))
+
+
+def test_ez_greedy_holds_exploratory_actions():
+    env = gym.make(cdrloa.ENV_ID)
+    config = DQNConfig(eps_start=1.0, eps_end=1.0, explore_repeat="zeta", repeat_max=20)
+    agent = DQN.from_env(env, config)
+    obs, _ = env.reset(seed=0)
+    actions = [agent._act(obs, 1.0) for _ in range(2000)]
+    runs = np.diff(np.flatnonzero(np.diff(actions) != 0))
+    plain = DQN.from_env(env, DQNConfig(eps_start=1.0, eps_end=1.0))
+    flat = [plain._act(obs, 1.0) for _ in range(2000)]
+    plain_runs = np.diff(np.flatnonzero(np.diff(flat) != 0))
+    # uniform one-step actions change 3 times in 4 (mean run 4/3); ez-greedy holds them
+    assert np.mean(plain_runs) < 1.6 < 2.5 < np.mean(runs)
+    # segments of one step are uniform one-step exploration again
+    one = DQN.from_env(env, DQNConfig(eps_start=1.0, eps_end=1.0, explore_repeat="zeta",
+                                      repeat_max=1))  # fmt: skip
+    ones = [one._act(obs, 1.0) for _ in range(2000)]
+    assert np.mean(np.diff(np.flatnonzero(np.diff(ones) != 0))) < 1.6
+    env.close()
+    with pytest.raises(ValueError, match="explore_repeat"):
+        DQNConfig(explore_repeat="sometimes")
+    with pytest.raises(ValueError, match="repeat_exponent"):
+        DQNConfig(repeat_exponent=1.0)
+
+
+SMALL = preset("generalise").replace(
+    episodes=8, eval_every=2, checkpoint_every=4,
+    eval_seeds=[1_000_000_000, 1_000_000_001], selection_seeds=[1_000_000_000, 1_000_000_001],
+    agent={**preset("generalise").agent, "learning_starts": 50, "eps_decay": 200},
+)  # fmt: skip
+
+
+def read(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_selection_keeps_the_best_evaluated_policy_and_resumes_to_the_same(tmp_path):
+    run = train(SMALL, tmp_path / "a", progress=False).run_dir
+    evaluations = read(run / "evaluations.csv")
+    assert "selection_success_rate" in evaluations[0]
+    scores = [(float(r["selection_success_rate"]), float(r["selection_mean_return"]))
+              for r in evaluations]  # fmt: skip
+    best = int(evaluations[scores.index(max(scores))]["episode"])
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["selected_episode"] == best
+    assert (run / "policy.pt").read_bytes() == (run / "best_policy.pt").read_bytes()
+    assert (run / "last_policy.pt").is_file()
+    metrics = read(run / "metrics.csv")
+    assert {"term_goal", "term_progress"} <= set(metrics[0])
+    # interrupted after the checkpoint at episode 4, then resumed: the same files
+    half = tmp_path / "b"
+    train(SMALL.replace(episodes=4), half, progress=False)
+    train(SMALL, half, resume=True, progress=False)
+    for name in ("metrics.csv", "evaluations.csv"):
+        assert read(half / name) == read(run / name)
+    assert (half / "policy.pt").read_bytes() == (run / "policy.pt").read_bytes()
+
+
+def test_selection_on_perturbed_starts_of_the_paper_scenario(tmp_path):
+    config = preset("smoke").replace(episodes=4, eval_every=2, checkpoint_every=2,
+                                     selection_seeds=[0, 1, 2],
+                                     selection_start_noise=[0.3, 0.2])  # fmt: skip
+    run = train(config, tmp_path / "p", progress=False).run_dir
+    assert len(read(run / "evaluations.csv")) == 2
+    assert json.loads((run / "summary.json").read_text())["selected_episode"] in (2, 4)
+    with pytest.raises(ConfigError, match="fixed scenario"):
+        train(SMALL.replace(selection_start_noise=[0.3, 0.0]), tmp_path / "r", progress=False)
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        ({"selection_seeds": [-1]}, "selection_seeds"),
+        ({"selection_seeds": "0"}, "selection_seeds"),
+        ({"selection_start_noise": [0.3]}, "selection_start_noise"),
+        ({"selection_start_noise": [0.3, math.inf]}, "selection_start_noise"),
+    ],
+)
+def test_selection_config_errors(changes, match):
+    with pytest.raises(ConfigError, match=match):
+        preset("smoke").replace(**changes)
+
+
+def test_until_goal_judges_the_mission_up_to_the_goal():
+    n = 6
+    reached = np.array([0, 0, 1, 1, 0, 0, 0], bool)
+    collided = np.array([0, 0, 0, 0, 0, 1, 0], bool)
+    states = np.zeros((n + 1, 6))
+    states[:, 0] = np.arange(n + 1)
+    trace = EpisodeTrace(states, np.zeros(n, int), np.zeros((n, 2)), collided, reached,
+                         np.ones(n + 1), np.arange(n + 1.0)[::-1])  # fmt: skip
+    whole = episode_metrics(trace, "s", 0.5)
+    mission = episode_metrics(trace, "s", 0.5, until_goal=True)
+    assert whole.collision and not whole.success
+    assert mission.success and not mission.collision
+    assert mission.steps == 2 and mission.path_length == 2.0 and mission.time_to_goal == 1.0
+    never = EpisodeTrace(states, np.zeros(n, int), np.zeros((n, 2)), collided,
+                         np.zeros(n + 1, bool), np.ones(n + 1), np.ones(n + 1))  # fmt: skip
+    assert episode_metrics(never, "s", 0.5, until_goal=True).collision
+
+
+def test_novelty_bonus_counts_cells_and_resumes_with_its_counts(tmp_path):
+    agent_cfg = {**preset("smoke").agent, "novelty_bonus": 2.0, "novelty_features": [4, 5]}
+    config = preset("smoke").replace(episodes=4, eval_every=2, checkpoint_every=2,
+                                     agent=agent_cfg)  # fmt: skip
+    straight = train(config, tmp_path / "a", progress=False).run_dir
+    half = tmp_path / "b"
+    train(config.replace(episodes=2), half, progress=False)
+    resumed = DQN.load_checkpoint(half / "checkpoint.pt")
+    assert resumed.novelty is not None and sum(resumed.novelty.counts.values()) == 100
+    train(config, half, resume=True, progress=False)
+    assert read(half / "metrics.csv") == read(straight / "metrics.csv")
+    plain = train(preset("smoke").replace(episodes=4, eval_every=2, checkpoint_every=2),
+                  tmp_path / "c", progress=False).run_dir  # fmt: skip
+    # the bonus is the learner's only: the logged returns are the env's, the learning differs
+    losses = [r["mean_loss"] for r in read(straight / "metrics.csv")]
+    assert losses != [r["mean_loss"] for r in read(plain / "metrics.csv")]
+    with pytest.raises(ConfigError, match="novelty_features"):
+        preset("smoke").replace(agent={**preset("smoke").agent, "novelty_bonus": 1.0})
+    env = gym.make(cdrloa.ENV_ID)
+    with pytest.raises(ValueError, match="index past the 9 features"):
+        DQN.from_env(env, DQNConfig(novelty_bonus=1.0, novelty_features=(4, 9)))
+    env.close()
+
+
+def test_visit_counts_bonus_decays_with_visits():
+    from cdrloa.agent.novelty import VisitCounts
+
+    counts = VisitCounts(4.0, (0, 1), 1.0)
+    obs = np.array([[0.5, 0.5, 9.0]])
+    assert [counts.bonus(obs) for _ in range(4)] == [
+        4.0,
+        4.0 / math.sqrt(2),
+        4.0 / math.sqrt(3),
+        2.0,
+    ]
+    assert counts.bonus(np.array([[-0.5, 0.5, 0.0]])) == 4.0  # another cell (floor, not trunc)
+    again = VisitCounts(4.0, (0, 1), 1.0)
+    again.load_state_dict(counts.state_dict())
+    assert again.counts == counts.counts
