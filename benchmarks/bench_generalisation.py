@@ -1,75 +1,123 @@
-"""Learned policy vs the rule-based controller on random scenarios (relative observation mode).
+"""Layouts never seen in training: the learned policy, the classical controllers and the planner
+ceiling on the same held-out certified random scenarios, calm and with the paper's disturbance.
 
-Trains the ``random-relative`` preset (a new random obstacle field every episode) and evaluates
-the final greedy policy and the rule-based controller on the same held-out scenarios, never
-seen in training or in the run's evaluations. Also compares both on the paper scenario.
-Run: `python benchmarks/bench_generalisation.py` (the run is kept in results/generalisation/).
+- the DQN: the `generalise` preset's kept policy (unguided), exported to ONNX and run by
+  `cdrloa validate` (onnxruntime in the loop with the vessel FMU; the mission ends at the goal);
+- the model-predictive controller and the rule-based controller (the policy's own sensors and
+  actions) and the planner + tracker (privileged: it plans on the true map and tracks the true
+  pose; the ceiling), each in the env with the same episode rules, on the same scenarios.
+
+Run: `python benchmarks/bench_generalisation.py` (trains the runs if results/generalisation/runs
+lacks them; `--baseline-episodes` bounds the slow model-predictive controller's share).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import time
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 
-import cdrloa
-from cdrloa.agent import DQN
-from cdrloa.config import preset
-from cdrloa.controllers import RuleBasedController
-from cdrloa.evaluation import evaluate
-from cdrloa.train import check_same_run, train_or_reuse
-
 sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402
 
+import cdrloa  # noqa: E402
+from cdrloa.config import preset  # noqa: E402
+from cdrloa.evaluation import run_episode  # noqa: E402
+from cdrloa.validate.metrics import wilson_interval  # noqa: E402
+from cdrloa.validate.scenarios import parse_scenarios  # noqa: E402
+
 ROOT = Path(__file__).resolve().parent.parent
-HELD_OUT = range(50_000, 50_200)  # training uses seeds from 0, evaluations 10 000-10 019
+OUT = ROOT / "results" / "generalisation"
 
 
-def row(name: str, results) -> str:
-    def mean(attr):
-        return float(np.mean([getattr(r, attr) for r in results]))
+def rate(hits: int, n: int) -> str:
+    lo, hi = wilson_interval(hits, n)
+    return f"{hits / n:.3f} [{lo:.3f}, {hi:.3f}]"
 
-    success = float(np.mean([r.success for r in results]))
-    return (
-        f"| {name} | {success:.2f} | {mean('reached'):.2f} | {mean('collided'):.2f} "
-        f"| {mean('episode_return'):.0f} | {mean('final_distance'):.2f} |"
-    )
+
+def row(name: str, success: int, collision: int, n: int, note: str) -> dict:
+    return {"controller": name, "n": n, "success": success, "collision": collision,
+            "timeout": n - success - collision, "note": note}  # fmt: skip
+
+
+def controller_row(name, make, scenarios, env_kwargs, note) -> dict:
+    env = gym.make(cdrloa.ENV_ID, **env_kwargs)
+    controller = make(env)
+    results = [run_episode(env, controller.predict, 0, scenario=s) for s in scenarios]
+    env.close()
+    success = sum(r.success for r in results)
+    collision = sum(r.collided for r in results)
+    return row(name, success, collision, len(results), note)
+
+
+def dqn_row(policy: Path, spec: str, gain: float, report: Path, note: str) -> dict:
+    from cdrloa.validate.command import validate
+
+    outcome = validate(policy=policy, scenarios=spec, disturbance=gain, report=report,
+                       figures=True)  # fmt: skip
+    nominal = outcome.summary["runs"][0]
+    n = nominal["episodes"]
+    return row("DQN (learned, unguided)", nominal["success"]["count"],
+               nominal["collision"]["count"], n, note)  # fmt: skip
+
+
+def table(rows: list[dict]) -> list[str]:
+    lines = ["| controller | episodes | success [95 % CI] | collision [95 % CI] | timeout | note |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        lines.append(f"| {r['controller']} | {r['n']} | {rate(r['success'], r['n'])} | "
+                     f"{rate(r['collision'], r['n'])} | {r['timeout']} | {r['note']} |")  # fmt: skip
+    return lines
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=1500)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=ROOT / "results" / "generalisation")
+    parser.add_argument("--policy", type=Path, default=OUT / "policy" / "policy.onnx")
+    parser.add_argument("--scenarios", default="certified:1000")
+    parser.add_argument("--baseline-episodes", type=int, default=1000)
     parser.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md")
     args = parser.parse_args()
+    from cdrloa.controllers import ModelPredictiveController, RuleBasedController
+    from cdrloa.tracker import PathTrackerController
 
-    config = preset("random-relative").replace(episodes=args.episodes, seed=args.seed)
-    run = args.out / f"seed{args.seed}"
-    check_same_run(run, config, "bench_generalisation", hint="Use another --out or delete it")
-    train_or_reuse(config, run, progress=True)
-    agent = DQN.load(run / "policy.pt")
-
+    scenarios = parse_scenarios(args.scenarios)
+    env = dict(preset("generalise").env)
+    sections, data = [], {}
+    for label, gain in (("calm", 0.0), ("disturbance gain 1", 1.0)):
+        kwargs = {**env, "disturbance": gain}
+        few = scenarios[: args.baseline_episodes]
+        started = time.perf_counter()
+        rows = [
+            dqn_row(args.policy, args.scenarios, gain, OUT / f"validation-{int(gain)}",
+                    "`cdrloa validate`, onnxruntime + vessel FMU"),
+            controller_row("model-predictive (sonar + model)", ModelPredictiveController, few,
+                           kwargs, "same sensors and actions"),
+            controller_row("rule-based (sonar)", RuleBasedController, scenarios, kwargs,
+                           "same sensors and actions"),
+            controller_row("planner + tracker (ceiling)", PathTrackerController, scenarios,
+                           kwargs, "privileged: true map and pose"),
+        ]  # fmt: skip
+        data[label] = rows
+        sections += ["", f"### {label} ({time.perf_counter() - started:.0f} s)", "",
+                     *table(rows)]  # fmt: skip
     lines = [
-        "## Learned policy vs rule-based controller (`python benchmarks/bench_generalisation.py`)",
+        "## Generalisation: layouts never seen (`python benchmarks/bench_generalisation.py`)",
         "",
-        f"`random-relative` preset ({args.episodes} training episodes, seed {args.seed}; relative",
-        "observation, a new random scenario per episode, obstacle weight −200). Greedy policy",
-        f"and rule-based controller on the same {len(HELD_OUT)} held-out random scenarios.",
-        "",
-        "| controller | success | reached | collided | return | final distance [m] |",
-        "|---|---|---|---|---|---|",
+        f"`{args.scenarios}`: held-out random layouts (a stream training and policy selection",
+        "never draw from), each certified solvable by the planner. Success = enters the goal",
+        "disc before any collision (the mission ends there); Wilson 95 % intervals.",
+        *sections,
     ]
-    env = gym.make(cdrloa.ENV_ID, **config.env)
-    lines.append(row("DQN (learned)", evaluate(env, agent.predict, HELD_OUT)))
-    lines.append(row("rule-based", evaluate(env, RuleBasedController(env).predict, HELD_OUT)))
-    env.close()
     report = "\n".join(lines)
     print(report)
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / "generalisation.md").write_text(report + "\n")
+    (OUT / "generalisation.json").write_text(json.dumps(data, indent=2) + "\n")
     if not args.no_write:
         update_section("bench_generalisation", report)
 

@@ -67,6 +67,8 @@ class TrainConfig:
     # Start perturbation of the selection episodes on a fixed scenario: uniform within
     # +-[0] m in x and y and +-[1] rad in psi (a random scenario is new per seed anyway).
     selection_start_noise: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    # Episodes over which random layouts grow from easy to full (cdrloa.curriculum); 0: none.
+    curriculum_episodes: int = 0
 
     def __post_init__(self) -> None:
         _check_name(self.name)
@@ -93,6 +95,14 @@ class TrainConfig:
             value = getattr(self, key)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ConfigError(f"{key} = {value!r} must be a positive integer")
+        c = self.curriculum_episodes
+        if isinstance(c, bool) or not isinstance(c, int) or c < 0:
+            raise ConfigError(f"curriculum_episodes = {c!r} must be an integer >= 0")
+        if c and self.env.get("scenario") != "random":
+            raise ConfigError(
+                f"curriculum_episodes = {c} grows random layouts; it needs env.scenario = "
+                f"'random', not {self.env.get('scenario', 'paper')!r}"
+            )
         if (
             isinstance(self.seed, bool)
             or not isinstance(self.seed, int)
@@ -258,13 +268,14 @@ PRESETS = {
             "buffer_size": 300_000,
             "batch_size": 128,
             "train_freq": 2,
-            "eps_decay": 150_000,
+            "eps_decay": 50_000,
             "eps_end": 0.02,
             "explore_repeat": "zeta",
             "guide_fraction": 0.0,
             "tau": 0.01,
         },
         guide="none",
+        curriculum_episodes=3000,
         eval_every=250,
         eval_seeds=list(range(VALIDATION_SEED, VALIDATION_SEED + 100)),
         selection_seeds=list(range(VALIDATION_SEED, VALIDATION_SEED + 100)),
@@ -326,13 +337,17 @@ def _toml_value(value: Any) -> str:
 # Settings added after runs were committed: left out of config.toml at their default, so the
 # resolved config (and its hash in exported policies) of a run that does not use them is the
 # text it always was.
-LATER_DEFAULTS: dict[str, Any] = {"selection_seeds": [], "selection_start_noise": [0.0, 0.0]}
+LATER_DEFAULTS: dict[str, Any] = {
+    "selection_seeds": [],
+    "selection_start_noise": [0.0, 0.0],
+    "curriculum_episodes": 0,
+}
 
 
 def to_toml(config: TrainConfig) -> str:
     data = config.to_dict()
     for key, default in LATER_DEFAULTS.items():
-        if list(data[key]) == default:
+        if (list(data[key]) if isinstance(default, list) else data[key]) == default:
             del data[key]
     lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
     for table in ("env", "agent"):

@@ -80,8 +80,7 @@ class VesselAvoidEnv(gym.Env):
     ):
         self._scenario_spec = resolve_scenario(scenario)
         self.disturbance_gain = _disturbance_gain(disturbance)
-        # shaping_gamma: the discount of the potential-based progress term (reward "goal");
-        # training sets it to the learner's gamma, None means 1
+        # shaping_gamma: gamma_s of the potential-based shaping terms (reward "goal"); None: 1
         gamma_s = 1.0 if shaping_gamma is None else shaping_gamma
         self.reward_fn = make_reward(reward, reward_weights, end_speed_floor, gamma_s)
         config = ObservationConfig(
@@ -171,14 +170,11 @@ class VesselAvoidEnv(gym.Env):
         self._controls.append((tau_u, tau_r))
         self._path_length += math.hypot(state[0] - x0, state[1] - y0)
 
-        previous_distance = self._distance
+        previous = self._distance, self._clearance
         obs, info = self._observe(state)
-        terminated = (self.terminate_on_collision and info["collided"]) or (
-            self.terminate_on_goal and info["reached"]
-        )
         terms = self.reward_fn.terms(
             info["distance_to_goal"], info["collided"], info["reached"], state[3], state[4],
-            previous_distance=previous_distance, terminal=terminated,
+            clearance=info["min_clearance"], previous=previous,
         )  # fmt: skip
         reward = self.reward_fn.total(terms)
         info.update(
@@ -186,6 +182,9 @@ class VesselAvoidEnv(gym.Env):
             reward_weights=dict(self.reward_fn.weights),
             thrust_saturated=saturated,
             path_length=self._path_length,
+        )
+        terminated = (self.terminate_on_collision and info["collided"]) or (
+            self.terminate_on_goal and info["reached"]
         )
         truncated = self._steps >= self.max_steps and not terminated
         return obs, float(reward), bool(terminated), bool(truncated), info
@@ -199,7 +198,8 @@ class VesselAvoidEnv(gym.Env):
         )  # fmt: skip
         obs = self._pipeline.observe(m.sensors)
         self._sonar_flags.append(m.sigma)
-        self._distance = m.distance_to_goal  # the progress term's d(s) on the next step
+        # the shaping terms' state before the next step
+        self._distance, self._clearance = m.distance_to_goal, m.min_clearance
         info = {
             "distance_to_goal": m.distance_to_goal,
             "min_clearance": m.min_clearance,

@@ -16,12 +16,20 @@ Not in the paper, for policies meant to generalise (``goal``, used with the epis
 the goal and at a collision):
 
 - ``goal`` = 1 inside the goal disc, weight +10;
-- ``progress`` = potential-based shaping (Ng, Harada & Russell 1999) with potential
-  Phi = -distance: ``d(s) - gamma_s * d(s')``, and Phi = 0 at a terminal state, so the term is
-  ``d(s)`` on the step that ends the episode. It telescopes: over any episode it sums to
-  ``d(s_0)`` minus a discounted nothing, so with ``gamma_s`` equal to the learner's discount the
-  optimal policy of the other terms is unchanged -- it only tells the learner early which way is
-  forward. Weight +1 (per metre of progress).
+- ``time`` = 1 every step, weight -0.1: hovering clear of the obstacles is not free;
+- ``progress`` = ``d(s) - gamma_s * d(s')``: potential-based shaping (Ng, Harada & Russell 1999)
+  with potential -distance. With ``gamma_s`` = 1 (the default) an episode's progress sums to
+  ``d(s_0) - d(s_T)``, the distance made good, so a collision or a timeout far from the goal
+  earns less than reaching it. For a learner discounting by gamma < 1 it is a small distance
+  cost, ``(1 - gamma) * d(s')`` per step, plus the exact shaping ``d(s) - gamma * d(s')`` of that
+  cost, which leaves its optimum unchanged: the signal comes at once instead of when the goal
+  is reached. (``gamma_s`` = gamma would shape
+  the goal and collision terms alone; measured, that left the learner without direction until
+  it first reached the goal, which ez-greedy exploration hardly ever does: README
+  "Generalisation".) Weight +1 per metre;
+- ``clearance`` = ``p(s) - gamma_s * p(s')``, the same shaping with the proximity
+  ``p = max(0, 1 - clearance / PROXIMITY_RANGE)`` (clearance to the nearest collision disc), so
+  closing in on an obstacle costs before the collision does. Weight +2.
 """
 
 from __future__ import annotations
@@ -31,13 +39,15 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 PAPER_TERMS = ("distance", "obstacles", "end", "drift")
-SHAPING_TERMS = ("goal", "progress")  # reported only by rewards that weight them
+# reported only by rewards that weight them
+SHAPING_TERMS = ("goal", "time", "progress", "clearance")
+PROXIMITY_RANGE = 1.5  # m of clearance within which the clearance term sees an obstacle
 TERMS = (*PAPER_TERMS, *SHAPING_TERMS)
 PRESETS: dict[str, dict[str, float]] = {
     "basic": {"distance": -1.5, "obstacles": -30.0},
     "end_enhancement": {"distance": -1.5, "obstacles": -30.0, "end": 30.0},
     "comprehensive": {"distance": -1.5, "obstacles": -30.0, "end": 30.0, "drift": -3.0},
-    "goal": {"obstacles": -10.0, "goal": 10.0, "progress": 1.0},
+    "goal": {"obstacles": -10.0, "goal": 10.0, "time": -0.1, "progress": 1.0, "clearance": 2.0},
 }
 
 
@@ -61,11 +71,11 @@ class Reward:
         u: float,
         v: float,
         *,
-        previous_distance: float | None = None,
-        terminal: bool = False,
+        clearance: float = math.inf,
+        previous: tuple[float, float] | None = None,
     ) -> dict[str, float]:
-        """The terms of one step; ``previous_distance`` (before the step) and ``terminal`` (the
-        step ends the episode) matter only to ``progress``."""
+        """The terms of one step; ``clearance`` (after it) and ``previous`` = (distance,
+        clearance) before it matter only to the shaping terms."""
         speed = abs(u) + abs(v)
         terms = {
             "distance": distance,
@@ -75,15 +85,24 @@ class Reward:
         }
         if "goal" in self.weights:
             terms["goal"] = 1.0 if in_goal else 0.0
-        if "progress" in self.weights:
-            if previous_distance is None:
-                raise ValueError("the progress term needs previous_distance")
-            after = 0.0 if terminal else self.shaping_gamma * distance
-            terms["progress"] = previous_distance - after
+        if "time" in self.weights:
+            terms["time"] = 1.0
+        shaped = {"progress": distance, "clearance": proximity(clearance)}
+        for name, after in shaped.items():
+            if name in self.weights:
+                if previous is None:
+                    raise ValueError(f"the {name} term needs the previous distance and clearance")
+                before = previous[0] if name == "progress" else proximity(previous[1])
+                terms[name] = before - self.shaping_gamma * after
         return terms
 
     def total(self, terms: Mapping[str, float]) -> float:
         return sum(w * terms[name] for name, w in self.weights.items())
+
+
+def proximity(clearance: float) -> float:
+    """1 at a collision disc, falling linearly to 0 at ``PROXIMITY_RANGE`` m clear of it."""
+    return min(1.0, max(0.0, 1.0 - clearance / PROXIMITY_RANGE))
 
 
 def make_reward(

@@ -55,6 +55,7 @@ from .agent.dqn import CheckpointError
 from .atomic import remove_stale_temp_files, write_bytes_atomic, write_text_atomic
 from .config import ConfigError, TrainConfig, as_toml_data, read_toml, to_toml
 from .controllers import RuleBasedController
+from .curriculum import Curriculum
 from .env import VesselAvoidEnv
 from .evaluation import evaluate, run_episode
 from .reward import PAPER_TERMS, Reward, make_reward
@@ -132,10 +133,6 @@ def resolved(config: TrainConfig) -> TrainConfig:
         if k not in ("self", "fmu_path", "render_mode") and p.default is not None
     }
     env.update({k: v for k, v in config.env.items() if v is not None})  # None: the default
-    reward = _reward_of(env)
-    if reward is not None and "progress" in reward.weights:
-        # potential-based shaping leaves the optimum alone only at the learner's own discount
-        env.setdefault("shaping_gamma", config.dqn_config().gamma)
     env = {k: list(v) if isinstance(v, tuple) else v for k, v in env.items()}
     agent = config.dqn_config().to_dict()
     agent.pop("seed")
@@ -454,7 +451,10 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
 
     with ExitStack() as stack:
         # the envs before any file is written: bad [env] settings leave the directory as it was
-        env = stack.enter_context(closing(EpisodeRecorder(_make_train_env(config))))
+        train_env = _make_train_env(config)
+        if config.curriculum_episodes:
+            train_env = Curriculum(train_env, config.curriculum_episodes, first_episode=done)
+        env = stack.enter_context(closing(EpisodeRecorder(train_env)))
         eval_env = stack.enter_context(closing(_make_train_env(config)))
         write_text_atomic(run_dir / "config.toml", config_text)
         metrics = _CsvLog(run_dir / "metrics.csv", fields, metrics_prefix)
@@ -469,7 +469,11 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
         stack.callback(writer.close)
         bar = _progress(config.episodes, done, progress)
         stack.callback(bar.close)
-        selector = PolicySelector(config, run_dir, evaluations) if config.selection_seeds else None
+        selector = None
+        if config.selection_seeds:
+            selector = PolicySelector(config, run_dir, evaluations)
+            if resume:
+                selector.restore(agent.attachments)
         start = time.perf_counter()
         steps_before = agent.num_timesteps
 
@@ -496,7 +500,8 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
             if episode % config.checkpoint_every == 0 or episode == config.episodes:
                 metrics.sync()  # the rows the checkpoint claims reach the disk before it does
                 eval_log.sync()
-                agent.save_checkpoint(checkpoint, run_config=config_text)
+                attachments = selector.attachments() if selector is not None else None
+                agent.save_checkpoint(checkpoint, run_config=config_text, attachments=attachments)
             bar.update(1)
             bar.set_postfix(
                 ret=f"{stats.episode_return:.0f}", eps=f"{stats.epsilon:.2f}",
@@ -532,9 +537,9 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
 class PolicySelector:
     """Keeps the best policy seen at the evaluations: the evaluation's success rate first, the
     selection episodes' success rate second and their mean return third, the earlier evaluation
-    on a tie. ``best_policy.pt`` is rewritten whenever it
-    improves; a resumed run recomputes the best so far from evaluations.csv and, training being
-    deterministic, writes the same file again when it passes the same evaluation."""
+    on a tie. ``best_policy.pt`` is rewritten whenever it improves, and every checkpoint carries
+    a copy (``attachments``), so a resumed run restores the best policy of the evaluations the
+    checkpoint covers, which it recomputes from evaluations.csv."""
 
     def __init__(self, config: TrainConfig, run_dir: Path, evaluations: list[dict]):
         self.config, self.best_path = config, run_dir / "best_policy.pt"
@@ -542,6 +547,19 @@ class PolicySelector:
         for row in evaluations:
             self._consider(row)
         self._scenarios = self._perturbed_starts()
+
+    def attachments(self) -> dict[str, bytes]:
+        return {"best_policy": self.best_path.read_bytes()} if self.best_path.exists() else {}
+
+    def restore(self, attachments: dict[str, bytes]) -> None:
+        """The best policy as of the checkpoint (a later one may have been written since)."""
+        if "best_policy" in attachments:
+            write_bytes_atomic(self.best_path, attachments["best_policy"])
+        elif self.best_episode is not None:
+            raise RunDirectoryError(
+                f"{self.best_path.parent / 'checkpoint.pt'} does not carry the best policy of "
+                f"the evaluations it covers (episode {self.best_episode}); start the run again"
+            )
 
     def _consider(self, row: dict) -> bool:
         score = (row["success_rate"], row["selection_success_rate"], row["selection_mean_return"])

@@ -16,7 +16,7 @@ from cdrloa.agent import DQN
 from cdrloa.agent.dqn import DQNConfig
 from cdrloa.config import ConfigError, preset, to_toml
 from cdrloa.controllers import RuleBasedController
-from cdrloa.reward import make_reward
+from cdrloa.reward import make_reward, proximity
 from cdrloa.train import resolved, train
 from cdrloa.validate.metrics import episode_metrics
 from cdrloa.validate.trace import EpisodeTrace
@@ -29,12 +29,13 @@ GOAL_ENV = dict(
 )  # fmt: skip
 
 
-def discounted_terms(env, seed, gamma, actions):
-    """Discounted sums of every reward term over one episode, and the start distance;
-    ``actions`` is a cycle of actions or "rule" (the rule-based controller)."""
+def episode_terms(env, seed, gamma, actions):
+    """Sums of every reward term over one episode discounted by ``gamma``, the distance and
+    clearance at the start and at the end, and whether the episode terminated; ``actions`` is
+    a cycle of actions or "rule" (the rule-based controller)."""
     obs, _ = env.reset(seed=seed)
     rule = RuleBasedController(env)
-    d0 = env.unwrapped._distance
+    start = env.unwrapped._distance, env.unwrapped._clearance
     sums, g = {}, 1.0
     for t in range(env.unwrapped.max_steps):
         action = rule.predict(obs) if actions == "rule" else actions[t % len(actions)]
@@ -43,62 +44,52 @@ def discounted_terms(env, seed, gamma, actions):
             sums[k] = sums.get(k, 0.0) + g * v
         g *= gamma
         if terminated or truncated:
-            return sums, d0, terminated, g / gamma
+            end = info["distance_to_goal"], info["min_clearance"]
+            return sums, start, end, terminated
     raise AssertionError("the episode did not end")
 
 
 @pytest.mark.parametrize("actions", ["rule", [0, 1]])
-def test_progress_shaping_telescopes_to_the_start_distance(actions):
-    """Potential-based: over an episode that ends (goal or collision) the discounted progress
-    sums to d(s0) whatever was done, so it cannot change which policy is best."""
-    gamma = 0.9
-    env = gym.make(cdrloa.ENV_ID, **GOAL_ENV, shaping_gamma=gamma, max_steps=400)
+@pytest.mark.parametrize("gamma", [1.0, 0.9])
+def test_shaping_terms_telescope(actions, gamma):
+    """Potential-based: discounted by gamma_s, the shaping terms of any episode sum to the
+    potential at the start minus gamma_s^T times the potential at the end, whatever was done
+    in between, so they cannot change which policy is best (for a learner with gamma_s)."""
+    env = gym.make(cdrloa.ENV_ID, **GOAL_ENV, shaping_gamma=gamma)
     ended = 0
-    for seed in range(6):
-        sums, d0, terminated, _ = discounted_terms(env, seed, gamma, actions)
-        if terminated:
-            assert sums["progress"] == pytest.approx(d0, rel=1e-12)
-            ended += 1
+    for seed in range(4):
+        sums, (d0, c0), (d_end, c_end), terminated = episode_terms(env, seed, gamma, actions)
+        steps = env.unwrapped._steps
+        assert sums["progress"] == pytest.approx(d0 - gamma**steps * d_end, rel=1e-9)
+        p0, p_end = proximity(c0), proximity(c_end)
+        assert sums["clearance"] == pytest.approx(p0 - gamma**steps * p_end, abs=1e-9)
+        ended += terminated
     env.close()
-    assert ended >= 3
-
-
-def test_progress_on_a_truncated_episode_keeps_the_last_potential():
-    gamma = 0.95
-    env = gym.make(cdrloa.ENV_ID, **GOAL_ENV, shaping_gamma=gamma, max_steps=3)
-    sums, d0, terminated, last = discounted_terms(env, 0, gamma, [2, 3])
-    assert not terminated
-    d_end = env.unwrapped._distance
-    assert sums["progress"] == pytest.approx(d0 - last * gamma * d_end, rel=1e-12)
-    env.close()
+    assert ended >= 1
 
 
 def test_goal_reward_terms_and_checks():
     reward = make_reward("goal", shaping_gamma=0.5)
-    assert reward.term_names == ("distance", "obstacles", "end", "drift", "goal", "progress")
-    terms = reward.terms(2.0, False, True, 1.0, 0.0, previous_distance=3.0)
-    assert terms["goal"] == 1.0 and terms["progress"] == 3.0 - 0.5 * 2.0
-    assert (
-        reward.terms(2.0, False, True, 1.0, 0.0, previous_distance=3.0, terminal=True)["progress"]
-        == 3.0
-    )
+    names = ("distance", "obstacles", "end", "drift", "goal", "time", "progress", "clearance")
+    assert reward.term_names == names
+    terms = reward.terms(2.0, False, True, 1.0, 0.0, clearance=0.75, previous=(3.0, 3.0))
+    assert terms["goal"] == 1.0 and terms["time"] == 1.0
+    assert terms["progress"] == 3.0 - 0.5 * 2.0
+    assert terms["clearance"] == 0.0 - 0.5 * 0.5  # closing in from clear water to 0.75 m
+    assert proximity(-0.2) == 1.0 and proximity(5.0) == 0.0
     assert make_reward("basic").term_names == ("distance", "obstacles", "end", "drift")
-    with pytest.raises(ValueError, match="needs previous_distance"):
+    with pytest.raises(ValueError, match="needs the previous distance"):
         reward.terms(2.0, False, False, 1.0, 0.0)
     for bad in (1.5, -0.1, True, "0.9"):
         with pytest.raises(ValueError, match="shaping_gamma"):
             make_reward("goal", shaping_gamma=bad)
 
 
-def test_shaping_gamma_follows_the_learner_and_stays_out_of_paper_configs():
-    config = resolved(preset("generalise"))
-    assert config.env["shaping_gamma"] == config.agent["gamma"] == 0.97
-    mine = resolved(preset("generalise").replace(env={**preset("generalise").env,
-                                                      "shaping_gamma": 0.5}))  # fmt: skip
-    assert mine.env["shaping_gamma"] == 0.5
-    assert "shaping_gamma" not in to_toml(resolved(preset("paper")))
-    # settings added later stay out of the file when unused: older runs' configs read the same
-    assert "selection_" not in to_toml(resolved(preset("smoke")))
+def test_settings_added_later_stay_out_of_configs_that_do_not_use_them():
+    """An older run's resolved config (and its hash in exported policies) reads the same."""
+    text = to_toml(resolved(preset("smoke")))
+    assert "shaping_gamma" not in text and "selection_" not in text
+    assert "selection_seeds" in to_toml(resolved(preset("paper")))
 
 
 def test_ez_greedy_holds_exploratory_actions():
@@ -157,6 +148,20 @@ def test_selection_keeps_the_best_evaluated_policy_and_resumes_to_the_same(tmp_p
     for name in ("metrics.csv", "evaluations.csv"):
         assert read(half / name) == read(run / name)
     assert (half / "policy.pt").read_bytes() == (run / "policy.pt").read_bytes()
+
+
+def test_a_best_policy_newer_than_the_checkpoint_is_not_kept(tmp_path):
+    """Killed after an evaluation saved a better policy but before its checkpoint: the resumed
+    run keeps the best policy of the evaluations the checkpoint covers."""
+    half = tmp_path / "run"
+    train(SMALL.replace(episodes=4), half, progress=False)
+    at_checkpoint = (half / "best_policy.pt").read_bytes()
+    assert DQN.load_checkpoint(half / "checkpoint.pt").attachments == {
+        "best_policy": at_checkpoint
+    }
+    (half / "best_policy.pt").write_bytes(b"written by an evaluation after the checkpoint")
+    train(SMALL.replace(episodes=4), half, resume=True, progress=False)
+    assert (half / "policy.pt").read_bytes() == at_checkpoint
 
 
 def test_selection_on_perturbed_starts_of_the_paper_scenario(tmp_path):

@@ -357,6 +357,7 @@ class DQN:
     # What a training run stored with the checkpoint this agent was loaded from (the run's
     # resolved config.toml text), None otherwise; see ``save_checkpoint``.
     run_config: str | None = None
+    attachments: dict[str, bytes] = {}  # noqa: RUF012 (replaced per agent by load_checkpoint)
 
     def _policy_state(self) -> dict[str, Any]:
         space = self.observation_space
@@ -396,13 +397,21 @@ class DQN:
         with _state_errors(path, "policy"):
             return cls._from_policy_state(state)
 
-    def save_checkpoint(self, path: str | Path, *, run_config: str | None = None) -> Path:
+    def save_checkpoint(
+        self,
+        path: str | Path,
+        *,
+        run_config: str | None = None,
+        attachments: dict[str, bytes] | None = None,
+    ) -> Path:
         """Full training state, written atomically; take it between episodes (e.g. in the
         ``learn`` callback) — an episode in progress is not part of it.
 
         ``run_config`` (text) is stored with it and comes back as ``run_config`` of the agent
         ``load_checkpoint`` returns: a training run keeps its resolved settings there, so a
-        resume can be checked against the settings the checkpoint was trained with."""
+        resume can be checked against the settings the checkpoint was trained with.
+        ``attachments`` (name -> bytes, e.g. a run's best policy so far) come back as
+        ``attachments``: they are part of the same atomic write."""
         replay = self.replay.state_dict()
         for name in ReplayBuffer._ARRAYS:
             replay[name] = torch.from_numpy(replay[name])
@@ -429,6 +438,8 @@ class DQN:
             state["novelty"] = self.novelty.state_dict()
         if run_config is not None:
             state["run_config"] = str(run_config)
+        if attachments:
+            state["attachments"] = {str(k): bytes(v) for k, v in attachments.items()}
         return atomic_torch_save(state, path)
 
     @classmethod
@@ -475,9 +486,14 @@ class DQN:
             torch.set_rng_state(torch_state)
             random.setstate(python_state)
             np.random.set_state(numpy_state)  # noqa: NPY002 (others may use it)
+        attachments = state.get("attachments", {})
+        if not isinstance(attachments, dict) or not all(
+            isinstance(v, bytes) for v in attachments.values()
+        ):
+            raise CheckpointError(f"{path}: the checkpoint's attachments are not name -> bytes")
         for name, value in counters.items():
             setattr(agent, name, value)
-        agent.run_config = run_config
+        agent.run_config, agent.attachments = run_config, dict(attachments)
         return agent
 
 
