@@ -5,10 +5,12 @@ collides when its centre comes closer than ``2 r_0`` to an obstacle centre (eq. 
 obstacle's *collision distance* -- and reaches the goal within ``2 r_0`` of it (eq. 29). Frame:
 earth-fixed x to the right, y up, heading psi in rad counter-clockwise from +x.
 
-A scenario comes from one of four places (see ``resolve_scenario``):
+A scenario comes from one of five places (see ``resolve_scenario``):
 
 - ``paper_scenario()``: the fixed canonical layout;
 - ``random_scenario(rng)``: a seeded generator for a new layout per episode;
+- ``certified_random_scenario(rng)``: the same, keeping only layouts ``cdrloa.planner``
+  certifies solvable within an episode (``certification_stats`` counts what it rejects);
 - ``load_scenario(path)``: a ``.toml`` or ``.json`` file (``save_scenario`` writes one)::
 
       name = "harbour"            # optional, defaults to the file stem
@@ -41,6 +43,7 @@ import json
 import math
 import os
 import reprlib
+import time
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -435,6 +438,126 @@ def random_scenario(
             )
 
 
+# How many candidates certified_random_scenario draws before it gives up.
+CERTIFY_MAX_DRAWS = 1000
+
+
+def certified_random_scenario(
+    rng: np.random.Generator,
+    *,
+    margin: float | None = None,
+    max_path_length: float | None = None,
+    max_draws: int = CERTIFY_MAX_DRAWS,
+    name: str = "certified",
+    **random_scenario_kwargs,
+) -> Scenario:
+    """The first of successive ``random_scenario(rng, ...)`` draws that ``cdrloa.planner``
+    certifies: a path keeps ``margin`` m outside every collision disc (default
+    ``planner.DEFAULT_MARGIN``) and is at most ``max_path_length`` m long (default
+    ``planner.DEFAULT_MAX_PATH_LENGTH``, what the vessel covers in an episode).
+
+    Deterministic like ``random_scenario``: the same generator state gives the same scenario,
+    and a stream of them is the certifiable subsequence of the same stream of random layouts.
+    Raises ``ScenarioError`` after ``max_draws`` rejected candidates in a row, with their counts
+    by reason.
+    """
+    if isinstance(max_draws, bool) or not isinstance(max_draws, Integral) or max_draws < 1:
+        raise ScenarioError(f"max_draws = {max_draws!r} must be a positive integer")
+    certify = _certifier(margin, max_path_length)
+    rejected: dict[str, int] = {}
+    for _ in range(max_draws):
+        candidate = random_scenario(rng, name=name, **random_scenario_kwargs)
+        plan = certify(candidate)
+        if plan.solvable:
+            return candidate
+        rejected[plan.status] = rejected.get(plan.status, 0) + 1
+    counts = ", ".join(f"{k}: {v}" for k, v in sorted(rejected.items()))
+    raise ScenarioError(
+        f"certified_random_scenario: none of {max_draws} candidates certified ({counts}; last: "
+        f"{plan.reason}). Relax margin, raise max_path_length or max_draws, or change the "
+        "random_scenario arguments"
+    )
+
+
+@dataclass(frozen=True)
+class CertificationStats:
+    """What certifying ``drawn`` random candidates gave: how many passed, why the rest failed
+    (``Plan.status`` of ``cdrloa.planner``), and the planner's time."""
+
+    drawn: int
+    certified: int
+    no_path: int
+    too_long: int
+    start_blocked: int
+    seconds: float  # planning time (wall clock) over all candidates, drawing excluded
+    cpu_seconds: float  # the same in this thread's CPU time: what other processes do not touch
+
+    @property
+    def rejected(self) -> int:
+        return self.drawn - self.certified
+
+    @property
+    def rejection_rate(self) -> float:
+        return self.rejected / self.drawn
+
+    @property
+    def ms_per_certification(self) -> float:
+        return 1e3 * self.seconds / self.drawn
+
+    @property
+    def cpu_ms_per_certification(self) -> float:
+        return 1e3 * self.cpu_seconds / self.drawn
+
+
+def certification_stats(
+    rng: np.random.Generator,
+    n: int,
+    *,
+    margin: float | None = None,
+    max_path_length: float | None = None,
+    **random_scenario_kwargs,
+) -> CertificationStats:
+    """Draw ``n`` ``random_scenario`` candidates from ``rng`` and certify each, as
+    ``certified_random_scenario`` would (same arguments); count the verdicts and time them."""
+    if isinstance(n, bool) or not isinstance(n, Integral) or n < 1:
+        raise ScenarioError(f"n = {n!r} must be a positive integer")
+    certify = _certifier(margin, max_path_length)
+    counts = {"ok": 0, "no_path": 0, "too_long": 0, "start_blocked": 0}
+    seconds = cpu_seconds = 0.0
+    for _ in range(n):
+        candidate = random_scenario(rng, **random_scenario_kwargs)
+        t0, c0 = time.perf_counter(), time.thread_time()
+        plan = certify(candidate)
+        seconds += time.perf_counter() - t0
+        cpu_seconds += time.thread_time() - c0
+        counts[plan.status] += 1
+    return CertificationStats(
+        drawn=n,
+        certified=counts["ok"],
+        no_path=counts["no_path"],
+        too_long=counts["too_long"],
+        start_blocked=counts["start_blocked"],
+        seconds=seconds,
+        cpu_seconds=cpu_seconds,
+    )
+
+
+def _certifier(margin: float | None, max_path_length: float | None):
+    """``scenario -> Plan`` with the planner's defaults for the arguments left None; the
+    arguments are checked now, before any candidate is drawn."""
+    from . import planner  # the planner builds on Scenario, so it is imported late
+
+    margin, max_path_length = planner.check_limits(
+        planner.DEFAULT_MARGIN if margin is None else margin,
+        planner.DEFAULT_MAX_PATH_LENGTH if max_path_length is None else max_path_length,
+    )
+
+    def certify(scenario: Scenario):
+        return planner.plan_path(scenario, margin=margin, max_path_length=max_path_length)
+
+    return certify
+
+
 def load_scenario(path: str | os.PathLike) -> Scenario:
     """Read a ``.toml`` or ``.json`` scenario file (schema in the module docstring)."""
     path = Path(path)
@@ -474,8 +597,9 @@ def resolve_scenario(spec: object) -> Scenario | Callable[[np.random.Generator],
     """Turn a config value into a scenario or a per-episode generator ``rng -> Scenario``.
 
     ``"paper"`` -> ``paper_scenario()``; ``"random"`` -> ``random_scenario`` (call it with the
-    env's ``np_random`` each reset); a path ending in ``.toml``/``.json`` -> ``load_scenario``;
-    a ``Scenario`` -> itself; a callable -> itself (a custom generator).
+    env's ``np_random`` each reset); ``"certified"`` -> ``certified_random_scenario`` (likewise);
+    a path ending in ``.toml``/``.json`` -> ``load_scenario``; a ``Scenario`` -> itself; a
+    callable -> itself (a custom generator).
     """
     if isinstance(spec, Scenario):
         return spec
@@ -483,13 +607,15 @@ def resolve_scenario(spec: object) -> Scenario | Callable[[np.random.Generator],
         return paper_scenario()
     if isinstance(spec, str) and spec == "random":
         return random_scenario
+    if isinstance(spec, str) and spec == "certified":
+        return certified_random_scenario
     if isinstance(spec, (str, os.PathLike)) and Path(spec).suffix.lower() in SUFFIXES:
         return load_scenario(spec)
     if callable(spec):
         return spec
     raise ScenarioError(
-        f"scenario = {spec!r} is not one of: 'paper', 'random', a path ending in .toml or .json, "
-        "a Scenario, or a callable rng -> Scenario"
+        f"scenario = {spec!r} is not one of: 'paper', 'random', 'certified', a path ending in "
+        ".toml or .json, a Scenario, or a callable rng -> Scenario"
     )
 
 

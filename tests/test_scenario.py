@@ -5,22 +5,27 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from cdrloa.planner import plan_path
 from cdrloa.scenario import (
     CLEARANCE_MARGIN,
     Obstacle,
     Scenario,
     ScenarioError,
+    certification_stats,
+    certified_random_scenario,
     load_scenario,
     paper_scenario,
     random_scenario,
     resolve_scenario,
     save_scenario,
 )
+from cdrloa.validate.scenarios import certified_set, parse_scenarios, random_set
 
 # The detour documented in paper_scenario's docstring.
 PAPER_CORRIDOR = [(0.0, 0.0), (5.0, -1.5), (11.5, 3.0), (10.0, 8.0)]
@@ -577,3 +582,125 @@ def test_a_far_goal_in_relative_mode_is_refused_before_the_env_runs(tmp_path):
     path = write(tmp_path, "far.json", scenario_json(goal_x="1e300"))
     with pytest.raises(ScenarioError, match=r"far\.json: goal\.x = 1e\+300 is outside"):
         VesselAvoidEnv(scenario=str(path), obs_mode="relative")
+
+
+# --- certified random scenarios ---------------------------------------------------------------
+
+
+def test_certified_same_seed_same_scenario():
+
+    a = certified_random_scenario(np.random.default_rng(123))
+    assert a == certified_random_scenario(np.random.default_rng(123))
+    assert a.name == "certified"
+    others = {certified_random_scenario(np.random.default_rng(seed)) for seed in range(20)}
+    assert len(others) == 20
+
+
+def test_certified_is_the_certifiable_subsequence_of_the_random_stream():
+    """Candidates come from the same rng, so a certified stream skips exactly the random
+    layouts the planner rejects; here a short horizon makes it reject some."""
+
+    rng = np.random.default_rng(5)
+    randoms = [random_scenario(rng) for _ in range(60)]
+    kept = [s for s in randoms if plan_path(s, max_path_length=11.0).solvable]
+    assert 5 < len(kept) < len(randoms)
+    rng = np.random.default_rng(5)
+    certified = [certified_random_scenario(rng, max_path_length=11.0) for _ in range(5)]
+    assert [s.obstacles for s in certified] == [s.obstacles for s in kept[:5]]
+    assert [s.goal for s in certified] == [s.goal for s in kept[:5]]
+
+
+def test_certified_passes_kwargs_to_random_scenario():
+
+    s = certified_random_scenario(
+        np.random.default_rng(2), n_obstacles=(4, 4), random_heading=True, name="c"
+    )
+    assert len(s.obstacles) == 4 and s.start[2] != 0.0 and s.name == "c"
+    assert plan_path(s).solvable
+
+
+def test_certified_gives_up_naming_the_rejections():
+
+    with pytest.raises(ScenarioError) as info:
+        certified_random_scenario(np.random.default_rng(0), max_path_length=1.0, max_draws=7)
+    message = str(info.value)
+    assert "none of 7 candidates certified" in message and "too_long: 7" in message
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [({"margin": -1.0}, "margin = -1.0 must be >= 0"),
+     ({"max_path_length": -2.0}, "max_path_length = -2.0 must be positive"),
+     ({"max_draws": 0}, "max_draws = 0 must be a positive integer")],
+)  # fmt: skip
+def test_certified_rejects_bad_arguments_before_drawing(kwargs, message):
+
+    rng = np.random.default_rng(0)
+    before = rng.bit_generator.state
+    with pytest.raises(ScenarioError, match=message):
+        certified_random_scenario(rng, **kwargs)
+    if "max_draws" not in kwargs:
+        with pytest.raises(ScenarioError, match=message):
+            certification_stats(rng, 3, **kwargs)
+    assert rng.bit_generator.state == before
+
+
+def test_certification_stats_counts_the_verdicts():
+
+    stats = certification_stats(np.random.default_rng(5), 60, max_path_length=11.0)
+    assert stats.drawn == 60
+    assert stats.certified + stats.no_path + stats.too_long + stats.start_blocked == 60
+    assert 0 < stats.too_long == stats.rejected < 60
+    assert stats.rejection_rate == pytest.approx(stats.rejected / 60)
+    assert stats.seconds > 0 and stats.ms_per_certification == 1e3 * stats.seconds / 60
+    assert stats.cpu_seconds > 0 and stats.cpu_ms_per_certification > 0
+    # the same draws, the same verdicts
+    again = certification_stats(np.random.default_rng(5), 60, max_path_length=11.0)
+    assert (again.certified, again.too_long) == (stats.certified, stats.too_long)
+    # the defaults certify every default layout: it is the crowded generator that needs it
+    assert certification_stats(np.random.default_rng(5), 60).rejected == 0
+    with pytest.raises(ScenarioError, match="n = 0 must be a positive integer"):
+        certification_stats(np.random.default_rng(5), 0)
+
+
+def test_certification_stats_count_starts_inside_the_margin():
+    """With start_clearance below the margin some layouts put an obstacle within the margin of
+    the start: valid scenarios, refused by the certificate."""
+    stats = certification_stats(
+        np.random.default_rng(1), 40, along=(0.0, 0.3), start_clearance=0.1,
+        max_path_length=math.inf,
+    )  # fmt: skip
+    assert 0 < stats.start_blocked == stats.rejected < 40 and stats.too_long == 0
+
+
+def test_resolve_certified():
+
+    draw = resolve_scenario("certified")
+    assert draw is certified_random_scenario
+    assert draw(np.random.default_rng(9)) == certified_random_scenario(np.random.default_rng(9))
+    with pytest.raises(ScenarioError, match="'certified'"):
+        resolve_scenario("certfied")
+
+
+def test_certified_scenario_sets():
+
+    a = parse_scenarios("certified:5:7")
+    assert a == parse_scenarios("certified:5:7") == certified_set(5, 7)
+    assert [s.name for s in a] == [f"certified-7-{i}" for i in range(5)]
+    assert a != parse_scenarios("certified:5:8")
+    # the held-out stream of random:N:7, filtered (every default layout certifies)
+    assert [s.obstacles for s in a] == [s.obstacles for s in random_set(5, 7)]
+    assert len(parse_scenarios("certified:3")) == 3
+
+
+@pytest.mark.parametrize(
+    ("spec", "message"),
+    [("certified:x", "expected certified:N or certified:N:SEED"),
+     ("certified:1:2:3", "expected certified:N"), ("certified:0", "N must be in 1..1e6"),
+     ("certified:5:-1", "SEED >= 0"), ("random:x", "expected random:N or random:N:SEED"),
+     ("certify:5", "'certified:N[:SEED]'")],
+)  # fmt: skip
+def test_bad_certified_specs_are_named(spec, message):
+
+    with pytest.raises(ScenarioError, match=re.escape(message)):
+        parse_scenarios(spec)
