@@ -305,9 +305,10 @@ class ClosedLoop:
     max_collision=None, **kwargs)`` returns a ``ValidationOutcome``: ``.passed`` (the given
     thresholds on the nominal run), ``.info`` and ``.results`` (the nominal run first, then one
     per robustness family; ``results[0].summary["success"]["rate"]``, ``["ci95"]``,
-    ``results[0].episodes``). ``scenarios``: ``paper``, ``random:N[:SEED]``, a scenario file or
-    a directory of them. ``families``: a sequence, a comma list or ``"all"``. Other keywords
-    (``seed``, ``steps``, ``order``, ``batch_size``, ``report``, ``figures``, ``progress``) go to
+    ``results[0].episodes``). ``scenarios``: ``paper``, ``random:N[:SEED]``,
+    ``certified:N[:SEED]``, a scenario file or a directory of them. ``families``: a sequence, a
+    comma list or ``"all"``. Other keywords (``seed``, ``steps``, ``order``, ``batch_size``,
+    ``report``, ``figures``, ``progress``) go to
     ``validate``.
 
     Runs are cached for the session (one run serves every test asking for the same scenarios
