@@ -1,17 +1,27 @@
-"""The rule-based floor: sensible on the paper scenario, using only what it observes."""
+"""The classical controllers: the rule-based floor, sensible on the paper scenario, and the
+model-predictive baseline, both using only what they observe."""
 
 from __future__ import annotations
+
+import math
 
 import gymnasium as gym
 import numpy as np
 import pytest
 
 import cdrloa
-from cdrloa.controllers import RuleBasedController
+from cdrloa.controllers import ModelPredictiveController, RuleBasedController
 from cdrloa.evaluation import evaluate, success_rate
+from cdrloa.scenario import Scenario, paper_scenario
 
 # the environments here run on the session's FMU, not build/Vessel.fmu in the checkout
 pytestmark = pytest.mark.usefixtures("library_fmu")
+
+PORT, STARBOARD = 0, 1  # ACTIONS[0] = (+thrust, +rudder), ACTIONS[1] = (+thrust, -rudder)
+
+
+def relative_env(**kwargs):
+    return gym.make(cdrloa.ENV_ID, scenario="random", obs_mode="relative", **kwargs)
 
 
 def test_rule_based_controller_solves_the_calm_paper_scenario():
@@ -26,7 +36,7 @@ def test_rule_based_controller_solves_the_calm_paper_scenario():
 
 
 def test_rule_based_controller_in_relative_mode_on_random_scenarios():
-    env = gym.make(cdrloa.ENV_ID, scenario="random", obs_mode="relative")
+    env = relative_env()
     controller = RuleBasedController(env)
     results = evaluate(env, controller.predict, range(30))
     rate = success_rate(results)
@@ -40,21 +50,184 @@ def test_rule_based_controller_with_few_beams():
     bow is the one dead ahead, so neither side has a beam to compare: the controller must still
     decide (no empty-array crash), turn when the beam ahead has an echo, steer for the goal
     otherwise, and so reach the goal in most episodes."""
-    env = gym.make(cdrloa.ENV_ID, scenario="random", obs_mode="relative", n_beams=4)
+    env = relative_env(n_beams=4)
     controller = RuleBasedController(env)
     results = evaluate(env, controller.predict, range(10))
     assert [r.steps for r in results] == [env.unwrapped.max_steps] * 10  # T_c, no early stop
     assert np.mean([r.reached for r in results]) >= 0.5
 
+    obs, beam = _blank_obs(env)
+    assert controller.predict(obs) == STARBOARD  # the goal lies to starboard
+    obs[0, beam(0.0)] = 0.3  # an echo dead ahead: turn away, whatever the goal bearing
+    assert controller.predict(obs) == PORT
+    env.close()
+
+
+def test_rule_based_controller_with_four_beams_turns_away_from_the_nearer_abeam_echo():
+    """With 4 beams no side beam lies ahead of abeam, so the side comparison uses the abeam
+    beams: an echo ahead with a nearer one to port turns to starboard, and vice versa. (Before
+    the fix both sides read "nothing" and it always turned to port.)"""
+    env = relative_env(n_beams=4)
+    controller = RuleBasedController(env)
+    obs, beam = _blank_obs(env)
+    obs[0, beam(0.0)] = 0.5
+    obs[0, beam(math.pi / 2)] = 0.4  # port abeam is nearer
+    assert controller.predict(obs) == STARBOARD
+    obs[0, beam(math.pi / 2)], obs[0, beam(-math.pi / 2)] = 1.0, 0.4  # starboard is nearer
+    assert controller.predict(obs) == PORT
+    obs[0, beam(0.0)] = 1.0  # nothing ahead: an abeam echo alone does not make it turn
+    assert controller.predict(obs) == STARBOARD  # the goal lies to starboard
+    env.close()
+
+
+@pytest.mark.parametrize("n_beams", [16, 8, 6])
+def test_rule_based_controller_decides_as_before_with_side_beams_ahead(n_beams):
+    """Where each side has a beam ahead of abeam (16 beams, the default, and 8 or 6), the rule
+    decides exactly as the committed results' rule did: random observations, both rules."""
+    env = relative_env(n_beams=n_beams)
+    controller = RuleBasedController(env)
+    f = {name: i for i, name in enumerate(env.unwrapped.features)}
+    beams = [f[f"sonar_{k}"] for k in range(n_beams)]
+    angles = env.unwrapped.beam_angles
+    rng = np.random.default_rng(7)
+    obs = env.reset(seed=0)[0]
+    frame = obs[0]
+    for _ in range(500):
+        frame[beams] = np.where(rng.random(n_beams) < 0.6, 1.0, rng.uniform(0, 1, n_beams))
+        bearing = rng.uniform(-math.pi, math.pi)
+        frame[f["goal_bearing_sin"]] = np.sin(bearing)
+        frame[f["goal_bearing_cos"]] = np.cos(bearing)
+        frame[f["tau_u_prev"]] = rng.choice([-10.0, 0.0, 10.0, 15.0, 20.0, 30.0])
+        assert controller.predict(obs) == _committed_rule(frame, f, beams, angles)
+    env.close()
+
+
+def _committed_rule(frame, f, beams, angles) -> int:
+    """RuleBasedController's relative-mode decision as committed before the 4-beam fix."""
+    ranges = frame[beams]
+    ahead = np.abs(angles) < math.pi / 2
+    if np.any(ranges[ahead] < 1.0):
+        left = ranges[ahead & (angles > 0)].min(initial=np.inf)
+        port = left >= ranges[ahead & (angles < 0)].min(initial=np.inf)
+    else:
+        port = math.atan2(frame[f["goal_bearing_sin"]], frame[f["goal_bearing_cos"]]) > 0
+    if frame[f["tau_u_prev"]] < 15.0:
+        return 0 if port else 1
+    return 2 if port else 3
+
+
+def _blank_obs(env):
+    """A first observation with no echo, the goal to starboard and the thrust below cruise
+    (so the actions with +thrust); and the sonar feature of the beam nearest an angle."""
     features = env.unwrapped.features
-    sonar = [features.index(f"sonar_{k}") for k in range(4)]
-    ahead = sonar[int(np.argmin(np.abs(env.unwrapped.beam_angles)))]
+    angles = env.unwrapped.beam_angles
+    sonar = [features.index(f"sonar_{k}") for k in range(len(angles))]
+
+    def beam(angle: float) -> int:
+        return sonar[int(np.argmin(np.abs(np.angle(np.exp(1j * (angles - angle))))))]
+
     obs = env.reset(seed=0)[0].copy()
-    obs[0, sonar] = 1.0  # no echo on any beam
+    obs[0, sonar] = 1.0
     obs[0, features.index("goal_bearing_sin")], obs[0, features.index("goal_bearing_cos")] = -1, 0
-    obs[0, features.index("tau_u_prev")] = 0.0  # below cruise thrust: the actions with +thrust
-    port, starboard = 0, 1  # ACTIONS[0] = (+thrust, +rudder), ACTIONS[1] = (+thrust, -rudder)
-    assert controller.predict(obs) == starboard  # the goal lies to starboard
-    obs[0, ahead] = 0.3  # an echo dead ahead: turn away, whatever the goal bearing
-    assert controller.predict(obs) == port
+    obs[0, features.index("tau_u_prev")] = 0.0
+    return obs, beam
+
+
+# --- ModelPredictiveController ----------------------------------------------------------------
+
+
+def fly(env, controller, scenario: Scenario) -> dict:
+    """One episode of 50 steps on ``scenario``: when the goal was first entered, the least
+    clearance and whether it ever collided."""
+    obs, info = env.reset(options={"scenario": scenario})
+    first_reach, clearance, collided, actions = None, math.inf, False, []
+    for step in range(1, env.unwrapped.max_steps + 1):
+        actions.append(controller.predict(obs))
+        obs, _, _, _, info = env.step(actions[-1])
+        if info["reached"] and first_reach is None:
+            first_reach = step
+        clearance = min(clearance, info["min_clearance"])
+        collided |= info["collided"]
+    return {"first_reach": first_reach, "clearance": clearance, "collided": collided,
+            "actions": actions}  # fmt: skip
+
+
+def test_model_predictive_controller_refuses_paper_mode():
+    env = gym.make(cdrloa.ENV_ID)  # paper mode: a binary sigma, no beams, no goal bearing
+    with pytest.raises(ValueError, match="obs_mode='relative'.*'paper'"):
+        ModelPredictiveController(env)
+    env.close()
+
+
+@pytest.mark.parametrize(
+    "name, value",
+    [("max_speed", 0.0), ("max_speed", math.nan), ("horizon", 0), ("horizon", 2.5),
+     ("width", True), ("margin", -0.1), ("w_clear", "a lot"), ("route_inflate", math.inf),
+     ("w_heading", -1.0)],
+)  # fmt: skip
+def test_model_predictive_controller_names_a_bad_parameter(name, value):
+    env = relative_env()
+    with pytest.raises(ValueError, match=rf"^{name} = "):
+        ModelPredictiveController(env, **{name: value})
+    env.close()
+
+
+@pytest.mark.parametrize("disturbance", [False, True], ids=["calm", "disturbed"])
+def test_model_predictive_controller_avoids_a_single_obstacle_straight_ahead(disturbance):
+    env = relative_env(disturbance=disturbance)
+    ahead = Scenario("ahead", start=(0.0, 0.0, 0.0), goal=(12.0, 0.0), obstacles=((6.0, 0.0),))
+    episode = fly(env, ModelPredictiveController(env), ahead)
+    assert episode["first_reach"] is not None and not episode["collided"]
+    assert episode["clearance"] > 0.1
+    env.close()
+
+
+HAND_MADE = {
+    # two discs 0.2 m apart: the gap between them is too narrow, so round the outside
+    "wall": Scenario("wall", (0.0, 0.0, 0.0), (11.0, 0.0), ((5.5, -1.7), (5.5, 1.7))),
+    # the goal behind, past an obstacle: turn round first
+    "behind": Scenario("behind", (0.0, 0.0, 0.0), (-9.0, 3.0), ((-4.5, 1.5),)),
+    # one obstacle each side of the line: weave between them
+    "slalom": Scenario("slalom", (0.0, 0.0, 0.0), (13.0, 0.0), ((4.0, 0.5), (9.0, -0.5))),
+    "paper": paper_scenario(),
+}
+
+
+@pytest.mark.parametrize("disturbance", [False, True], ids=["calm", "disturbed"])
+@pytest.mark.parametrize("name", HAND_MADE)
+def test_model_predictive_controller_reaches_the_goal_of_hand_made_scenarios(name, disturbance):
+    env = relative_env(disturbance=disturbance)
+    episode = fly(env, ModelPredictiveController(env), HAND_MADE[name])
+    assert episode["first_reach"] is not None and not episode["collided"], episode
+    env.close()
+
+
+def test_model_predictive_controller_flies_each_episode_like_a_fresh_one():
+    """It remembers echoes within an episode: a new episode (its history zero-padded) starts it
+    afresh, and asking twice about one observation changes nothing."""
+    env = relative_env()
+    used = ModelPredictiveController(env)
+    fly(env, used, HAND_MADE["slalom"])
+    after_another = fly(env, used, HAND_MADE["wall"])
+    fresh = fly(env, ModelPredictiveController(env), HAND_MADE["wall"])
+    assert after_another["actions"] == fresh["actions"]
+
+    obs, _ = env.reset(options={"scenario": HAND_MADE["wall"]})
+    controller = ModelPredictiveController(env)
+    for action in fresh["actions"][:20]:
+        assert controller.predict(obs) == controller.predict(obs) == action
+        obs = env.step(action)[0]
+    env.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("disturbance", [False, True], ids=["calm", "disturbed"])
+def test_model_predictive_controller_beats_the_rule_on_random_scenarios(disturbance):
+    """40 random scenarios (env seeds 0-39): measured 0.975 vs 0.35 calm and 0.95 vs 0.20
+    disturbed with the tuned defaults."""
+    env = relative_env(disturbance=disturbance)
+    seeds = range(40)
+    ours = success_rate(evaluate(env, ModelPredictiveController(env).predict, seeds))
+    rule = success_rate(evaluate(env, RuleBasedController(env).predict, seeds))
+    assert ours >= 0.8 and ours >= rule + 0.4, (ours, rule)
     env.close()
