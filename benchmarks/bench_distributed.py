@@ -1,23 +1,38 @@
 """Execution backends, measured side by side in one run: the same jobs on 1 and 2 workers, on
 the local process pool and on Ray (started on this machine, ``num_cpus`` = workers):
 
-1. an 8-trial sweep (``smoke`` base, 2 learning rates × 2 discount factors × 2 seeds, a small
-   episode budget; fresh output directories, so every trial trains) — ``run_sweep``, on Ray as a
-   Ray Tune grid;
+1. an 8-trial sweep (``smoke`` base, 2 learning rates × 2 discount factors × 2 seeds, 100
+   episodes per trial, so that the seconds each command costs to start are a small share;
+   fresh output directories, so every trial trains) — ``run_sweep``, on Ray as a Ray Tune grid;
 2. a 4000-episode closed-loop validation (held-out random scenarios, relative-mode committed
    policy exported to ONNX, disturbance on, figures off) — ``validate(backend=..., workers=...)``,
-   and the same in this one process for reference.
+   and the same in this one process for reference;
+3. the machine's ceiling for that work, no backend at all: the validation's stepping (policy,
+   observation, plants) for 2000 episodes in two independent processes at once, against one
+   process stepping them twice in a row. No backend can beat that ratio here.
 
-Each time includes what a user waits for: starting the workers, each importing what it needs and
-opening its own plants and session. Starting Ray (``ray.init``) is timed on its own and reported
-beside (it is paid once per command). Targets: ≥ 1.8× from 2 workers; Ray's overhead ≤ 10 % of
-the local pool's time. Results are checked identical across backends and worker counts.
-Run: `python benchmarks/bench_distributed.py` (about 5 minutes a round, 2 rounds).
+Each backend row gets a backend of its own, started just before it as the command would start
+it, and that start is timed on its own and reported beside: for Ray, ``ray.init`` (its worker
+processes are born there and finish booting in the row); for the local pool, a fresh
+forkserver that imports the command's preload (the training code for the sweep, torch
+included; the validator's code for the validation) and forks one worker. Inside each row's
+time is everything else a user waits for: starting the workers (forked from that forkserver,
+or Ray's), each importing what else it needs and opening its own plants and onnxruntime
+session, the tasks, Ray Tune's start, collecting the results; for the validation also drawing
+the 4000 scenarios in this process (its workers open their loops meanwhile) and the metrics.
+
+Targets: ≥ 1.8× from 2 workers; Ray's overhead ≤ 10 % of the local pool's time. Results are
+checked identical across backends and worker counts.
+Run: `python benchmarks/bench_distributed.py` (about 11 minutes on a quiet machine: 2
+interleaved rounds of every row; `--sweep-repeats 1` saves about 4). Other jobs on the machine
+make it slower and its ratios lower; on Linux a job in another session shares the cores by
+session (autogroup), not by process, so while one runs this run gets about one core.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import sys
 import tempfile
@@ -27,8 +42,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402
 
-# cdrloa is imported inside the functions: a worker process (spawn) imports this file again,
-# and should find it as light as the `cdrloa` command is.
+# cdrloa is imported inside the functions: a worker process (forkserver, spawn) imports this
+# file again, and should find it as light as the `cdrloa` command is.
 
 RUN = Path(__file__).resolve().parent.parent / "results" / "generalisation" / "seed0"
 SWEEP = """
@@ -39,6 +54,10 @@ episodes = {episodes}
 agent.lr = [1e-3, 5e-4]
 agent.gamma = [0.95, 0.9]
 """
+SCENARIOS = "random:{n}:5"
+
+
+# --- backends, started as the commands start them -----------------------------------------------
 
 
 def start_ray(workers: int) -> float:
@@ -59,6 +78,42 @@ def stop_ray() -> None:
     ray.shutdown()
 
 
+def start_local(preload: tuple[str, ...]) -> float:
+    """A fresh forkserver importing ``preload`` (as the first local backend of a fresh process
+    starts it), up and forking: the seconds until its first worker ran."""
+    from cdrloa.backend.local import LocalBackend
+
+    stop_forkserver()
+    t0 = time.perf_counter()
+    with LocalBackend(1, preload=preload) as backend:
+        backend.map(abs, [0])
+    return time.perf_counter() - t0
+
+
+def stop_forkserver() -> None:
+    """Ends this process's forkserver, so that the next local backend starts one with its own
+    preload (multiprocessing keeps one per process; ``_stop`` is what CPython's tests use)."""
+    from multiprocessing import forkserver
+
+    stop = getattr(forkserver._forkserver, "_stop", None)
+    if stop is None:  # pragma: no cover - another Python: the first preload stays
+        print("note: cannot restart the forkserver; local rows share the first one's preload")
+        return
+    stop()
+
+
+def start_backend(backend: str, workers: int, preload: tuple[str, ...]) -> float:
+    return start_ray(workers) if backend == "ray" else start_local(preload)
+
+
+def stop_backend(backend: str) -> None:
+    if backend == "ray":
+        stop_ray()
+
+
+# --- the jobs ------------------------------------------------------------------------------------
+
+
 def trial_files(out: Path) -> dict:
     runs = sorted((out / "trials").iterdir())
     return {r.name: (r / "metrics.csv").read_bytes() for r in runs}
@@ -74,14 +129,84 @@ def sweep_once(spec: Path, out: Path, backend: str, workers: int) -> tuple[float
     return seconds, trial_files(out)
 
 
-def validate_once(onnx: Path, fmu: Path, episodes: int, **backend) -> tuple[float, dict]:
+def validate_once(onnx: Path, fmu: Path, episodes: int, **backend) -> tuple[float, float, list]:
+    """(seconds, this process's CPU seconds, the runs' summaries)."""
     from cdrloa.validate.command import validate
 
+    t0, c0 = time.perf_counter(), time.process_time()
+    outcome = validate(policy=onnx, fmu=fmu, scenarios=SCENARIOS.format(n=episodes),
+                       disturbance="on", figures=False, **backend)  # fmt: skip
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return seconds, cpu, [r.summary for r in outcome.results]
+
+
+def drawing_seconds(episodes: int) -> float:
+    """Drawing the validation's scenarios, as ``validate`` does in this process."""
+    from cdrloa.validate.scenarios import parse_scenarios
+
     t0 = time.perf_counter()
-    outcome = validate(policy=onnx, fmu=fmu, scenarios=f"random:{episodes}:5", disturbance="on",
-                       figures=False, **backend)  # fmt: skip
+    parse_scenarios(SCENARIOS.format(n=episodes))
+    return time.perf_counter() - t0
+
+
+# --- the machine's ceiling -----------------------------------------------------------------------
+
+
+def _stepper(conn, onnx: str, fmu: str, episodes: int, rounds: int) -> None:
+    """A plain process (no backend): opens the validation's loop, steps ``episodes`` held-out
+    scenarios once untimed (plants up, caches warm), then on "go" ``rounds`` times, timed."""
+    from cdrloa.validate.closed_loop import Conditions, PolicyLoop
+    from cdrloa.validate.policies import onnx_policy
+    from cdrloa.validate.scenarios import random_set
+
+    loaded = onnx_policy(onnx)
+    loop = PolicyLoop(loaded.act, loaded.metadata, fmu, batch_size=128)
+    scenarios = random_set(episodes, seed=5)  # the first of the validation's scenarios
+    conditions = Conditions(disturbance_gain=1.0)
+    loop.run(scenarios[:128], conditions)
+    conn.send("ready")
+    conn.recv()
+    t0, c0 = time.perf_counter(), time.process_time()
+    for _ in range(rounds):
+        loop.run(scenarios, conditions)
+    conn.send((time.perf_counter() - t0, time.process_time() - c0))
+    loop.close()
+
+
+def stepping(onnx: Path, fmu: Path, episodes: int, processes: int) -> tuple[float, list]:
+    """Wall seconds from "go" until ``processes`` processes have each stepped ``episodes``
+    episodes (one process: twice, the same work as two), and each one's CPU seconds."""
+    from cdrloa.backend import THREAD_ENV
+
+    ctx = multiprocessing.get_context("spawn")
+    saved = dict(os.environ)
+    os.environ.update(THREAD_ENV)  # as a backend's workers have it
+    try:
+        pipes, procs = [], []
+        for _ in range(processes):
+            mine, theirs = ctx.Pipe()
+            rounds = 2 if processes == 1 else 1
+            proc = ctx.Process(target=_stepper, args=(theirs, str(onnx), str(fmu), episodes,
+                                                      rounds))  # fmt: skip
+            proc.start()
+            pipes.append(mine)
+            procs.append(proc)
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+    for pipe in pipes:
+        assert pipe.recv() == "ready"
+    t0 = time.perf_counter()
+    for pipe in pipes:
+        pipe.send("go")
+    done = [pipe.recv() for pipe in pipes]
     seconds = time.perf_counter() - t0
-    return seconds, [r.summary for r in outcome.results]
+    for proc in procs:
+        proc.join()
+    return seconds, [cpu for _, cpu in done]
+
+
+# --- the report ------------------------------------------------------------------------------
 
 
 def _all_times(times: dict) -> str:
@@ -95,55 +220,89 @@ def load() -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--episodes", type=int, default=60, help="training episodes per trial")
+    parser.add_argument("--episodes", type=int, default=100, help="training episodes per trial")
     parser.add_argument("--validation-episodes", type=int, default=4000)
-    parser.add_argument("--repeats", type=int, default=2, help="rounds; each row's best counts")
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=2,
+        help="rounds of the validation and ceiling rows; each row's best counts",
+    )
+    parser.add_argument("--sweep-repeats", type=int, default=2, help="rounds of the sweep rows")
     parser.add_argument("--no-write", action="store_true", help="print only")
     args = parser.parse_args()
+    from cdrloa.backend import TRAINING_PRELOAD
     from cdrloa.export import export
     from cdrloa.fmu_builder import ensure_fmu
+    from cdrloa.validate.command import WORKER_PRELOAD
 
+    preload = {"sweep": TRAINING_PRELOAD, "validation": WORKER_PRELOAD}
     fmu = ensure_fmu()
+    n = args.validation_episodes
+    half = n // 2
     times: dict[tuple[str, str, int], list[float]] = {}
-    ray_init: dict[int, list[float]] = {1: [], 2: []}
+    starts: dict[tuple[str, str, int], list[float]] = {}
+    parent_cpu: dict[tuple[str, int], list[float]] = {}
+    ceiling: dict[int, list[float]] = {1: [], 2: []}
+    ceiling_cpu: dict[int, list[float]] = {1: [], 2: []}
+    drawing: list[float] = []
     loads = [load()]
     with tempfile.TemporaryDirectory(prefix="cdrloa-bench-distributed-") as tmp:
         tmp = Path(tmp)
         spec = tmp / "bench.toml"
         spec.write_text(SWEEP.format(episodes=args.episodes))
         onnx = export(RUN, tmp / "export", c_code=False, fmu_versions=()).onnx_path
-        n = args.validation_episodes
         same_validation, same_sweep = True, True
         reference = sweep_reference = None
-        for repeat in range(args.repeats):  # rounds interleave the rows: load hits them alike
-            seconds, reference_now = validate_once(onnx, fmu, n)
-            times.setdefault(("validation", "one process", 1), []).append(seconds)
-            reference = reference or reference_now
+        rounds = {"sweep": args.sweep_repeats, "validation": args.repeats}
+        for repeat in range(max(rounds.values())):  # rows interleave: load hits them alike
+            jobs = [job for job, count in rounds.items() if repeat < count]
+            if repeat < args.repeats:
+                seconds, _, reference_now = validate_once(onnx, fmu, n)
+                times.setdefault(("validation", "one process", 1), []).append(seconds)
+                reference = reference or reference_now
+                drawing.append(drawing_seconds(n))
+                for processes in (1, 2):
+                    wall, cpus = stepping(onnx, fmu, half, processes)
+                    ceiling[processes].append(wall)
+                    ceiling_cpu[processes].append(sum(cpus))
+                print(f"round {repeat + 1}: validation, one process: {seconds:.1f} s; "
+                      f"stepping {2 * half} episodes alone {ceiling[1][-1]:.2f} s, {half} each in "
+                      f"two processes at once {ceiling[2][-1]:.2f} s", flush=True)  # fmt: skip
             for workers in (1, 2):
                 for backend in ("local", "ray"):
-                    if backend == "ray":
-                        ray_init[workers].append(start_ray(workers))
-                    try:
-                        out = tmp / f"sweep-{backend}-{workers}-{repeat}"
-                        seconds, files = sweep_once(spec, out, backend, workers)
-                        times.setdefault(("sweep", backend, workers), []).append(seconds)
-                        sweep_reference = sweep_reference or files
-                        same_sweep &= files == sweep_reference
-                        print(f"round {repeat + 1}: sweep, {backend}, {workers} worker(s): "
-                              f"{seconds:.1f} s", flush=True)  # fmt: skip
-                        seconds, summaries = validate_once(onnx, fmu, n, backend=backend,
-                                                           workers=workers)  # fmt: skip
-                        times.setdefault(("validation", backend, workers), []).append(seconds)
-                        same_validation &= summaries == reference
-                        print(f"round {repeat + 1}: validation, {backend}, {workers} worker(s): "
-                              f"{seconds:.1f} s", flush=True)  # fmt: skip
-                    finally:
-                        if backend == "ray":
-                            stop_ray()
+                    for job in jobs:
+                        key = (job, backend, workers)
+                        starts.setdefault(key, []).append(
+                            start_backend(backend, workers, preload[job])
+                        )
+                        try:
+                            if job == "sweep":
+                                out = tmp / f"sweep-{backend}-{workers}-{repeat}"
+                                seconds, files = sweep_once(spec, out, backend, workers)
+                                sweep_reference = sweep_reference or files
+                                same_sweep &= files == sweep_reference
+                            else:
+                                seconds, cpu, summaries = validate_once(
+                                    onnx, fmu, n, backend=backend, workers=workers
+                                )
+                                same_validation &= summaries == reference
+                                parent_cpu.setdefault((backend, workers), []).append(cpu)
+                        finally:
+                            stop_backend(backend)
+                        times.setdefault(key, []).append(seconds)
+                        print(
+                            f"round {repeat + 1}: {job}, {backend}, {workers} worker(s): "
+                            f"{seconds:.1f} s (start {starts[key][-1]:.1f} s)",
+                            flush=True,
+                        )
                     loads.append(load())
+        stop_forkserver()
     rows = {k: min(v) for k, v in times.items()}  # best of the rounds
+    start = {k: min(v) for k, v in starts.items()}
     serial = rows[("validation", "one process", 1)]
-    init = {w: min(v) for w, v in ray_init.items()}
+    alone, together = min(ceiling[1]), min(ceiling[2])
+    draw = min(drawing)
 
     def ratio(job: str, backend: str) -> float:
         return rows[(job, backend, 1)] / rows[(job, backend, 2)]
@@ -154,6 +313,10 @@ def main() -> None:
     def overhead(job: str, workers: int) -> float:
         return rows[(job, "ray", workers)] / rows[(job, "local", workers)] - 1
 
+    # the validation's serial part: what this process does before the chunks and after them
+    work_one = rows[("validation", "local", 1)]
+    parent = " and ".join(f"{min(parent_cpu[(b, 1)]):.2f} / {min(parent_cpu[(b, 2)]):.2f} s {b}"
+                          for b in ("local", "ray"))  # fmt: skip
     lines = [
         "## Execution backends: local pool vs Ray, 1 vs 2 workers "
         "(`python benchmarks/bench_distributed.py`)",
@@ -162,38 +325,63 @@ def main() -> None:
         "episodes each, fresh output directories) with `run_sweep`, on Ray a Ray Tune grid. "
         f"Validation: {n} episodes (`random:{n}:5`, relative-mode committed policy as ONNX, "
         "disturbance on, figures off) with `validate(backend=..., workers=...)`, chunks of whole "
-        "128-lane batches. Times include starting the workers (each imports what it needs and "
-        "opens its own plants and onnxruntime session); Ray was started (`ray.init`, "
-        "`num_cpus` = workers) before each Ray row and that is in its own column. One run, side "
-        f"by side: {args.repeats} rounds of every row, interleaved; the best of each row counts "
-        "(other processes share the 2 cores at times; all times: "
-        f"{_all_times(times)}). Load average (1/5/15 min) at the start and after each pair of "
-        f"rows: {', '.join(loads)}.",
+        "128-lane batches. Each backend row has a backend of its own, started just before it "
+        "and timed apart (start column): Ray = `ray.init` (`num_cpus` = workers); local = a "
+        "fresh forkserver importing the command's preload (sweep: the training code with torch; "
+        "validation: the validator's code) and forking one worker, what a fresh process's first "
+        "local backend does. A row's time is the rest of what a user waits for: the workers "
+        "starting (forked, or Ray's booting), importing the rest and opening their plants and "
+        "onnxruntime session, Ray Tune starting, the tasks, the results coming back; for the "
+        f"validation also drawing the {n} scenarios here (while the workers open their loops) "
+        "and the metrics. "
+        f"Ceiling: the validation's stepping for {half} episodes in two independent processes at "
+        f"once against one process stepping them twice ({2 * half} episodes), no backend, "
+        "processes up and plants open before the clock. One run, side by side: "
+        f"{args.sweep_repeats} round(s) of the sweep rows, {args.repeats} of the others, "
+        "interleaved; the best of each row counts (other processes share the 2 cores at times; "
+        f"all times: {_all_times(times)}; ceiling {' / '.join(f'{s:.2f}' for s in ceiling[1])} "
+        f"alone, {' / '.join(f'{s:.2f}' for s in ceiling[2])} two at once). Load average "
+        f"(1/5/15 min) at the start and after each pair of rows: {', '.join(loads)}.",
         "",
         "| job | backend | 1 worker s | 2 workers s | speed-up from 2 workers "
-        "| Ray start s (1 / 2) |",
+        "| backend start s (1 / 2 workers) |",
         "|---|---|---|---|---|---|",
     ]
     for job in ("sweep", "validation"):
         for backend in ("local", "ray"):
-            start = f"{init[1]:.1f} / {init[2]:.1f}" if backend == "ray" else "–"
+            begun = f"{start[(job, backend, 1)]:.1f} / {start[(job, backend, 2)]:.1f}"
             lines.append(
                 f"| {job} | {backend} | {rows[(job, backend, 1)]:.1f} | "
-                f"{rows[(job, backend, 2)]:.1f} | **{ratio(job, backend):.2f}×** | {start} |"
+                f"{rows[(job, backend, 2)]:.1f} | **{ratio(job, backend):.2f}×** | {begun} |"
             )
     lines += [
         f"| validation | one process (no backend) | {serial:.1f} | – | – | – |",
+        f"| validation's stepping, {2 * half} episodes | 1 vs 2 independent processes (no "
+        f"backend): the machine's ceiling | {alone:.2f} | {together:.2f} | "
+        f"**{alone / together:.2f}×** | – |",
         "",
         f"Speed-up from 2 workers (target ≥ 1.8×): sweep {ratio('sweep', 'local'):.2f}× local, "
         f"{ratio('sweep', 'ray'):.2f}× Ray; validation {ratio('validation', 'local'):.2f}× local, "
-        f"{ratio('validation', 'ray'):.2f}× Ray. Ray's overhead over the local pool (target "
-        f"≤ 10 %, Ray start not included): sweep {100 * overhead('sweep', 1):+.0f} % (1 worker), "
+        f"{ratio('validation', 'ray'):.2f}× Ray; this machine's ceiling for the validation's "
+        f"work {alone / together:.2f}× (CPU seconds of the stepping: "
+        f"{min(ceiling_cpu[1]):.2f} alone, {min(ceiling_cpu[2]):.2f} in two processes). The "
+        f"validation is bounded below that by what this process does itself, before the chunks "
+        f"and after them: drawing the {n} scenarios ({draw:.2f} s, one stream, so not split; "
+        "the workers start and open their loops meanwhile) and the metrics; its CPU time in "
+        f"the validation rows (1 / 2 workers) is {parent} (Ray's includes its driver's "
+        f"threads); while it waits it sleeps. With at least "
+        f"{draw:.2f} s of the {work_one:.1f} s on 1 worker serial, 2 workers can give at most "
+        f"{work_one / (draw + (work_one - draw) / 2):.2f}× at a ceiling of 2×, "
+        f"{work_one / (draw + (work_one - draw) * together / alone):.2f}× at this machine's. "
+        f"Ray's overhead over the local pool (target ≤ 10 %, backend starts not included): "
+        f"sweep {100 * overhead('sweep', 1):+.0f} % (1 worker), "
         f"{100 * overhead('sweep', 2):+.0f} % (2 workers); validation "
         f"{100 * overhead('validation', 1):+.0f} % / {100 * overhead('validation', 2):+.0f} %; "
         f"in seconds {extra('sweep', 1):+.1f} / {extra('sweep', 2):+.1f} and "
         f"{extra('validation', 1):+.1f} / {extra('validation', 2):+.1f}: about constant per "
-        "command (Ray's fresh worker processes import torch / onnxruntime and cdrloa again, Tune "
-        "starts and schedules), so it shrinks as a share with longer jobs. "
+        "command (Ray Tune starts and then fresh worker processes for its trials, which import "
+        "torch and cdrloa; the local pool's workers fork from a forkserver that has), so it "
+        "shrinks as a share with longer jobs. "
         f"Identical results: sweep trials' metrics.csv across backends and worker counts "
         f"{same_sweep}; validation summaries equal to the one-process run {same_validation}.",
     ]

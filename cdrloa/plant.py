@@ -1,4 +1,6 @@
-"""The vessel FMU as a plant: extract once, instantiate once, ``reset()`` between episodes.
+"""The vessel FMU as a plant: instantiate once, ``reset()`` between episodes. The plants of one
+FMU file in a process share its extraction and loaded library (``cdrloa.fmu``), each with
+instance memory of its own, so a batch of 128 plants opens in a few tens of milliseconds.
 
 ``Plant`` is the vessel-specific part over the generic ``cdrloa.fmu.FMU``: it knows the state
 ``x, y, psi, u, v, r`` and the inputs ``tau_u, tau_r``, and keeps one port for each, so

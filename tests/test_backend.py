@@ -6,15 +6,26 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cdrloa.backend import BackendError, LocalBackend, WorkerDied, make_backend, worker_info
 from cdrloa.export import export
-from cdrloa.validate.command import chunk_size, validate
+from cdrloa.validate.command import (
+    WORKER_PRELOAD,
+    chunk_size,
+    chunks,
+    pack,
+    unpack,
+    validate,
+)
 
 REPO = Path(__file__).resolve().parent.parent
 RELATIVE_RUN = REPO / "results" / "generalisation" / "seed0"
@@ -94,6 +105,39 @@ def test_unpicklable_work_and_bad_backends_are_refused():
         make_backend("dask")
     with pytest.raises(BackendError, match="positive integer"):
         make_backend("local", 0)
+    for bad in ("cdrloa.train", ["cdrloa..train"], [3]):
+        with pytest.raises(BackendError, match=r"preload = .* must be a sequence of module names"):
+            make_backend("local", 1, preload=bad)
+
+
+PRELOAD_PROBE = """
+import json, sys
+from cdrloa.backend import make_backend, worker_info
+asked, other = "cdrloa.validate.closed_loop", "cdrloa.train"
+with make_backend(sys.argv[1], 1, preload=("cdrloa.backend.local", asked)) as backend:
+    print(json.dumps(backend.map(worker_info, [False], [(asked, other)])[0]["loaded"]))
+"""
+
+
+def test_local_workers_import_the_preload_asked_for_before_their_first_task(tmp_path):
+    """In a fresh process (its forkserver is started by this backend): the validator's modules
+    are there before the first task, torch (the training preload) is not."""
+    done = subprocess.run([sys.executable, "-c", PRELOAD_PROBE, "local"], capture_output=True,
+                          text=True, cwd=tmp_path, timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert json.loads(done.stdout.strip().splitlines()[-1]) == ["cdrloa.validate.closed_loop"]
+
+
+def test_the_validators_preload_starts_no_thread_and_loads_neither_torch_nor_onnxruntime():
+    """What the forkserver imports must be safe to fork from: no thread (onnxruntime starts
+    one at import), and light (no torch)."""
+    code = ("import os, sys\n" + "".join(f"import {m}\n" for m in WORKER_PRELOAD)
+            + "print(len(os.listdir('/proc/self/task')), 'torch' in sys.modules, "
+              "'onnxruntime' in sys.modules)")  # fmt: skip
+    env = {**os.environ, **ONE_THREAD}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                          check=True)  # fmt: skip
+    assert done.stdout.split() == ["1", "False", "False"]
 
 
 # --- Ray against the local pool ---------------------------------------------------------------
@@ -108,6 +152,33 @@ def test_ray_gives_the_local_results_with_the_same_thread_hygiene(ray_started, l
         for info in ray_backend.map(worker_info, [True, True]):
             assert info["env"] == ONE_THREAD and info["torch_threads"] == 1
     assert ray_started.is_initialized()  # someone else's Ray is left running
+
+
+def _square_trial(item: tuple[int, str]) -> dict:
+    x, marker = item
+    with open(marker, "a") as f:  # one line per run of this trial
+        f.write(f"{x}\n")
+    return {"square": x * x}
+
+
+@pytest.mark.slow
+def test_tune_map_runs_the_grid_once_and_logs_csv_and_json_not_tensorboard(ray_started, tmp_path):
+    """Tune's TensorBoardX logger is off (it imported torch into the driver, ~1.6 s before the
+    first trial); what Tune reads back (CSV, JSON) is still written, and a rerun restores."""
+    items = [(x, str(tmp_path / f"ran{x}")) for x in range(3)]
+    names = [f"t{x}" for x in range(3)]
+    with make_backend("ray", 2) as backend:
+        first = backend.tune_map(_square_trial, items, storage_path=tmp_path / "tune",
+                                 trial_names=names)  # fmt: skip
+        again = backend.tune_map(_square_trial, items, storage_path=tmp_path / "tune",
+                                 trial_names=names)  # fmt: skip
+    assert [r["square"] for r in first] == [0, 1, 4] == [r["square"] for r in again]
+    assert [(tmp_path / f"ran{x}").read_text() for x in range(3)] == ["0\n", "1\n", "2\n"]
+    (grid,) = (tmp_path / "tune").glob("grid-*")
+    for name in names:
+        trial = grid / name
+        assert (trial / "progress.csv").is_file() and (trial / "result.json").is_file(), name
+        assert not list(trial.glob("events.out.tfevents*")), name
 
 
 def _run_files(run: Path) -> dict[str, object]:
@@ -144,6 +215,65 @@ def test_chunks_are_whole_batches():
     assert chunk_size(4000, 2, 128, None) == 512
     assert chunk_size(100, 2, 128, None) == 128
     assert chunk_size(100, 2, 16, 20) == 32
+    # 4000 episodes = 31.25 batches on 2 workers: 7 chunks of 4 batches and one of 3.25, so
+    # the workers get 16 and 15.25 batches, as even as whole batches can be
+    pieces = chunks([("nominal", "nominal", list(range(4000)), None)], 512)
+    assert [len(p[2]) for p in pieces] == [512] * 7 + [416]
+    assert all(p[1] % 128 == 0 for p in pieces) and sum(len(p[2]) for p in pieces) == 4000
+
+
+def test_packed_traces_come_back_field_for_field():
+    from cdrloa.validate.trace import EpisodeTrace
+
+    rng = np.random.default_rng(0)
+
+    def trace(steps: int, order: str = "gauss-seidel") -> EpisodeTrace:
+        n = steps + 1
+        return EpisodeTrace(rng.normal(size=(n, 6)), rng.integers(0, 9, steps),
+                            rng.normal(size=(steps, 2)), rng.random(n) < 0.5, rng.random(n) < 0.5,
+                            rng.random(n), rng.random(n), order)  # fmt: skip
+
+    same = [trace(5), trace(5, "jacobi"), trace(5)]
+    packed = pack(same)
+    assert not isinstance(packed, list)
+    back = unpack(pickle.loads(pickle.dumps(packed)))
+    assert len(back) == 3 and [t.order for t in back] == ["gauss-seidel", "jacobi", "gauss-seidel"]
+    for a, b in zip(back, same, strict=True):
+        for name in ("states", "actions", "taus", "collided", "reached", "min_clearance",
+                     "distance_to_goal"):  # fmt: skip
+            x, y = getattr(a, name), getattr(b, name)
+            assert x.dtype == y.dtype and np.array_equal(x, y), name
+    mixed = [trace(5), trace(3)]  # an episode that ended early: sent as it is
+    assert pack(mixed) is mixed and unpack(mixed) is mixed and pack([]) == []
+
+
+def test_local_workers_close_their_plants_and_leave_no_extraction_behind(relative_onnx,
+                                                                         vessel_fmu):  # fmt: skip
+    import tempfile
+
+    with LocalBackend(2) as backend:
+        outcome = validate(policy=relative_onnx, fmu=vessel_fmu, scenarios="random:40:3",
+                           figures=False, backend=backend, chunk_episodes=16,
+                           batch_size=16)  # fmt: skip
+        assert len(outcome.results[0].episodes) == 40 and len(backend.pids) == 2
+        during = [list(Path(tempfile.gettempdir()).glob(f"cdrloa-fmu-{pid}-*"))
+                  for pid in backend.pids]  # fmt: skip
+    assert [len(d) for d in during] == [1, 1]  # one extraction per worker for its 16 plants
+    assert not any(d.exists() for dirs in during for d in dirs)
+
+
+def test_bad_scenarios_and_families_are_refused_before_a_worker_starts(relative_onnx, vessel_fmu):
+    from cdrloa.scenario import ScenarioError
+
+    common = dict(policy=relative_onnx, fmu=vessel_fmu, figures=False)
+    with LocalBackend(2) as backend:
+        with pytest.raises(ScenarioError, match="N must be in 1..1e6"):
+            validate(scenarios="random:0:1", backend=backend, **common)
+        with pytest.raises(ScenarioError, match="expected random:N"):
+            validate(scenarios="random:many", backend=backend, **common)
+        with pytest.raises(ValueError, match=r"unknown families \['wind'\]"):
+            validate(scenarios="random:4:1", families=("wind",), backend=backend, **common)
+        assert backend.pids == []
 
 
 @pytest.mark.slow

@@ -297,7 +297,8 @@ def dead_pid() -> int:
 
 
 @pytest.mark.skipif(os.name != "posix", reason="stale-directory cleanup is POSIX only")
-def test_stale_extraction_dirs_of_dead_processes_are_removed(vessel_fmu):
+def test_stale_extraction_dirs_of_dead_processes_are_removed(vessel_fmu, tmp_path):
+    copy = shutil.copy(vessel_fmu, tmp_path / "Vessel.fmu")  # a file no open instance shares
     tmp = Path(tempfile.gettempdir())
     stale = tmp / f"cdrloa-fmu-{dead_pid()}-test"
     alive = tmp / f"cdrloa-fmu-{os.getppid()}-test"  # our parent is alive
@@ -306,10 +307,163 @@ def test_stale_extraction_dirs_of_dead_processes_are_removed(vessel_fmu):
         for d in (stale, alive, unrelated):
             (d / "binaries").mkdir(parents=True)
             (d / "binaries" / "lib.so").write_bytes(b"x")
-        with FMU(vessel_fmu):
+        with FMU(copy):  # opening a new extraction cleans up
             assert not stale.exists()
         assert alive.exists() and unrelated.exists()
         assert stale not in remove_stale_extractions()
     finally:
         for d in (stale, alive, unrelated):
             shutil.rmtree(d, ignore_errors=True)
+
+
+# --- one extraction shared by the instances of a file --------------------------------------------
+
+
+def stepped(fmu: FMU, scale: float, steps: int = 40) -> np.ndarray:
+    inputs, outputs = fmu.port(INPUTS), fmu.port(OUTPUTS)
+    rows = []
+    for tau in THRUSTS[:steps] * scale:
+        inputs.values[:] = tau
+        fmu.set(inputs)
+        fmu.do_step(0.25)
+        rows.append(fmu.get(outputs).copy())
+    return np.array(rows)
+
+
+def test_instances_of_one_file_share_one_extraction_with_states_of_their_own(any_fmu):
+    before = own_extraction_dirs()
+    fmus = [FMU(any_fmu, instance_name=f"lane{k}") for k in range(32)]
+    try:
+        (shared,) = own_extraction_dirs() - before
+        for k, fmu in enumerate(fmus):
+            fmu.reset({"x": float(k)})
+        rows = {k: [] for k in range(len(fmus))}
+        for i in range(20):  # interleaved: one instance's step must not move another
+            for k, fmu in enumerate(fmus):
+                inputs, outputs = fmu.port(INPUTS), fmu.port(OUTPUTS)
+                inputs.values[:] = THRUSTS[i] * (1 + 0.05 * k)
+                fmu.set(inputs)
+                fmu.do_step(0.25)
+                rows[k].append(fmu.get(outputs).copy())
+        for k in (0, 7, 31):
+            fmus[k].reset({"x": float(k)})
+            np.testing.assert_array_equal(stepped(fmus[k], 1 + 0.05 * k, 20), np.array(rows[k]))
+        assert len({rows[k][-1][0] for k in rows}) == len(fmus)
+    finally:
+        for fmu in fmus:
+            fmu.close()
+    assert not shared.exists()
+
+
+def test_instances_close_in_any_order_and_the_last_removes_the_extraction(any_fmu):
+    before = own_extraction_dirs()
+    first, middle, last = (FMU(any_fmu, instance_name=n) for n in ("first", "middle", "last"))
+    (shared,) = own_extraction_dirs() - before
+    expected = None
+    with FMU(any_fmu) as alone:
+        alone.reset()
+        expected = stepped(alone, 1.0)
+    first.close()  # the instance whose library binding the others use goes first
+    assert shared.exists()
+    later = FMU(any_fmu, instance_name="later")  # joins the open extraction
+    assert own_extraction_dirs() - before == {shared}
+    for fmu in (middle, later, last):
+        fmu.reset()
+        np.testing.assert_array_equal(stepped(fmu, 1.0), expected)
+    middle.close()
+    last.close()
+    assert shared.exists() and not later.closed
+    later.close()
+    assert not shared.exists() and own_extraction_dirs() == before
+    with FMU(any_fmu) as again:  # a fresh extraction after the last one went
+        again.reset()
+        np.testing.assert_array_equal(stepped(again, 1.0), expected)
+    assert own_extraction_dirs() == before
+
+
+def test_a_changed_file_gets_an_extraction_of_its_own(vessel_fmu, tmp_path):
+    path = tmp_path / "Vessel.fmu"
+    shutil.copy(vessel_fmu, path)
+    before = own_extraction_dirs()
+    old = FMU(path, instance_name="old")
+    (old_dir,) = own_extraction_dirs() - before
+    rewrite(vessel_fmu, tmp_path / "rebuilt.fmu")  # the same content, a new file
+    os.replace(tmp_path / "rebuilt.fmu", path)
+    with FMU(path, instance_name="new"):
+        assert len(own_extraction_dirs() - before) == 2
+    assert old_dir.exists()
+    old.reset()
+    old.do_step(0.1)
+    old.close()
+    assert own_extraction_dirs() == before
+
+
+def test_an_fmu_instantiable_once_per_process_gets_an_extraction_per_instance(vessel_fmu, tmp_path):
+    path = tmp_path / "Once.fmu"
+    with zipfile.ZipFile(vessel_fmu) as zin, zipfile.ZipFile(path, "w") as zout:
+        for item in zin.infolist():
+            data = zin.read(item.filename)
+            if item.filename == "modelDescription.xml":
+                data = data.replace(b'canBeInstantiatedOnlyOncePerProcess="false"',
+                                    b'canBeInstantiatedOnlyOncePerProcess="true"')  # fmt: skip
+                assert b'canBeInstantiatedOnlyOncePerProcess="true"' in data
+            zout.writestr(item, data)
+    before = own_extraction_dirs()
+    a, b = FMU(path, instance_name="a"), FMU(path, instance_name="b")
+    dirs = own_extraction_dirs() - before
+    assert len(dirs) == 2
+    a.close()
+    assert len(own_extraction_dirs() - before) == 1
+    b.reset()
+    b.do_step(0.1)
+    b.close()
+    assert own_extraction_dirs() == before
+
+
+def test_instances_made_by_several_threads_at_once_share_one_extraction(vessel_fmu):
+    from concurrent.futures import ThreadPoolExecutor
+
+    before, cwd = own_extraction_dirs(), os.getcwd()
+    with ThreadPoolExecutor(4) as pool:
+        fmus = list(pool.map(lambda k: FMU(vessel_fmu, instance_name=f"t{k}"), range(24)))
+    try:
+        # fmpy changes the (process-wide) working directory while it loads a library
+        assert os.getcwd() == cwd
+        assert len(own_extraction_dirs() - before) == 1
+        for fmu in fmus:
+            fmu.reset()
+        results = {stepped(fmu, 1.0, 10)[-1].tobytes() for fmu in fmus}
+        assert len(results) == 1
+    finally:
+        with ThreadPoolExecutor(4) as pool:
+            list(pool.map(FMU.close, fmus))
+    assert own_extraction_dirs() == before
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
+def test_a_forked_child_neither_removes_nor_reuses_its_parents_extraction(vessel_fmu):
+    before = own_extraction_dirs()
+    parent = FMU(vessel_fmu, instance_name="parent")
+    (parent_dir,) = own_extraction_dirs() - before
+    pid = os.fork()
+    if pid == 0:  # the child: its own extraction, and closing the inherited copy keeps the dir
+        code = 1
+        try:
+            with FMU(vessel_fmu, instance_name="child") as child:
+                mine = set(Path(tempfile.gettempdir()).glob(f"cdrloa-fmu-{os.getpid()}-*"))
+                child.reset()
+                child.do_step(0.1)
+            parent.close()
+            gone = not any(d.exists() for d in mine)
+            code = 0 if len(mine) == 1 and gone and parent_dir.exists() else 1
+        finally:
+            os._exit(code)
+    _, status = os.waitpid(pid, 0)
+    try:
+        assert os.waitstatus_to_exitcode(status) == 0
+        assert parent_dir.exists()
+        parent.reset()
+        parent.do_step(0.1)
+    finally:
+        parent.close()
+    assert not parent_dir.exists()

@@ -24,10 +24,11 @@ one thread without spinning (``cdrloa.onnx_policy.session_options``). N workers 
 
 from __future__ import annotations
 
+import atexit
 import os
 import sys
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Future
 from typing import Any
 
@@ -41,6 +42,10 @@ THREAD_ENV = {
     "OPENBLAS_NUM_THREADS": "1",
     "CDRLOA_TORCH_THREADS": "1",
 }
+
+
+# what the workers of the training commands (reproduce, sweep) import before their first task
+TRAINING_PRELOAD = ("cdrloa.backend.local", "cdrloa.train")
 
 
 class BackendError(ValueError):
@@ -62,15 +67,40 @@ def worker_setup() -> None:
         configure_torch_threads(1)
 
 
-def worker_info(load_torch: bool = False) -> dict:
-    """Where a task runs: pid, host, the thread environment and (if loaded) torch's thread
-    counts. ``backend.map(worker_info, ...)`` shows what the workers see."""
+_WORKER_EXIT: list[Callable[[], None]] = []
+
+
+def at_worker_exit(fn: Callable[[], None]) -> None:
+    """Call ``fn()`` when this local worker process stops (closing what tasks kept open, such
+    as the validator's plants and their extraction directory); once, however often it is
+    registered. Outside a local worker: at interpreter exit (``atexit``) instead."""
+    if fn not in _WORKER_EXIT:
+        _WORKER_EXIT.append(fn)
+        atexit.register(fn)
+
+
+def run_worker_exit() -> None:
+    """The ``at_worker_exit`` functions, last registered first; each failure is ignored."""
+    while _WORKER_EXIT:
+        fn = _WORKER_EXIT.pop()
+        atexit.unregister(fn)
+        try:
+            fn()
+        except Exception:  # noqa: BLE001 - a worker that stops must not fail on cleanup
+            pass
+
+
+def worker_info(load_torch: bool = False, modules: Sequence[str] = ()) -> dict:
+    """Where a task runs: pid, host, the thread environment, which of ``modules`` were
+    imported before this task, and (if loaded) torch's thread counts. ``backend.map(worker_info,
+    ...)`` shows what the workers see."""
     import socket
 
     info: dict[str, Any] = {
         "pid": os.getpid(),
         "host": socket.gethostname(),
         "env": {k: os.environ.get(k) for k in THREAD_ENV},
+        "loaded": [m for m in modules if m in sys.modules],
     }
     if load_torch:
         import torch  # noqa: F401
@@ -168,22 +198,41 @@ def make_backend(
     workers: int | None = None,
     *,
     max_retries: int = DEFAULT_MAX_RETRIES,
+    preload: Sequence[str] | None = None,
 ) -> Backend:
     """``local`` (``workers`` processes, default one per core) or ``ray`` (``workers`` tasks at
     once, default: the cluster's CPUs; a locally started Ray gets ``workers`` CPUs). A
-    ``Backend`` is returned as it is."""
+    ``Backend`` is returned as it is.
+
+    ``preload`` (local only): the modules the tasks will need, imported once by the local
+    pool's forkserver before it forks the first worker (default ``TRAINING_PRELOAD``; see
+    ``LocalBackend``). Ray's workers import them with their first task: preloading them at
+    worker start (a ``worker_process_setup_hook``) made neither a validation nor a sweep on
+    Ray faster here (Ray Tune starts fresh worker processes for its trials after that)."""
     if isinstance(name, Backend):
         return name
     check_workers(workers)
+    preload = check_preload(preload)
     if name == "local":
         from .local import LocalBackend
 
-        return LocalBackend(workers, max_retries=max_retries)
+        return LocalBackend(workers, max_retries=max_retries, preload=preload)
     if name == "ray":
         from .ray_backend import RayBackend
 
         return RayBackend(workers, max_retries=max_retries)
     raise BackendError(f"--backend {name!r} must be one of {', '.join(BACKENDS)}")
+
+
+def check_preload(preload: Sequence[str] | None) -> tuple[str, ...]:
+    """``preload`` as a tuple of module names (default ``TRAINING_PRELOAD``)."""
+    if preload is None:
+        return TRAINING_PRELOAD
+    if isinstance(preload, str) or not all(
+        isinstance(m, str) and m and all(p.isidentifier() for p in m.split(".")) for m in preload
+    ):
+        raise BackendError(f"preload = {preload!r} must be a sequence of module names")
+    return tuple(preload)
 
 
 def __getattr__(name: str):  # LocalBackend, RayBackend without importing them up front
@@ -201,11 +250,13 @@ def __getattr__(name: str):  # LocalBackend, RayBackend without importing them u
 __all__ = [
     "BACKENDS",
     "THREAD_ENV",
+    "TRAINING_PRELOAD",
     "Backend",
     "BackendError",
     "LocalBackend",
     "RayBackend",
     "WorkerDied",
+    "at_worker_exit",
     "default_workers",
     "make_backend",
     "worker_info",

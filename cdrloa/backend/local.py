@@ -9,13 +9,25 @@ keep running.
 Workers are started lazily, up to ``workers`` of them, with ``THREAD_ENV`` in their
 environment, and each serves task after task (so per-process caches, such as the validator's
 plants and onnxruntime session, are kept between tasks). They are forked from multiprocessing's
-*forkserver*: a clean process started once (from this one, with ``THREAD_ENV``) that has
-imported only ``PRELOAD`` (the training code: torch and gymnasium, which start no threads; not
-onnxruntime, which does), so a worker inherits no FMU instance, session, lock or thread of the
-caller and starts in milliseconds instead of importing torch again (~2 s). ``start_method =
-"spawn"``: a fresh interpreter per worker instead. Either way a worker imports the caller's
-``__main__`` file again (multiprocessing's rule): the ``cdrloa`` command's is light; a script that
-imports torch at its top makes every worker pay for it, so import inside functions there.
+*forkserver*: a clean process started once per process (from this one, with ``THREAD_ENV``, by
+the first backend that starts a worker) that has imported only the ``preload`` modules of that
+backend (default ``TRAINING_PRELOAD``, the training code: torch and gymnasium, which start no
+threads; ``cdrloa validate`` asks for the validator's code only, a few tenths of a second
+instead of 1-2 s; never onnxruntime, which starts a thread at import that a fork would not
+copy), so a worker inherits no FMU instance, session, lock or thread of the caller and starts
+in milliseconds instead of importing torch again (~2 s). The forkserver keeps its preload for
+the life of this process: a later backend asking for other modules gets workers that import
+them with their first task. The first worker of this process waits for the preload (in the
+pool's dispatcher thread: the caller goes on meanwhile).
+``start_method = "spawn"``: a fresh interpreter per worker instead. Either way a worker imports
+the caller's ``__main__`` file again (multiprocessing's rule): the ``cdrloa`` command's is light;
+a script that imports torch at its top makes every worker pay for it, so import inside
+functions there.
+
+The caller's thread blocks while the workers run (``map`` waits on the futures; the pool's
+dispatcher thread sleeps in ``multiprocessing.connection.wait``), so on a machine with as many
+cores as workers the caller takes no core from them. A worker that reports a result gets its
+next task before the result is unpickled here.
 """
 
 from __future__ import annotations
@@ -29,21 +41,38 @@ import threading
 import traceback
 import weakref
 from collections import deque
+from collections.abc import Sequence
 from concurrent.futures import CancelledError, Future
 from multiprocessing import connection
 from typing import Any
 
-from . import DEFAULT_MAX_RETRIES, THREAD_ENV, Backend, BackendError, WorkerDied, default_workers
+from . import (
+    DEFAULT_MAX_RETRIES,
+    THREAD_ENV,
+    Backend,
+    BackendError,
+    WorkerDied,
+    check_preload,
+    default_workers,
+)
+from . import run_worker_exit as _run_worker_exit
 from . import worker_setup as _worker_setup
 
-PRELOAD = ("cdrloa.backend.local", "cdrloa.train")  # imported once by the forkserver
 _ENV_LOCK = threading.Lock()
 _LIVE: weakref.WeakSet = weakref.WeakSet()  # backends to stop at interpreter exit
 
 
 def _worker_main(conn) -> None:
-    """A worker: run pickled calls from the pipe until it closes or says stop (b"")."""
+    """A worker: run pickled calls from the pipe until it closes or says stop (b""), then the
+    ``at_worker_exit`` functions (a multiprocessing child ends without running ``atexit``)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is for the parent: it stops the pool
+    try:
+        _serve(conn)
+    finally:
+        _run_worker_exit()
+
+
+def _serve(conn) -> None:
     while True:
         try:
             data = conn.recv_bytes()
@@ -125,6 +154,7 @@ class LocalBackend(Backend):
         *,
         max_retries: int = DEFAULT_MAX_RETRIES,
         start_method: str | None = None,
+        preload: Sequence[str] | None = None,
     ):
         if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
                                     or workers < 1):  # fmt: skip
@@ -137,8 +167,9 @@ class LocalBackend(Backend):
             methods = multiprocessing.get_all_start_methods()
             start_method = "forkserver" if "forkserver" in methods else "spawn"
         self._ctx = multiprocessing.get_context(start_method)
+        self.preload = check_preload(preload)
         if start_method == "forkserver":
-            self._ctx.set_forkserver_preload(list(PRELOAD))  # no effect once the server runs
+            self._ctx.set_forkserver_preload(list(self.preload))  # no effect once it runs
         self._lock = threading.Lock()
         self._pending: deque[_Task] = deque()
         self._pool: list[_Worker] = []
@@ -224,6 +255,8 @@ class LocalBackend(Backend):
                     os.read(self._wake_r, 4096)
                 with self._lock:
                     for w in list(self._pool):
+                        if w not in self._pool:  # reaped meanwhile (by _assign)
+                            continue
                         if w.conn in ready:
                             self._receive(w)
                         elif w.process.sentinel in ready:
@@ -255,11 +288,13 @@ class LocalBackend(Backend):
             idle.task = task
 
     def _receive(self, w: _Worker) -> None:
-        if not self._take_result(w):
+        if not self._take_result(w, assign_first=True):
             self._reap(w)
 
-    def _take_result(self, w: _Worker) -> bool:
-        """Settle ``w``'s task from its pipe; False if the pipe is closed (``w`` died)."""
+    def _take_result(self, w: _Worker, assign_first: bool = False) -> bool:
+        """Settle ``w``'s task from its pipe; False if the pipe is closed (``w`` died).
+        ``assign_first``: ``w`` (now idle) gets the next pending task before the result is
+        unpickled, so it does not wait for that."""
         try:
             data = w.conn.recv_bytes()
         except (EOFError, OSError):
@@ -267,6 +302,8 @@ class LocalBackend(Backend):
         task, w.task = w.task, None
         if task is None:
             return True
+        if assign_first:
+            self._assign()
         try:
             ok, value = pickle.loads(data)
         except Exception as exc:

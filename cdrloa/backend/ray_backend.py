@@ -59,6 +59,13 @@ def _run(fn: Callable, args: tuple, kwargs: dict) -> Any:
 _PROGRESS: dict[str, Callable[[int, dict], None]] = {}  # experiment -> its progress callback
 
 
+def _loggers() -> list:
+    """Tune's CSV and JSON result loggers (its auto loggers are off, see ``tune_map``)."""
+    from ray.tune.logger import CSVLoggerCallback, JsonLoggerCallback
+
+    return [CSVLoggerCallback(), JsonLoggerCallback()]
+
+
 def _progress_callback_class(tune):
     """A ``tune.Callback`` reporting each completed trial to ``_PROGRESS[token]``: it holds only
     the token, so it pickles with the experiment and works again when it is restored. Made on
@@ -213,6 +220,10 @@ class RayBackend(Backend):
         ``return_exceptions=True`` does. ``checkpoint_files(item)``: files reported with the
         trial's result as its Tune checkpoint (copied into the storage path)."""
         os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # with verbose=0: no tables, no banner
+        # Tune's default loggers include TensorBoardX's, which imports torch into this process
+        # (~1.6 s before the first trial starts); the CSV and JSON loggers (what Tune reads back)
+        # are added in _fit. The trainings write their own TensorBoard logs in their run dirs.
+        os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")
         from ray import tune
 
         items = list(items)
@@ -276,7 +287,7 @@ class RayBackend(Backend):
                     name=self._fresh_name(storage, f"grid-{digest}"),
                     storage_path=str(storage),
                     failure_config=tune.FailureConfig(max_failures=self.max_retries),
-                    callbacks=[_progress_callback_class(tune)(token)],
+                    callbacks=[_progress_callback_class(tune)(token), *_loggers()],
                     verbose=0,
                 ),
             )

@@ -4,23 +4,29 @@ verdict. ``cdrloa validate`` is this function on the command line."""
 
 from __future__ import annotations
 
-import atexit
 import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from .. import fmu_builder
-from ..backend import Backend, make_backend
+from ..backend import Backend, at_worker_exit, make_backend
 from ..policy_metadata import PolicyMetadata, PolicyMetadataError
 from .closed_loop import DEFAULT_STEPS, Conditions, PolicyLoop, perturbed_start
 from .policies import onnx_policy, torch_policy
 from .report import ValidationInfo, write_report
-from .runner import RunResult, Thresholds, plan, validate_runs
+from .runner import FAMILIES, RunResult, Thresholds, plan, validate_runs
 from .scenarios import parse_scenarios
+from .trace import EpisodeTrace
 
 ORDERS = ("gauss-seidel", "jacobi")
+# what a local worker process imports before its first task (the forkserver's preload, when
+# this command starts it): the validator's code, not torch (as the training commands' workers
+# import) and not onnxruntime (it starts a thread at import, which a fork would not copy)
+WORKER_PRELOAD = ("cdrloa.backend.local", "cdrloa.validate.closed_loop", "cdrloa.validate.runner")
 
 
 class ValidationInputError(ValueError):
@@ -89,17 +95,21 @@ def validate(
     if not plant_fmu.is_file():
         raise ValidationInputError(f"--fmu {plant_fmu}: no such FMU")
     base = Conditions(disturbance_gain=disturbance_gain(disturbance), seed=seed)
-    scenario_list = parse_scenarios(scenarios)
-    runs = plan(scenario_list, base, families)
-    total = sum(len(r[2]) for r in runs)
     if backend is not None or workers is not None:
+        _check_families(families)
+        # a drawn set (random:, certified:) is checked now and drawn once the workers are
+        # starting (they open their loops meanwhile); a file or the paper scenario is read now
+        scenario_list = None if _drawn_set_spec(scenarios) else parse_scenarios(scenarios)
         return _validate_on_backend(
-            make_backend(backend or "local", workers), backend_owned=not isinstance(
-                backend, Backend), policy=policy, controller_fmu=controller_fmu, run=run,
-            plant_fmu=plant_fmu, scenarios=scenarios, runs=runs, order=order,
+            make_backend(backend or "local", workers, preload=WORKER_PRELOAD),
+            backend_owned=not isinstance(backend, Backend), policy=policy,
+            controller_fmu=controller_fmu, run=run, plant_fmu=plant_fmu, scenarios=scenarios,
+            scenario_list=scenario_list, base=base, families=families, order=order,
             thresholds=thresholds, report=report, figures=figures, batch_size=batch_size,
             steps=steps, progress=progress, chunk_episodes=chunk_episodes,
         )  # fmt: skip
+    runs = plan(parse_scenarios(scenarios), base, families)
+    total = sum(len(r[2]) for r in runs)
     bar = _progress(total, progress)
     started = time.perf_counter()
     if controller_fmu is not None:
@@ -121,7 +131,8 @@ def validate(
         closer = loop.close
         controller = f"{loaded.kind} policy {loaded.source}"
     try:
-        results = validate_runs(runner, runs, metadata.control_interval)
+        results = validate_runs(runner, runs, metadata.control_interval,
+                                until_goal=metadata.ends_at_goal)  # fmt: skip
     finally:
         closer()
         bar.close()
@@ -286,13 +297,53 @@ def _close_worker_loop() -> None:
         _WORKER_LOOP.pop()[2]()
 
 
-atexit.register(_close_worker_loop)
+at_worker_exit(_close_worker_loop)  # a local worker's stop, else this process's exit
 
 
-def run_chunk(spec: LoopSpec, scenarios: list, conditions: Conditions, offset: int) -> list:
+def open_loop(spec: LoopSpec) -> None:
+    """A worker's first task: open its loop (policy session, plants' FMU) for ``spec``."""
+    _worker_runner(spec)
+
+
+def run_chunk(spec: LoopSpec, scenarios: list, conditions: Conditions, offset: int):
     """A worker's task: the episodes ``offset ...`` of one run (their noise seeded by their
-    index in the run, as in a one-process run)."""
-    return _worker_runner(spec)(scenarios, conditions, offset)
+    index in the run, as in a one-process run), packed for the way back (``unpack``)."""
+    return pack(_worker_runner(spec)(scenarios, conditions, offset))
+
+
+_TRACE_ARRAYS = ("states", "actions", "taus", "collided", "reached", "min_clearance",
+                 "distance_to_goal")  # fmt: skip
+
+
+@dataclass
+class PackedTraces:
+    """Traces of one shape as one array per field (``arrays[name][i]`` is trace i's): one
+    buffer each to pickle instead of eight small objects per episode."""
+
+    arrays: dict
+    orders: list
+
+
+def pack(traces: list) -> PackedTraces | list:
+    """``traces`` as a ``PackedTraces``, or as they are if their shapes differ."""
+    if not traces:
+        return traces
+    first = traces[0]
+    shapes = [getattr(first, name).shape for name in _TRACE_ARRAYS]
+    if any([getattr(t, name).shape for name in _TRACE_ARRAYS] != shapes for t in traces):
+        return traces
+    arrays = {name: np.stack([getattr(t, name) for t in traces]) for name in _TRACE_ARRAYS}
+    return PackedTraces(arrays, [t.order for t in traces])
+
+
+def unpack(traces: PackedTraces | list) -> list:
+    """The traces of ``pack``: equal field for field (views into the packed arrays, as the
+    traces of a batch in one process are views into the batch's arrays)."""
+    if not isinstance(traces, PackedTraces):
+        return traces
+    arrays = [traces.arrays[name] for name in _TRACE_ARRAYS]
+    return [EpisodeTrace(*(a[i] for a in arrays), order=order)
+            for i, order in enumerate(traces.orders)]  # fmt: skip
 
 
 def chunks(runs, size: int) -> list[tuple[int, int, list]]:
@@ -313,11 +364,31 @@ def chunk_size(total: int, parallel: int, batch_size: int, requested: int | None
     return batch_size * math.ceil(size / batch_size)
 
 
+def _check_families(families: Sequence[str]) -> None:
+    unknown = sorted(set(families) - set(FAMILIES))
+    if unknown:
+        raise ValueError(f"unknown families {unknown}; known: {', '.join(FAMILIES)}")
+
+
+def _drawn_set_spec(scenarios: str) -> bool:
+    """Whether ``scenarios`` is a set drawn from a held-out stream (``random:N[:SEED]``,
+    ``certified:N[:SEED]``), checked (a bad N or SEED raises) but not drawn yet."""
+    from .scenarios import _random_spec
+
+    if not scenarios.startswith(("random:", "certified:")):
+        return False
+    _random_spec(scenarios)
+    return True
+
+
 def _validate_on_backend(
     backend: Backend, *, backend_owned: bool, policy, controller_fmu, run, plant_fmu: Path,
-    scenarios: str, runs, order: str, thresholds: Thresholds, report, figures: bool,
-    batch_size: int, steps: int, progress: bool, chunk_episodes: int | None,
+    scenarios: str, scenario_list: list | None, base: Conditions, families: Sequence[str],
+    order: str, thresholds: Thresholds, report, figures: bool, batch_size: int, steps: int,
+    progress: bool, chunk_episodes: int | None,
 ) -> ValidationOutcome:  # fmt: skip
+    """The workers start and open their loops (``open_loop``, one task each) while this
+    process draws the scenarios; then the chunks run on them."""
     try:
         started = time.perf_counter()
         if controller_fmu is not None:  # metadata and checks here; the loops in the workers
@@ -328,8 +399,6 @@ def _validate_on_backend(
                 raise ValidationInputError(f"--controller-fmu {source}: no such FMU")
             metadata = read_controller_metadata(source)
             _check_plant(metadata, plant_fmu)
-            for run_ in runs:
-                _check_fmu_conditions(run_[3])
             kind, controller, batch = "fmu", f"Controller FMU {controller_fmu}", 1
         else:
             if order != "gauss-seidel":
@@ -346,8 +415,18 @@ def _validate_on_backend(
         source, plant = Path(source).resolve(), plant_fmu.resolve()
         spec = LoopSpec(kind, str(source), str(plant), batch_size, steps, order,
                         _stamp(source, plant))  # fmt: skip
-        total = sum(len(r[2]) for r in runs)
         parallel = backend.workers or getattr(backend, "cluster_cpus", 1)
+        # not waited for: a worker that is up takes a chunk at once; a loop that cannot open
+        # fails its chunks with the same error
+        for _ in range(parallel):
+            backend.submit(open_loop, spec)
+        if scenario_list is None:
+            scenario_list = parse_scenarios(scenarios)
+        runs = plan(scenario_list, base, families)
+        if kind == "fmu":
+            for run_ in runs:
+                _check_fmu_conditions(run_[3])
+        total = sum(len(r[2]) for r in runs)
         pieces = chunks(runs, chunk_size(total, parallel, batch or batch_size, chunk_episodes))
         bar = _progress(total, progress)
         try:
@@ -363,9 +442,10 @@ def _validate_on_backend(
             backend.close()
     per_run: list[list] = [[] for _ in runs]
     for (r, _, _), traces in zip(pieces, done, strict=True):
-        per_run[r] += traces
+        per_run[r] += unpack(traces)
     precomputed = iter(per_run)
-    results = validate_runs(lambda s, c: next(precomputed), runs, metadata.control_interval)
+    results = validate_runs(lambda s, c: next(precomputed), runs, metadata.control_interval,
+                            until_goal=metadata.ends_at_goal)  # fmt: skip
     return _outcome(results, metadata, controller=controller, plant_fmu=plant_fmu, order=order,
                     scenarios=scenarios, thresholds=thresholds, started=started, report=report,
                     figures=figures)  # fmt: skip
