@@ -275,7 +275,7 @@ PRESETS = {
             "tau": 0.01,
         },
         guide="none",
-        curriculum_episodes=3000,
+        curriculum_episodes=2000,
         eval_every=250,
         eval_seeds=list(range(VALIDATION_SEED, VALIDATION_SEED + 100)),
         selection_seeds=list(range(VALIDATION_SEED, VALIDATION_SEED + 100)),

@@ -20,7 +20,10 @@ from .onnx_graph import export_onnx, torch_q_values
 from .run import load_run
 
 MANIFEST = "export.json"
-# |Q_torch - Q_ort| / max(1, |Q|): float32 networks of this size agree to ~1e-7 relative
+# |Q_torch - Q_ort| / max(1, max |Q| of the observation's row): float32 networks of this size
+# agree to ~1e-7 of that. Per row, not per value: the dueling head computes Q = V + A - mean(A),
+# so a small Q beside large ones carries their rounding (measured: 1.9e-5 on a Q of 1.34 in a
+# row reaching 231, 2.8e-7 of the row, on the random inputs below)
 SELF_CHECK_TOLERANCE = 1e-5
 
 
@@ -75,7 +78,8 @@ def _self_check(net, onnx_path: Path, metadata: PolicyMetadata) -> float:
     obs = rng.normal(size=(256, *metadata.obs_shape)).astype(np.float32) * 5.0
     reference = torch_q_values(net, obs)
     difference = np.abs(reference - OnnxPolicy(onnx_path).q_values(obs))
-    worst = float(np.max(difference / np.maximum(1.0, np.abs(reference))))
+    row_scale = np.maximum(1.0, np.abs(reference).max(axis=1, keepdims=True))
+    worst = float(np.max(difference / row_scale))
     if not worst <= SELF_CHECK_TOLERANCE:
         raise ExportError(
             f"{onnx_path}: onnxruntime's Q-values differ from torch's by {worst:.3g} relative "
