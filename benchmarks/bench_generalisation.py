@@ -60,31 +60,73 @@ def dqn_row(policy: Path, spec: str, gain: float, report: Path, note: str) -> di
 
     outcome = validate(policy=policy, scenarios=spec, disturbance=gain, report=report,
                        figures=True)  # fmt: skip
-    nominal = outcome.summary["runs"][0]
-    n = nominal["episodes"]
-    return row("DQN (learned, unguided)", nominal["success"]["count"],
-               nominal["collision"]["count"], n, note)  # fmt: skip
+    nominal = outcome.results[0]
+    success = sum(e.success for e in nominal.episodes)
+    collision = sum(e.collision for e in nominal.episodes)
+    return row("DQN (learned, unguided)", success, collision, len(nominal.episodes), note)
+
+
+def learning_curve(runs: list[Path], path: Path) -> str:
+    """Validation success over training: median and interquartile band over the seeds."""
+    import csv
+
+    from matplotlib.figure import Figure
+
+    curves = []
+    for run in runs:
+        with open(run / "evaluations.csv") as f:
+            rows = list(csv.DictReader(f))
+        curves.append([(int(r["episode"]), float(r["success_rate"])) for r in rows])
+    n = min(len(c) for c in curves)
+    episodes = [e for e, _ in curves[0][:n]]
+    values = np.array([[v for _, v in c[:n]] for c in curves])
+    fig = Figure(figsize=(6, 3.5))
+    ax = fig.subplots()
+    q1, med, q3 = np.percentile(values, [25, 50, 75], axis=0)
+    ax.fill_between(episodes, q1, q3, alpha=0.3, label="interquartile band")
+    ax.plot(episodes, med, label=f"median of {len(runs)} seed(s)")
+    ax.set(xlabel="training episode", ylabel="success on 100 validation layouts", ylim=(0, 1))
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    return f"`{path.relative_to(ROOT)}` ({len(runs)} seed(s): {', '.join(r.name for r in runs)})"
+
+
+def run_line(run: Path) -> str:
+    """What the DQN row's policy is: preset, seed, budget, the episode it was kept from."""
+    summary = json.loads((run / "summary.json").read_text())
+    return (
+        f"DQN: `{summary['name']}` preset, seed {summary['seed']}, {summary['episodes']} "
+        f"training episodes ({summary['env_steps']} env steps), no guide; the policy kept "
+        f"from episode {summary['selected_episode']} (success "
+        f"{summary['selected_selection_success_rate']:.2f} on the 100 validation layouts)."
+    )
 
 
 def table(rows: list[dict]) -> list[str]:
     lines = ["| controller | episodes | success [95 % CI] | collision [95 % CI] | timeout | note |",
              "|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
-        lines.append(f"| {r['controller']} | {r['n']} | {rate(r['success'], r['n'])} | "
-                     f"{rate(r['collision'], r['n'])} | {r['timeout']} | {r['note']} |")  # fmt: skip
+        success, collision = rate(r["success"], r["n"]), rate(r["collision"], r["n"])
+        lines.append(f"| {r['controller']} | {r['n']} | {success} | {collision} | "
+                     f"{r['timeout']} | {r['note']} |")  # fmt: skip
     return lines
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", type=Path, default=OUT / "policy" / "policy.onnx")
+    parser.add_argument("--run", type=Path, default=OUT / "generalise" / "seed0",
+                        help="the run whose kept policy is exported and validated")  # fmt: skip
     parser.add_argument("--scenarios", default="certified:1000")
     parser.add_argument("--baseline-episodes", type=int, default=1000)
     parser.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md")
     args = parser.parse_args()
     from cdrloa.controllers import ModelPredictiveController, RuleBasedController
+    from cdrloa.export import export
     from cdrloa.tracker import PathTrackerController
 
+    exported = export(args.run, OUT / "generalise" / "export", c_code=False, fmu_versions=())
+    policy = exported.onnx_path
     scenarios = parse_scenarios(args.scenarios)
     env = dict(preset("generalise").env)
     sections, data = [], {}
@@ -93,7 +135,7 @@ def main() -> None:
         few = scenarios[: args.baseline_episodes]
         started = time.perf_counter()
         rows = [
-            dqn_row(args.policy, args.scenarios, gain, OUT / f"validation-{int(gain)}",
+            dqn_row(policy, args.scenarios, gain, OUT / "generalise" / f"validation-gain{gain:g}",
                     "`cdrloa validate`, onnxruntime + vessel FMU"),
             controller_row("model-predictive (sonar + model)", ModelPredictiveController, few,
                            kwargs, "same sensors and actions"),
@@ -111,8 +153,13 @@ def main() -> None:
         f"`{args.scenarios}`: held-out random layouts (a stream training and policy selection",
         "never draw from), each certified solvable by the planner. Success = enters the goal",
         "disc before any collision (the mission ends there); Wilson 95 % intervals.",
+        "",
+        run_line(args.run),
         *sections,
     ]
+    runs = sorted((OUT / "generalise").glob("seed*"))
+    if runs:
+        lines += ["", "Learning curve: " + learning_curve(runs, OUT / "generalise" / "curve.png")]
     report = "\n".join(lines)
     print(report)
     OUT.mkdir(parents=True, exist_ok=True)
