@@ -15,6 +15,8 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from cdrloa.reproduce import Experiment, run_all, summarise
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -44,13 +46,13 @@ def main() -> None:
     lines = [
         "## Learning speed (`python benchmarks/bench_learning.py`)",
         "",
-        f"Paper scenario, basic reward, seeds {seeds}; episodes to reliable success (first of 4",
-        "consecutive successful greedy evaluations, evaluated every 10 episodes; a run that",
-        "never gets there counts as budget + 1). Final greedy policies vs the rule-based",
-        "controller on the same scenario.",
+        "Paper scenario, basic reward, guided exploration (the presets' rule-based guide), seeds",
+        f"{seeds}; episodes to reliable success (first of 4 consecutive successful greedy",
+        "evaluations, evaluated every 10 episodes; a run that never gets there counts as",
+        "budget + 1). Kept greedy policies vs the rule-based controller on the same scenario.",
         "",
-        "| setting | per seed | median | IQM | target | met | final success | path [m] "
-        "| return | rule-based: success, path [m], return |",
+        "| setting | per seed | median | IQM | target | met | kept policy: success, from 20 "
+        "perturbed starts | path [m] | return | rule-based: success, path [m], return |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for exp in exps:
@@ -61,7 +63,8 @@ def main() -> None:
         lines.append(
             f"| {'disturbance' if exp.disturbance else 'calm'} | {per_seed} "
             f"| {s['reliable_success_median']:.0f} | {s['reliable_success_iqm']:.0f} "
-            f"| ≤ {target} | {met} | {s['final_success_rate']:.2f} | {s['path_length']:.1f} "
+            f"| ≤ {target} | {met} | {s['policy_success']:.2f}, "
+            f"{np.mean(s['perturbed_per_seed']):.2f} | {s['path_length']:.1f} "
             f"| {s['return']:.0f} | {s['baseline_success']}, {s['baseline_path_length']:.1f}, "
             f"{s['baseline_return']:.0f} |"
         )
