@@ -156,9 +156,7 @@ def test_a_best_policy_newer_than_the_checkpoint_is_not_kept(tmp_path):
     half = tmp_path / "run"
     train(SMALL.replace(episodes=4), half, progress=False)
     at_checkpoint = (half / "best_policy.pt").read_bytes()
-    assert DQN.load_checkpoint(half / "checkpoint.pt").attachments == {
-        "best_policy": at_checkpoint
-    }
+    assert DQN.load_checkpoint(half / "checkpoint.pt").attachments == {"best_policy": at_checkpoint}
     (half / "best_policy.pt").write_bytes(b"written by an evaluation after the checkpoint")
     train(SMALL.replace(episodes=4), half, resume=True, progress=False)
     assert (half / "policy.pt").read_bytes() == at_checkpoint
