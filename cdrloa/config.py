@@ -245,20 +245,23 @@ PRESETS = {
         success_threshold=0.8,
         reliable_window=3,
     ),  # fmt: skip
-    # Not the paper: a policy for layouts it has never seen (README "Generalisation"). The
-    # mission ends at the goal or at a collision; the reward is the goal bonus, the collision
-    # penalty and potential-based progress shaping; exploration is ez-greedy, no guide; the
-    # kept policy is the best on 100 validation layouts (seeds far above any training seed;
-    # the held-out test sets of `cdrloa validate` come from another stream altogether).
+    # Not the paper: a policy for layouts it has never seen (README "Training"). The mission
+    # ends at the goal or at a collision; the reward is the `goal` one; exploration is
+    # ez-greedy, no guide; layouts grow by a curriculum; the kept policy is the best on 100
+    # validation layouts (seeds far above any training seed; the held-out test sets of
+    # `cdrloa validate` come from another stream altogether).
     "generalise": lambda: _preset(
         "generalise",
-        12000,
+        15000,
         env={
             "scenario": "random",
             "obs_mode": "relative",
             "reward": "goal",
             "terminate_on_goal": True,
             "terminate_on_collision": True,
+            # not the paper's 30 N: capped, the policy keeps a speed at which an obstacle
+            # between two beams is seen in time (README "Results", "Layouts never seen")
+            "thrust_range": [-10.0, 15.0],
         },
         agent={
             **AGENT_DEFAULTS,
