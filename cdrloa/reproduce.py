@@ -103,17 +103,11 @@ CHECK_PASS = 0.8  # share of perturbed starts a final policy must succeed from
 
 def perturbed_starts(n: int = CHECK_STARTS) -> list:
     """The paper scenario from ``n`` starts uniform within +-0.3 m (x, y) and +-0.2 rad."""
-    from dataclasses import replace
+    from .scenario import paper_scenario, perturbed_start
 
-    from .scenario import paper_scenario
-
-    base, out = paper_scenario(), []
-    for i in range(n):
-        dx, dy, dpsi = np.random.default_rng([i, CHECK_TAG]).uniform(-1, 1, 3)
-        x, y, psi = base.start
-        start = (x + CHECK_NOISE[0] * dx, y + CHECK_NOISE[0] * dy, psi + CHECK_NOISE[1] * dpsi)
-        out.append(replace(base, name=f"paper-check-{i}", start=start))
-    return out
+    return [perturbed_start(paper_scenario(), np.random.default_rng([i, CHECK_TAG]),
+                            *CHECK_NOISE, f"paper-check-{i}")
+            for i in range(n)]  # fmt: skip
 
 
 def perturbed_success(policy_path: Path, exp: Experiment) -> float:

@@ -39,6 +39,7 @@ episode could leave the FMU's range; the vessel itself makes ~1.4 m/s.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -591,6 +592,17 @@ def save_scenario(scenario: Scenario, path: str | os.PathLike) -> Path:
     data = scenario.to_dict()
     text = _to_toml(data) if _suffix(path) == ".toml" else json.dumps(data, indent=2) + "\n"
     return write_text_atomic(path, text)
+
+
+def perturbed_start(
+    scenario: Scenario, rng: np.random.Generator, position: float, heading: float, name: str
+) -> Scenario:
+    """``scenario`` from a start moved uniformly within +-``position`` m in x and y and
+    +-``heading`` rad in psi (three draws from ``rng``)."""
+    dx, dy, dpsi = rng.uniform(-1, 1, 3)
+    x, y, psi = scenario.start
+    start = (x + position * dx, y + position * dy, psi + heading * dpsi)
+    return dataclasses.replace(scenario, name=name, start=start)
 
 
 def resolve_scenario(spec: object) -> Scenario | Callable[[np.random.Generator], Scenario]:

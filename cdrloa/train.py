@@ -32,7 +32,6 @@ Integrity (the files resume and reproduce read back):
 from __future__ import annotations
 
 import csv
-import dataclasses
 import inspect
 import io
 import json
@@ -574,7 +573,7 @@ class PolicySelector:
         position, heading = self.config.selection_start_noise
         if position == 0 and heading == 0:
             return None
-        from .scenario import Scenario, resolve_scenario
+        from .scenario import Scenario, perturbed_start, resolve_scenario
 
         base = resolve_scenario(self.config.env.get("scenario", "paper"))
         if not isinstance(base, Scenario):
@@ -582,13 +581,9 @@ class PolicySelector:
                 "selection_start_noise perturbs the start of a fixed scenario; "
                 f"scenario = {self.config.env.get('scenario')!r} draws a new one per episode"
             )
-        out = []
-        for seed in self.config.selection_seeds:
-            dx, dy, dpsi = np.random.default_rng([seed, SELECTION_TAG]).uniform(-1, 1, 3)
-            x, y, psi = base.start
-            start = (x + position * dx, y + position * dy, psi + heading * dpsi)
-            out.append(dataclasses.replace(base, name=f"{base.name}-start-{seed}", start=start))
-        return out
+        return [perturbed_start(base, np.random.default_rng([seed, SELECTION_TAG]), position,
+                                heading, f"{base.name}-start-{seed}")
+                for seed in self.config.selection_seeds]  # fmt: skip
 
     def evaluate(self, agent: DQN, env: gym.Env, ev: dict, results) -> dict[str, float]:
         """The selection columns of evaluation row ``ev`` (whose episodes are ``results``);
