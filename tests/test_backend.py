@@ -258,7 +258,9 @@ def test_local_workers_close_their_plants_and_leave_no_extraction_behind(relativ
         assert len(outcome.results[0].episodes) == 40 and len(backend.pids) == 2
         during = [list(Path(tempfile.gettempdir()).glob(f"cdrloa-fmu-{pid}-*"))
                   for pid in backend.pids]  # fmt: skip
-    assert [len(d) for d in during] == [1, 1]  # one extraction per worker for its 16 plants
+    # One extraction per worker for all its plants; which worker gets the three chunks is the
+    # scheduler's business (a slow-starting worker may get none, and then opens nothing).
+    assert all(len(d) <= 1 for d in during) and any(during)
     assert not any(d.exists() for dirs in during for d in dirs)
 
 
