@@ -88,8 +88,10 @@ def certification_section(n: int) -> list[str]:
     lines = [
         "## Certification of `random_scenario` draws",
         "",
-        f"{n} draws of the held-out stream `[{DEFAULT_RANDOM_SEED}, HELD_OUT_TAG]` (what "
-        f"`certified:N` filters), max_path_length = {DEFAULT_MAX_PATH_LENGTH:g} m; the crowded "
+        f"{n} draws of the stream `[{DEFAULT_RANDOM_SEED}, HELD_OUT_TAG]`: the generator and "
+        "arguments whose draws `certified:N` filters (it draws scenario i from a stream "
+        f"`[SEED, HELD_OUT_TAG, i]` of its own), max_path_length = "
+        f"{DEFAULT_MAX_PATH_LENGTH:g} m; the crowded "
         f"variant is `random_scenario(**{CROWDED})`, {n // 10} draws.",
         "",
         "| generator | margin (m) | certified | rejected | no path | too long | start blocked "

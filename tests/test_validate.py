@@ -142,6 +142,23 @@ def test_scenario_sets(tmp_path):
     assert parse_scenarios(str(tmp_path / "one.toml")) == [a[0]]
 
 
+def test_drawn_sets_are_seekable_and_pickle_as_numbers():
+    import pickle
+
+    from cdrloa.validate.scenarios import DrawnSet, drawn_scenario
+
+    long, lazy = random_set(12, seed=4), parse_scenarios("random:12:4", lazy=True)
+    assert isinstance(lazy, DrawnSet) and list(lazy) == long  # drawn when read
+    assert random_set(5, seed=4) == long[:5]  # random:N is the first N of random:M
+    assert drawn_scenario("random", 4, 9) == long[9] and long[9].name == "random-4-9"
+    piece = lazy[8:11]
+    assert isinstance(piece, DrawnSet) and list(piece) == long[8:11] and len(lazy * 3) == 36
+    assert len(pickle.dumps(lazy)) < 200 and pickle.loads(pickle.dumps(piece)) == piece
+    assert list(parse_scenarios("certified:3:4", lazy=True)) == parse_scenarios("certified:3:4")
+    with pytest.raises(ValueError, match="kind = 'grid' must be one of"):
+        drawn_scenario("grid", 4, 0)
+
+
 @pytest.mark.parametrize(
     ("spec", "message"),
     [("random:x", "expected random:N"), ("random:0", "N must be in"), ("nope", "is not 'paper'"),

@@ -19,7 +19,7 @@ from .closed_loop import DEFAULT_STEPS, Conditions, PolicyLoop, perturbed_start
 from .policies import onnx_policy, torch_policy
 from .report import ValidationInfo, write_report
 from .runner import FAMILIES, RunResult, Thresholds, plan, validate_runs
-from .scenarios import parse_scenarios
+from .scenarios import DrawnSet, parse_scenarios
 from .trace import EpisodeTrace
 
 ORDERS = ("gauss-seidel", "jacobi")
@@ -97,9 +97,9 @@ def validate(
     base = Conditions(disturbance_gain=disturbance_gain(disturbance), seed=seed)
     if backend is not None or workers is not None:
         _check_families(families)
-        # a drawn set (random:, certified:) is checked now and drawn once the workers are
-        # starting (they open their loops meanwhile); a file or the paper scenario is read now
-        scenario_list = None if _drawn_set_spec(scenarios) else parse_scenarios(scenarios)
+        # a drawn set (random:, certified:) is checked now and drawn by the workers, each
+        # its own chunks; a file or the paper scenario is read now
+        scenario_list = parse_scenarios(scenarios, lazy=True)
         return _validate_on_backend(
             make_backend(backend or "local", workers, preload=WORKER_PRELOAD),
             backend_owned=not isinstance(backend, Backend), policy=policy,
@@ -305,10 +305,13 @@ def open_loop(spec: LoopSpec) -> None:
     _worker_runner(spec)
 
 
-def run_chunk(spec: LoopSpec, scenarios: list, conditions: Conditions, offset: int):
+def run_chunk(spec: LoopSpec, scenarios: Sequence, conditions: Conditions, offset: int):
     """A worker's task: the episodes ``offset ...`` of one run (their noise seeded by their
-    index in the run, as in a one-process run), packed for the way back (``unpack``)."""
-    return pack(_worker_runner(spec)(scenarios, conditions, offset))
+    index in the run, as in a one-process run), packed for the way back (``unpack``), and
+    the scenarios if this worker drew them (a ``DrawnSet``; else None: the caller has them)."""
+    drawn = list(scenarios) if isinstance(scenarios, DrawnSet) else None
+    traces = _worker_runner(spec)(drawn if drawn is not None else scenarios, conditions, offset)
+    return pack(traces), drawn
 
 
 _TRACE_ARRAYS = ("states", "actions", "taus", "collided", "reached", "min_clearance",
@@ -346,10 +349,11 @@ def unpack(traces: PackedTraces | list) -> list:
             for i, order in enumerate(traces.orders)]  # fmt: skip
 
 
-def chunks(runs, size: int) -> list[tuple[int, int, list]]:
-    """(run index, offset, scenarios) pieces of at most ``size`` episodes, run by run."""
+def chunks(runs, size: int) -> list[tuple[int, int, Sequence]]:
+    """(run index, offset, scenarios) pieces of at most ``size`` episodes, run by run (a
+    ``DrawnSet``'s pieces are ``DrawnSet``s: drawn where they run)."""
     return [
-        (r, first, list(run[2][first : first + size]))
+        (r, first, run[2][first : first + size])
         for r, run in enumerate(runs)
         for first in range(0, len(run[2]), size)
     ]
@@ -370,25 +374,14 @@ def _check_families(families: Sequence[str]) -> None:
         raise ValueError(f"unknown families {unknown}; known: {', '.join(FAMILIES)}")
 
 
-def _drawn_set_spec(scenarios: str) -> bool:
-    """Whether ``scenarios`` is a set drawn from a held-out stream (``random:N[:SEED]``,
-    ``certified:N[:SEED]``), checked (a bad N or SEED raises) but not drawn yet."""
-    from .scenarios import _random_spec
-
-    if not scenarios.startswith(("random:", "certified:")):
-        return False
-    _random_spec(scenarios)
-    return True
-
-
 def _validate_on_backend(
     backend: Backend, *, backend_owned: bool, policy, controller_fmu, run, plant_fmu: Path,
-    scenarios: str, scenario_list: list | None, base: Conditions, families: Sequence[str],
+    scenarios: str, scenario_list: Sequence, base: Conditions, families: Sequence[str],
     order: str, thresholds: Thresholds, report, figures: bool, batch_size: int, steps: int,
     progress: bool, chunk_episodes: int | None,
 ) -> ValidationOutcome:  # fmt: skip
-    """The workers start and open their loops (``open_loop``, one task each) while this
-    process draws the scenarios; then the chunks run on them."""
+    """The workers start and open their loops (``open_loop``, one task each); then the chunks
+    run on them, each worker drawing the scenarios of its chunks of a ``DrawnSet``."""
     try:
         started = time.perf_counter()
         if controller_fmu is not None:  # metadata and checks here; the loops in the workers
@@ -420,8 +413,6 @@ def _validate_on_backend(
         # fails its chunks with the same error
         for _ in range(parallel):
             backend.submit(open_loop, spec)
-        if scenario_list is None:
-            scenario_list = parse_scenarios(scenarios)
         runs = plan(scenario_list, base, families)
         if kind == "fmu":
             for run_ in runs:
@@ -441,8 +432,12 @@ def _validate_on_backend(
         if backend_owned:
             backend.close()
     per_run: list[list] = [[] for _ in runs]
-    for (r, _, _), traces in zip(pieces, done, strict=True):
+    drawn: list[list] = [[] for _ in runs]  # the scenarios of each DrawnSet run, as drawn
+    for (r, _, _), (traces, scenarios_drawn) in zip(pieces, done, strict=True):
         per_run[r] += unpack(traces)
+        drawn[r] += scenarios_drawn or []
+    runs = [(f, label, drawn[r] if isinstance(s, DrawnSet) else s, c)
+            for r, (f, label, s, c) in enumerate(runs)]  # fmt: skip
     precomputed = iter(per_run)
     results = validate_runs(lambda s, c: next(precomputed), runs, metadata.control_interval,
                             until_goal=metadata.ends_at_goal)  # fmt: skip

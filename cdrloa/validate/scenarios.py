@@ -2,16 +2,23 @@
 ``certified:N[:SEED]``, a scenario file, or a directory of them.
 
 Random sets are held out from training: training draws its layouts from the env's
-``np_random`` (seeded with the episode seed); here each set comes from
-``np.random.default_rng([SEED, HELD_OUT_TAG])``, a stream training never uses.
+``np_random`` (seeded with the episode seed); here scenario ``i`` of a set comes from its own
+``np.random.default_rng([SEED, HELD_OUT_TAG, i])``, a stream training never uses. One stream
+per scenario makes a set seekable: ``random:N`` is the first N of ``random:M`` (N < M), any
+scenario can be drawn alone by its name (``random-SEED-i``), and the workers of a distributed
+validation draw their own chunks (``DrawnSet``) instead of waiting for one process to draw
+them all in order.
 
-Certified sets come from the same held-out stream through ``certified_random_scenario``: the
-first N layouts of ``random:M:SEED`` (for a large enough M) that ``cdrloa.planner`` certifies
-solvable within an episode, in order, named ``certified-SEED-i``.
+Certified sets likewise: scenario ``i`` of ``certified:N:SEED`` is the first layout of its
+stream that ``cdrloa.planner`` certifies solvable within an episode
+(``certified_random_scenario``), named ``certified-SEED-i``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -30,15 +37,17 @@ HELD_OUT_TAG = 0x5CE9A  # separates validation streams from every training seed
 DEFAULT_RANDOM_SEED = 2026
 
 
-def parse_scenarios(spec: str) -> list[Scenario]:
+def parse_scenarios(spec: str, *, lazy: bool = False) -> Sequence[Scenario]:
     """``paper`` | ``random:N[:SEED]`` | ``certified:N[:SEED]`` | a .toml/.json file | a
-    directory of them."""
+    directory of them. ``lazy``: a drawn set (random, certified) as a ``DrawnSet``, whose
+    scenarios are drawn when read (by whoever reads them); otherwise a list."""
     if spec == "paper":
         return [paper_scenario()]
-    if spec.startswith("random:"):
-        return random_set(*_random_spec(spec))
-    if spec.startswith("certified:"):
-        return certified_set(*_random_spec(spec))
+    for kind in DRAWN_KINDS:
+        if spec.startswith(f"{kind}:"):
+            n, seed = _random_spec(spec)
+            drawn = DrawnSet(kind, seed, range(n))
+            return drawn if lazy else list(drawn)
     path = Path(spec)
     if path.is_dir():
         files = sorted(p for p in path.iterdir() if p.suffix.lower() in SUFFIXES)
@@ -71,12 +80,51 @@ def _random_spec(spec: str) -> tuple[int, int]:
     return n, seed
 
 
+DRAWN_KINDS = ("random", "certified")
+_DRAWERS = {"random": random_scenario, "certified": certified_random_scenario}
+
+
+# A worker validating several families on one set (disturbance gains, delay) reads the same
+# scenarios again; drawing one costs ~0.2 ms (certified ~0.5 ms), keeping it ~1 kB.
+@lru_cache(maxsize=20_000)
+def drawn_scenario(kind: str, seed: int, index: int) -> Scenario:
+    """Scenario ``index`` of the held-out set ``kind:N:seed`` (any N > index)."""
+    if kind not in _DRAWERS:
+        raise ValueError(f"kind = {kind!r} must be one of {DRAWN_KINDS}")
+    rng = np.random.default_rng([seed, HELD_OUT_TAG, index])
+    return _DRAWERS[kind](rng, name=f"{kind}-{seed}-{index}")
+
+
+@dataclass(frozen=True)
+class DrawnSet(Sequence):
+    """Scenarios ``indices`` of the held-out set ``kind:N:seed``, drawn when read: slicing or
+    repeating it (``plan``'s stochastic families) draws nothing, so it pickles as a few
+    numbers and a worker draws its own chunk."""
+
+    kind: str
+    seed: int
+    indices: Sequence[int]
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, item):
+        if isinstance(item, slice):
+            return DrawnSet(self.kind, self.seed, self.indices[item])
+        return drawn_scenario(self.kind, self.seed, self.indices[item])
+
+    def __iter__(self) -> Iterator[Scenario]:
+        return (drawn_scenario(self.kind, self.seed, i) for i in self.indices)
+
+    def __mul__(self, times: int) -> DrawnSet:
+        return self if times == 1 else DrawnSet(self.kind, self.seed, tuple(self.indices) * times)
+
+
 def random_set(n: int, seed: int = DEFAULT_RANDOM_SEED) -> list[Scenario]:
-    rng = np.random.default_rng([seed, HELD_OUT_TAG])
-    return [random_scenario(rng, name=f"random-{seed}-{i}") for i in range(n)]
+    """The held-out random layouts ``random:n:seed``."""
+    return list(DrawnSet("random", seed, range(n)))
 
 
 def certified_set(n: int, seed: int = DEFAULT_RANDOM_SEED) -> list[Scenario]:
-    """The first ``n`` certified layouts of the held-out stream ``[seed, HELD_OUT_TAG]``."""
-    rng = np.random.default_rng([seed, HELD_OUT_TAG])
-    return [certified_random_scenario(rng, name=f"certified-{seed}-{i}") for i in range(n)]
+    """The held-out certified layouts ``certified:n:seed``."""
+    return list(DrawnSet("certified", seed, range(n)))
