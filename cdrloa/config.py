@@ -67,6 +67,10 @@ class TrainConfig:
     # Start perturbation of the selection episodes on a fixed scenario: uniform within
     # +-[0] m in x and y and +-[1] rad in psi (a random scenario is new per seed anyway).
     selection_start_noise: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    # Start perturbation of the training episodes on a fixed scenario, likewise (drawn from
+    # the episode's reset seed, so a resumed run draws the same starts). The evaluation and
+    # the selection start as they say.
+    start_noise: list[float] = field(default_factory=lambda: [0.0, 0.0])
     # Episodes over which random layouts grow from easy to full (cdrloa.curriculum); 0: none.
     curriculum_episodes: int = 0
 
@@ -130,19 +134,19 @@ class TrainConfig:
                 f"selection_seeds = {selection!r} must be a list of integers >= 0 (reset seeds "
                 "of the policy-selection episodes; empty for none)"
             )
-        noise = self.selection_start_noise
-        if (
-            not isinstance(noise, list | tuple)
-            or len(noise) != 2
-            or not all(
-                isinstance(n, int | float) and not isinstance(n, bool) and 0 <= n < math.inf
-                for n in noise
-            )
-        ):
-            raise ConfigError(
-                f"selection_start_noise = {noise!r} must be [position m, heading rad], both "
-                "finite and >= 0"
-            )
+        for key in ("selection_start_noise", "start_noise"):
+            noise = getattr(self, key)
+            if (
+                not isinstance(noise, list | tuple)
+                or len(noise) != 2
+                or not all(
+                    isinstance(n, int | float) and not isinstance(n, bool) and 0 <= n < math.inf
+                    for n in noise
+                )
+            ):
+                raise ConfigError(
+                    f"{key} = {noise!r} must be [position m, heading rad], both finite and >= 0"
+                )
         if not (
             isinstance(self.success_threshold, int | float) and 0 < self.success_threshold <= 1
         ):
@@ -209,26 +213,32 @@ def _preset(name: str, episodes: int, **kwargs: Any) -> TrainConfig:
     return TrainConfig(name=name, episodes=episodes, **kwargs)
 
 
-# The paper presets keep the best-evaluated policy: nominal success first, then success from 20
-# perturbed starts (+-0.3 m, +-0.2 rad), so a final policy that only just found the nominal route
-# (or lost it late) is not the one kept.
-def _paper_selection() -> dict[str, Any]:
-    return {"selection_seeds": list(range(20)), "selection_start_noise": [0.3, 0.2]}
+# The paper presets train from starts perturbed within +-0.5 m, +-0.3 rad (cdrloa.start_noise),
+# so the policy learns a route from around the start, not from one point; and they keep the
+# best-evaluated policy: nominal success first, then success from 20 perturbed starts (+-0.3 m,
+# +-0.2 rad), so a final policy that only just found the nominal route (or lost it late) is not
+# the one kept.
+def _paper_robustness() -> dict[str, Any]:
+    return {
+        "selection_seeds": list(range(20)),
+        "selection_start_noise": [0.3, 0.2],
+        "start_noise": [0.5, 0.3],
+    }
 
 
 PRESETS = {
-    "paper": lambda: _preset("paper", 300, env={"reward": "basic"}, **_paper_selection()),
+    "paper": lambda: _preset("paper", 300, env={"reward": "basic"}, **_paper_robustness()),
     "paper-end": lambda: _preset(
-        "paper-end", 300, env={"reward": "end_enhancement"}, **_paper_selection()
+        "paper-end", 300, env={"reward": "end_enhancement"}, **_paper_robustness()
     ),
     "paper-comprehensive": lambda: _preset(
-        "paper-comprehensive", 300, env={"reward": "comprehensive"}, **_paper_selection()
+        "paper-comprehensive", 300, env={"reward": "comprehensive"}, **_paper_robustness()
     ),
     "paper-disturbed": lambda: _preset(
         "paper-disturbed",
         1000,
         env={"reward": "basic", "disturbance": True},
-        **_paper_selection(),
+        **_paper_robustness(),
     ),  # fmt: skip
     "random-relative": lambda: _preset(
         "random-relative",
@@ -344,6 +354,7 @@ LATER_DEFAULTS: dict[str, Any] = {
     "selection_seeds": [],
     "selection_start_noise": [0.0, 0.0],
     "curriculum_episodes": 0,
+    "start_noise": [0.0, 0.0],
 }
 
 

@@ -328,6 +328,7 @@ def report(out: Path, exps: list[Experiment], seeds: list[int]) -> dict[str, dic
             learning_curves(figures / f"{name}.png", out, group, seeds)
 
     keys = [k for k, _, _ in TABLE_COLUMNS]
+    noise = exps[0].config(seeds[0]).start_noise
     header = "| " + " | ".join(h for _, h, _ in TABLE_COLUMNS) + " |"
     lines = [
         "# Reproduction of the paper's §5 experiments",
@@ -335,8 +336,10 @@ def report(out: Path, exps: list[Experiment], seeds: list[int]) -> dict[str, dic
         f"Seeds: {seeds}. Greedy evaluation on the paper scenario every 10 episodes; *reliable*"
         " success = the first of 4 consecutive successful evaluations (reached the goal disc,"
         " no collision). Runs that never got there count as budget + 1 in the median/IQM."
-        " Each run keeps its best-evaluated policy (nominal success, then success from 20"
-        " perturbed starts, then return; `policy.pt`, the last weights are `last_policy.pt`)."
+        f" Training episodes start within ±{noise[0]:g} m, ±{noise[1]:g} rad of the paper's"
+        " start (`start_noise`; evaluations start at it). Each run keeps its best-evaluated"
+        " policy (nominal success, then success from 20 perturbed starts, then return;"
+        " `policy.pt`, the last weights are `last_policy.pt`)."
         " The kept policy is checked on the paper scenario and on 20 other perturbed starts"
         " (±0.3 m, ±0.2 rad, a stream the selection never saw); it *passes* when it succeeds"
         f" on the first and on ≥ {CHECK_PASS:.0%} of the second. Path length, final distance,"

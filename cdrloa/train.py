@@ -58,6 +58,7 @@ from .curriculum import Curriculum
 from .env import VesselAvoidEnv
 from .evaluation import evaluate, run_episode
 from .reward import PAPER_TERMS, Reward, make_reward
+from .start_noise import StartNoise, fixed_scenario
 
 METRIC_FIELDS = (
     "episode", "return", "steps", "reached", "collided", "final_distance", "path_length",
@@ -450,9 +451,12 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
 
     with ExitStack() as stack:
         # the envs before any file is written: bad [env] settings leave the directory as it was
+        noisy_start = fixed_scenario(config, "start_noise") if any(config.start_noise) else None
         train_env = _make_train_env(config)
         if config.curriculum_episodes:
             train_env = Curriculum(train_env, config.curriculum_episodes, first_episode=done)
+        if noisy_start is not None:
+            train_env = StartNoise(train_env, noisy_start, *config.start_noise)
         env = stack.enter_context(closing(EpisodeRecorder(train_env)))
         eval_env = stack.enter_context(closing(_make_train_env(config)))
         write_text_atomic(run_dir / "config.toml", config_text)
@@ -573,14 +577,9 @@ class PolicySelector:
         position, heading = self.config.selection_start_noise
         if position == 0 and heading == 0:
             return None
-        from .scenario import Scenario, perturbed_start, resolve_scenario
+        from .scenario import perturbed_start
 
-        base = resolve_scenario(self.config.env.get("scenario", "paper"))
-        if not isinstance(base, Scenario):
-            raise ConfigError(
-                "selection_start_noise perturbs the start of a fixed scenario; "
-                f"scenario = {self.config.env.get('scenario')!r} draws a new one per episode"
-            )
+        base = fixed_scenario(self.config, "selection_start_noise")
         return [perturbed_start(base, np.random.default_rng([seed, SELECTION_TAG]), position,
                                 heading, f"{base.name}-start-{seed}")
                 for seed in self.config.selection_seeds]  # fmt: skip

@@ -173,9 +173,39 @@ def test_selection_on_perturbed_starts_of_the_paper_scenario(tmp_path):
         train(SMALL.replace(selection_start_noise=[0.3, 0.0]), tmp_path / "r", progress=False)
 
 
+def test_training_starts_are_perturbed_by_the_episode_seed_and_nothing_else_is(tmp_path):
+    from cdrloa.scenario import paper_scenario
+    from cdrloa.start_noise import StartNoise
+
+    paper = paper_scenario()
+    env = StartNoise(gym.make(cdrloa.ENV_ID), paper, 0.5, 0.3)
+    starts = []
+    for seed in (0, 1, 0):
+        env.reset(seed=seed)
+        starts.append(env.unwrapped.scenario.start)
+    assert starts[0] == starts[2] != starts[1]  # the reset seed decides, so resume repeats it
+    for start in starts:
+        offsets = np.subtract(start, paper.start)
+        assert np.all(np.abs(offsets) <= [0.5, 0.5, 0.3]) and np.any(offsets != 0)
+    assert env.unwrapped.scenario.obstacles == paper.obstacles
+    env.reset(seed=0, options={"scenario": "paper"})  # an explicit scenario wins
+    assert env.unwrapped.scenario.start == paper.start
+    env.close()
+
+    config = preset("smoke").replace(episodes=4, eval_every=2, start_noise=[0.5, 0.3])
+    run = train(config, tmp_path / "p", progress=False).run_dir
+    assert "start_noise = [0.5, 0.3]" in (run / "config.toml").read_text()
+    assert "start_noise" not in to_toml(preset("smoke"))  # off: configs read as they did
+    assert len(read(run / "metrics.csv")) == 4 and len(read(run / "evaluations.csv")) == 2
+    with pytest.raises(ConfigError, match="start_noise perturbs the start of a fixed scenario"):
+        train(SMALL.replace(start_noise=[0.3, 0.0]), tmp_path / "r", progress=False)
+
+
 @pytest.mark.parametrize(
     "changes, match",
     [
+        ({"start_noise": [0.3, -0.1]}, "start_noise"),
+        ({"start_noise": "0.3"}, "start_noise"),
         ({"selection_seeds": [-1]}, "selection_seeds"),
         ({"selection_seeds": "0"}, "selection_seeds"),
         ({"selection_start_noise": [0.3]}, "selection_start_noise"),
