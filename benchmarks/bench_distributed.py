@@ -12,14 +12,14 @@ the local process pool and on Ray (started on this machine, ``num_cpus`` = worke
    process stepping them twice in a row. No backend can beat that ratio here.
 
 Each backend row gets a backend of its own, started just before it as the command would start
-it, and that start is timed on its own and reported beside: for Ray, ``ray.init`` (its worker
-processes are born there and finish booting in the row); for the local pool, a fresh
-forkserver that imports the command's preload (the training code for the sweep, torch
-included; the validator's code for the validation) and forks one worker. Inside each row's
-time is everything else a user waits for: starting the workers (forked from that forkserver,
-or Ray's), each importing what else it needs and opening its own plants and onnxruntime
-session, the tasks, Ray Tune's start, collecting the results; for the validation also drawing
-the 4000 scenarios in this process (its workers open their loops meanwhile) and the metrics.
+it, and that start is timed on its own and reported beside: for Ray, ``ray.init`` and its
+task workers importing the command's preload (``RayBackend(preload=...)``); for the local
+pool, a fresh forkserver that imports the command's preload (the training code for the sweep,
+torch included; the validator's code for the validation) and forks one worker. Inside each
+row's time is everything else a user waits for: starting the workers (forked from that
+forkserver; Ray Tune's trial processes), each importing what else it needs, drawing the
+scenarios of its chunks and opening its own plants and onnxruntime session, the tasks, Ray
+Tune's start, collecting the results, and the metrics.
 
 Targets: ≥ 1.8× from 2 workers; Ray's overhead ≤ 10 % of the local pool's time. Results are
 checked identical across backends and worker counts.
@@ -60,15 +60,19 @@ SCENARIOS = "random:{n}:5"
 # --- backends, started as the commands start them -----------------------------------------------
 
 
-def start_ray(workers: int) -> float:
+def start_ray(workers: int, preload: tuple[str, ...]) -> float:
+    """``ray.init`` as ``RayBackend`` calls it, and its task workers importing ``preload``
+    (what ``RayBackend(preload=...)`` does before it returns; Tune's trial processes are
+    others, which import it with their first trial)."""
     from cdrloa.backend import THREAD_ENV
-    from cdrloa.backend.ray_backend import import_ray
+    from cdrloa.backend.ray_backend import RayBackend, import_ray
 
     ray = import_ray()  # on 127.0.0.1 only
 
     t0 = time.perf_counter()
     ray.init(num_cpus=workers, include_dashboard=False, logging_level="warning",
              runtime_env={"env_vars": dict(THREAD_ENV)})  # fmt: skip
+    RayBackend(workers, preload=preload)  # warms the workers; leaves this Ray running
     return time.perf_counter() - t0
 
 
@@ -103,7 +107,7 @@ def stop_forkserver() -> None:
 
 
 def start_backend(backend: str, workers: int, preload: tuple[str, ...]) -> float:
-    return start_ray(workers) if backend == "ray" else start_local(preload)
+    return start_ray(workers, preload) if backend == "ray" else start_local(preload)
 
 
 def stop_backend(backend: str) -> None:
@@ -130,9 +134,11 @@ def sweep_once(spec: Path, out: Path, backend: str, workers: int) -> tuple[float
 
 
 def validate_once(onnx: Path, fmu: Path, episodes: int, **backend) -> tuple[float, float, list]:
-    """(seconds, this process's CPU seconds, the runs' summaries)."""
+    """(seconds, this process's CPU seconds, the runs' summaries), no scenario drawn before."""
     from cdrloa.validate.command import validate
+    from cdrloa.validate.scenarios import drawn_scenario
 
+    drawn_scenario.cache_clear()  # a one-process run draws its scenarios again, as a new one would
     t0, c0 = time.perf_counter(), time.process_time()
     outcome = validate(policy=onnx, fmu=fmu, scenarios=SCENARIOS.format(n=episodes),
                        disturbance="on", figures=False, **backend)  # fmt: skip
@@ -141,9 +147,10 @@ def validate_once(onnx: Path, fmu: Path, episodes: int, **backend) -> tuple[floa
 
 
 def drawing_seconds(episodes: int) -> float:
-    """Drawing the validation's scenarios, as ``validate`` does in this process."""
-    from cdrloa.validate.scenarios import parse_scenarios
+    """Drawing the validation's scenarios in one process."""
+    from cdrloa.validate.scenarios import drawn_scenario, parse_scenarios
 
+    drawn_scenario.cache_clear()
     t0 = time.perf_counter()
     parse_scenarios(SCENARIOS.format(n=episodes))
     return time.perf_counter() - t0
@@ -313,8 +320,7 @@ def main() -> None:
     def overhead(job: str, workers: int) -> float:
         return rows[(job, "ray", workers)] / rows[(job, "local", workers)] - 1
 
-    # the validation's serial part: what this process does before the chunks and after them
-    work_one = rows[("validation", "local", 1)]
+    # what this process does itself in a validation: the metrics after the chunks
     parent = " and ".join(f"{min(parent_cpu[(b, 1)]):.2f} / {min(parent_cpu[(b, 2)]):.2f} s {b}"
                           for b in ("local", "ray"))  # fmt: skip
     lines = [
@@ -326,14 +332,14 @@ def main() -> None:
         f"Validation: {n} episodes (`random:{n}:5`, relative-mode committed policy as ONNX, "
         "disturbance on, figures off) with `validate(backend=..., workers=...)`, chunks of whole "
         "128-lane batches. Each backend row has a backend of its own, started just before it "
-        "and timed apart (start column): Ray = `ray.init` (`num_cpus` = workers); local = a "
+        "and timed apart (start column): Ray = `ray.init` (`num_cpus` = workers) and its task "
+        "workers importing the command's preload; local = a "
         "fresh forkserver importing the command's preload (sweep: the training code with torch; "
         "validation: the validator's code) and forking one worker, what a fresh process's first "
         "local backend does. A row's time is the rest of what a user waits for: the workers "
-        "starting (forked, or Ray's booting), importing the rest and opening their plants and "
-        "onnxruntime session, Ray Tune starting, the tasks, the results coming back; for the "
-        f"validation also drawing the {n} scenarios here (while the workers open their loops) "
-        "and the metrics. "
+        "starting (forked, or Tune's trial processes), importing the rest, drawing the scenarios "
+        "of their chunks and opening their plants and onnxruntime session, Ray Tune starting, "
+        "the tasks, the results coming back, and the metrics. "
         f"Ceiling: the validation's stepping for {half} episodes in two independent processes at "
         f"once against one process stepping them twice ({2 * half} episodes), no backend, "
         "processes up and plants open before the clock. One run, side by side: "
@@ -364,24 +370,21 @@ def main() -> None:
         f"{ratio('sweep', 'ray'):.2f}× Ray; validation {ratio('validation', 'local'):.2f}× local, "
         f"{ratio('validation', 'ray'):.2f}× Ray; this machine's ceiling for the validation's "
         f"work {alone / together:.2f}× (CPU seconds of the stepping: "
-        f"{min(ceiling_cpu[1]):.2f} alone, {min(ceiling_cpu[2]):.2f} in two processes). The "
-        f"validation is bounded below that by what this process does itself, before the chunks "
-        f"and after them: drawing the {n} scenarios ({draw:.2f} s, one stream, so not split; "
-        "the workers start and open their loops meanwhile) and the metrics; its CPU time in "
-        f"the validation rows (1 / 2 workers) is {parent} (Ray's includes its driver's "
-        f"threads); while it waits it sleeps. With at least "
-        f"{draw:.2f} s of the {work_one:.1f} s on 1 worker serial, 2 workers can give at most "
-        f"{work_one / (draw + (work_one - draw) / 2):.2f}× at a ceiling of 2×, "
-        f"{work_one / (draw + (work_one - draw) * together / alone):.2f}× at this machine's. "
+        f"{min(ceiling_cpu[1]):.2f} alone, {min(ceiling_cpu[2]):.2f} in two processes). "
+        f"Drawing the {n} scenarios takes {draw:.2f} s in one process; each scenario has a "
+        "stream of its own, so the workers draw those of their chunks and this process draws "
+        "none: its CPU time in the validation rows (1 / 2 workers) is "
+        f"{parent} (Ray's includes its driver's threads), the metrics mostly; while it waits "
+        "it sleeps. "
         f"Ray's overhead over the local pool (target ≤ 10 %, backend starts not included): "
         f"sweep {100 * overhead('sweep', 1):+.0f} % (1 worker), "
         f"{100 * overhead('sweep', 2):+.0f} % (2 workers); validation "
         f"{100 * overhead('validation', 1):+.0f} % / {100 * overhead('validation', 2):+.0f} %; "
         f"in seconds {extra('sweep', 1):+.1f} / {extra('sweep', 2):+.1f} and "
         f"{extra('validation', 1):+.1f} / {extra('validation', 2):+.1f}: about constant per "
-        "command (Ray Tune starts and then fresh worker processes for its trials, which import "
-        "torch and cdrloa; the local pool's workers fork from a forkserver that has), so it "
-        "shrinks as a share with longer jobs. "
+        "command (Ray Tune starts, and its trials run in processes of their own, which import "
+        "torch and cdrloa with their first trial; the local pool's workers fork from a "
+        "forkserver that has), so it shrinks as a share with longer jobs. "
         f"Identical results: sweep trials' metrics.csv across backends and worker counts "
         f"{same_sweep}; validation summaries equal to the one-process run {same_validation}.",
     ]

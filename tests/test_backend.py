@@ -154,6 +154,17 @@ def test_ray_gives_the_local_results_with_the_same_thread_hygiene(ray_started, l
     assert ray_started.is_initialized()  # someone else's Ray is left running
 
 
+@pytest.mark.slow
+def test_ray_workers_import_the_preload_before_the_backend_returns(ray_started):
+    from cdrloa.backend.ray_backend import RayBackend
+
+    with RayBackend(2, preload=("colorsys", "cdrloa.validate.scenarios")) as backend:
+        assert backend.warmed and os.getpid() not in backend.warmed
+        assert backend.map(_slow_square, [3]) == [9]
+    with pytest.raises(ModuleNotFoundError, match="no_such_module"):
+        RayBackend(2, preload=("no_such_module",))
+
+
 def _square_trial(item: tuple[int, str]) -> dict:
     x, marker = item
     with open(marker, "a") as f:  # one line per run of this trial

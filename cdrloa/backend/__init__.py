@@ -204,11 +204,10 @@ def make_backend(
     once, default: the cluster's CPUs; a locally started Ray gets ``workers`` CPUs). A
     ``Backend`` is returned as it is.
 
-    ``preload`` (local only): the modules the tasks will need, imported once by the local
-    pool's forkserver before it forks the first worker (default ``TRAINING_PRELOAD``; see
-    ``LocalBackend``). Ray's workers import them with their first task: preloading them at
-    worker start (a ``worker_process_setup_hook``) made neither a validation nor a sweep on
-    Ray faster here (Ray Tune starts fresh worker processes for its trials after that)."""
+    ``preload``: the modules the tasks will need (default ``TRAINING_PRELOAD``), imported once
+    by the local pool's forkserver before it forks the first worker (see ``LocalBackend``),
+    and on Ray by each task worker before the backend is returned (Ray Tune's trials run in
+    processes of their own, which import them with their first trial)."""
     if isinstance(name, Backend):
         return name
     check_workers(workers)
@@ -220,7 +219,7 @@ def make_backend(
     if name == "ray":
         from .ray_backend import RayBackend
 
-        return RayBackend(workers, max_retries=max_retries)
+        return RayBackend(workers, max_retries=max_retries, preload=preload)
     raise BackendError(f"--backend {name!r} must be one of {', '.join(BACKENDS)}")
 
 

@@ -56,6 +56,15 @@ def _run(fn: Callable, args: tuple, kwargs: dict) -> Any:
     return fn(*args, **kwargs)
 
 
+def _import(modules: Sequence[str]) -> int:
+    """A warm-up task: import ``modules`` in this worker process; its pid."""
+    import importlib
+
+    for name in modules:
+        importlib.import_module(name)
+    return os.getpid()
+
+
 _PROGRESS: dict[str, Callable[[int, dict], None]] = {}  # experiment -> its progress callback
 
 
@@ -96,7 +105,11 @@ class RayBackend(Backend):
         *,
         num_cpus: int | None = None,
         max_retries: int = DEFAULT_MAX_RETRIES,
+        preload: Sequence[str] = (),
     ):
+        """``preload``: modules each worker imports before ``__init__`` returns (one warm-up
+        task per CPU), so that a command's first tasks do not wait for them: the local
+        pool's forkserver does the same before it forks."""
         check_workers(workers)
         check_workers(num_cpus, "num_cpus")
         self.ray = ray = import_ray()
@@ -125,6 +138,15 @@ class RayBackend(Backend):
             options["runtime_env"] = {"env_vars": dict(THREAD_ENV)}
         self._remote = ray.remote(_run).options(**options)
         self._closed = False
+        self.warmed: list[int] = []  # pids of the workers that imported the preload
+        if preload:
+            warm = [self._remote.remote(_import, (tuple(preload),), {})
+                    for _ in range(self.workers or self.cluster_cpus)]  # fmt: skip
+            try:
+                self.warmed = sorted(set(ray.get(warm)))
+            except Exception as exc:  # a module that does not import: its own error
+                self.close()
+                raise self._unwrap(exc) from None
 
     @property
     def cluster_cpus(self) -> int:
@@ -152,15 +174,19 @@ class RayBackend(Backend):
         results: list[Any] = [None] * len(calls)
         errors: dict[int, BaseException] = {}
         running: dict[Any, int] = {}
-        queued = 0
+        pending = iter(range(len(calls)))
+
+        def fill() -> None:
+            while len(running) < window and (i := next(pending, None)) is not None:
+                running[self._remote.remote(fn, calls[i], {})] = i
+
         try:
-            while queued < len(calls) or running:
-                while queued < len(calls) and len(running) < window:
-                    running[self._remote.remote(fn, calls[queued], {})] = queued
-                    queued += 1
+            fill()
+            while running:
                 done, _ = ray.wait(list(running), num_returns=1)
-                for ref in done:
-                    i = running.pop(ref)
+                finished = [(ref, running.pop(ref)) for ref in done]
+                fill()  # the freed worker's next task first, then this one's result comes over
+                for ref, i in finished:
                     try:
                         results[i] = ray.get(ref)
                     except Exception as exc:
