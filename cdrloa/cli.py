@@ -121,7 +121,7 @@ def _reproduce(args: argparse.Namespace) -> int:
     seeds = list(range(args.seeds))
     workers = args.workers or (2 if args.backend == "local" else None)
     reproduce(args.out, seeds, args.calm_episodes, args.disturbed_episodes, workers,
-              args.backend)  # fmt: skip
+              args.backend, unguided=args.unguided)  # fmt: skip
     print(f"results: {args.out / 'results.md'}, figures in {args.out / 'figures'}")
     return 0
 
@@ -220,6 +220,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="training runs at once (default 2; ray: the cluster's CPUs)")  # fmt: skip
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="local process pool, or Ray tasks (RAY_ADDRESS: a cluster)")  # fmt: skip
+    p.add_argument("--unguided", action="store_true",
+                   help="explore without the rule-based guide (paper-unguided preset)")  # fmt: skip
     p.set_defaults(func=_reproduce)
 
     p = sub.add_parser("sweep", help="grid or random search over config keys x seeds")

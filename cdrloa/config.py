@@ -226,8 +226,30 @@ def _paper_robustness() -> dict[str, Any]:
     }
 
 
+# Exploration without the hand-coded guide (README "Training"): ez-greedy, and a count bonus
+# beta / sqrt(visits) on the 1 m cell of the observed x, y (frame features 4, 5). With the
+# perturbed training starts it learns the paper scenario in 4 of 5 seeds calm and disturbed
+# within 300 episodes (benchmarks/bench_unguided.py).
+UNGUIDED_AGENT: dict[str, Any] = {
+    **AGENT_DEFAULTS,
+    "guide_fraction": 0.0,
+    "explore_repeat": "zeta",
+    "novelty_bonus": 10.0,
+    "novelty_features": [4, 5],
+}
+
+
+def _unguided(name: str, episodes: int, env: dict[str, Any]) -> TrainConfig:
+    return _preset(name, episodes, env=env, agent=dict(UNGUIDED_AGENT), guide="none",
+                   **_paper_robustness())  # fmt: skip
+
+
 PRESETS = {
     "paper": lambda: _preset("paper", 300, env={"reward": "basic"}, **_paper_robustness()),
+    "paper-unguided": lambda: _unguided("paper-unguided", 300, {"reward": "basic"}),
+    "paper-disturbed-unguided": lambda: _unguided(
+        "paper-disturbed-unguided", 1000, {"reward": "basic", "disturbance": True}
+    ),
     "paper-end": lambda: _preset(
         "paper-end", 300, env={"reward": "end_enhancement"}, **_paper_robustness()
     ),

@@ -32,6 +32,7 @@ class Experiment:
     reward: str
     disturbance: bool
     episodes: int
+    base: str = "paper"  # the preset of its settings: "paper" (guided) or "paper-unguided"
 
     @property
     def name(self) -> str:
@@ -42,14 +43,17 @@ class Experiment:
         return {"reward": self.reward, "disturbance": self.disturbance}
 
     def config(self, seed: int) -> TrainConfig:
-        return preset("paper").replace(
+        return preset(self.base).replace(
             name=self.name, episodes=self.episodes, seed=seed, env=self.env
         )
 
 
-def experiments(calm_episodes: int = 300, disturbed_episodes: int = 1000) -> list[Experiment]:
+def experiments(
+    calm_episodes: int = 300, disturbed_episodes: int = 1000, unguided: bool = False
+) -> list[Experiment]:
+    base = "paper-unguided" if unguided else "paper"
     return [
-        Experiment(reward, disturbed, disturbed_episodes if disturbed else calm_episodes)
+        Experiment(reward, disturbed, disturbed_episodes if disturbed else calm_episodes, base)
         for disturbed in (False, True)
         for reward in REWARDS
     ]
@@ -329,11 +333,17 @@ def report(out: Path, exps: list[Experiment], seeds: list[int]) -> dict[str, dic
 
     keys = [k for k, _, _ in TABLE_COLUMNS]
     noise = exps[0].config(seeds[0]).start_noise
+    explore = (
+        "unguided (`paper-unguided` preset: ez-greedy and a count bonus on the observed x, y)"
+        if exps[0].base == "paper-unguided"
+        else "guided (80 % of the exploratory actions from the rule-based controller)"
+    )
     header = "| " + " | ".join(h for _, h, _ in TABLE_COLUMNS) + " |"
     lines = [
         "# Reproduction of the paper's §5 experiments",
         "",
-        f"Seeds: {seeds}. Greedy evaluation on the paper scenario every 10 episodes; *reliable*"
+        f"Seeds: {seeds}. Exploration: {explore}. Greedy evaluation on the paper scenario"
+        " every 10 episodes; *reliable*"
         " success = the first of 4 consecutive successful evaluations (reached the goal disc,"
         " no collision). Runs that never got there count as budget + 1 in the median/IQM."
         f" Training episodes start within ±{noise[0]:g} m, ±{noise[1]:g} rad of the paper's"
@@ -369,10 +379,12 @@ def reproduce(
     disturbed_episodes: int = 1000,
     workers: int | None = 2,
     backend: str = "local",
+    unguided: bool = False,
 ) -> dict[str, dict]:
+    """``unguided``: every run on the ``paper-unguided`` preset's exploration (no guide)."""
     out = Path(out)
     if not seeds:
         raise ConfigError("seeds: at least one seed is needed")
-    exps = experiments(calm_episodes, disturbed_episodes)
+    exps = experiments(calm_episodes, disturbed_episodes, unguided)
     run_all(out, exps, seeds, workers, backend)
     return report(out, exps, seeds)

@@ -35,6 +35,29 @@ def test_tiny_reproduction(tmp_path):
     assert all((tmp_path / "figures" / f).stat().st_size > 1000 for f in figures)
 
 
+def test_an_unguided_reproduction_explores_without_the_guide(tmp_path):
+    from cdrloa.config import preset
+
+    guided, unguided = experiments(), experiments(unguided=True)
+    assert [e.name for e in unguided] == [e.name for e in guided]
+    for exp in unguided:
+        config = exp.config(3)
+        assert config.guide == "none" and config.agent["guide_fraction"] == 0.0
+        assert config.agent["explore_repeat"] == "zeta" and config.agent["novelty_bonus"] == 10.0
+        assert config.start_noise == preset("paper").start_noise and config.env == exp.env
+    for name, disturbed, episodes in (("paper-unguided", False, 300),
+                                      ("paper-disturbed-unguided", True, 1000)):  # fmt: skip
+        config = preset(name)
+        assert config.guide == "none" and config.episodes == episodes
+        assert bool(config.env.get("disturbance")) is disturbed
+        assert config.agent["novelty_features"] == [4, 5]  # the observed x, y
+    exps = [e for e in experiments(calm_episodes=10, unguided=True) if e.reward == "basic"
+            and not e.disturbance]  # fmt: skip
+    run_all(tmp_path, exps, [0], workers=1)
+    report(tmp_path, exps, [0])
+    assert "Exploration: unguided" in (tmp_path / "results.md").read_text()
+
+
 def test_finished_runs_with_a_larger_budget_are_refused(tmp_path):
     exps = [e for e in experiments(calm_episodes=2) if e.reward == "basic" and not e.disturbance]
     run_all(tmp_path, exps, [0], workers=1)
