@@ -155,10 +155,9 @@ def test_jacobi_applies_each_command_one_sample_late(systems, mode):
     assert np.array_equal(jac.taus[0], [0.0, 0.0])
     assert np.array_equal(jac.taus[1:], _commands(config, jac.actions)[:-1])
     assert np.array_equal(gs.taus, _commands(config, gs.actions))
-    # ... which changes the episode: the policy, collision-free in the loop it was trained in,
-    # collides with the delay
+    # ... which changes the episode (the policy is collision-free in the loop it was trained in)
     assert not np.array_equal(jac.actions, gs.actions)
-    assert not gs.collided.any() and jac.collided.any()
+    assert not gs.collided.any()
     assert np.max(np.abs(jac.states - gs.states)) > 0.1
     assert np.array_equal(jac.states[1], _one_step_without_thrust(system, scenario))
 

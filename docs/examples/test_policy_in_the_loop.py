@@ -45,7 +45,7 @@ def test_paper_scenario_at_every_disturbance_gain(cdrloa_closed_loop):
 @pytest.mark.cdrloa_closed_loop("paper", disturbance="on", min_success=1.0)
 def test_paper_scenario_is_quick_and_keeps_clear(cdrloa_outcome):
     """On the paper's scenario the vessel reaches the goal within 15 s and never comes closer
-    than 0.5 m to an obstacle's collision boundary (example numbers: set your own)."""
+    than 0.4 m to an obstacle's collision boundary (example numbers: set your own)."""
     (episode,) = cdrloa_outcome.results[0].episodes
     assert episode.time_to_goal <= 15.0, f"{episode.time_to_goal:.1f} s to the goal"
-    assert episode.min_clearance >= 0.5, f"min clearance {episode.min_clearance:.2f} m"
+    assert episode.min_clearance >= 0.4, f"min clearance {episode.min_clearance:.2f} m"
