@@ -28,6 +28,7 @@ import numpy as np
 
 from cdrloa.backend import make_backend
 from cdrloa.config import TrainConfig, preset
+from cdrloa.reproduce import band_figure
 from cdrloa.train import (
     check_same_run,
     eval_fields,
@@ -61,12 +62,11 @@ def config(variant: str, disturbed: bool, seed: int, episodes: int) -> TrainConf
     )
 
 
-def reliable(run_dir: Path, cfg: TrainConfig) -> int | None:
+def evaluations(run_dir: Path, cfg: TrainConfig) -> list[dict]:
     every = cfg.eval_every
     expected = list(range(every, cfg.episodes + 1, every))
-    _, rows = read_history(run_dir / "evaluations.csv", eval_fields(cfg), expected,
-                           f"{run_dir} ran {cfg.episodes} episodes", every)  # fmt: skip
-    return reliable_episode(rows, cfg.success_threshold, cfg.reliable_window)
+    return read_history(run_dir / "evaluations.csv", eval_fields(cfg), expected,
+                        f"{run_dir} ran {cfg.episodes} episodes", every)[1]  # fmt: skip
 
 
 def main() -> None:
@@ -91,8 +91,12 @@ def main() -> None:
         backend.map(train_or_reuse, [c for _, c in jobs], [d.resolve() for d in dirs])
 
     per_row: dict[tuple[str, bool], list] = {}
-    for (key, cfg), run_dir in zip(jobs, dirs, strict=True):
-        per_row.setdefault(key, []).append(reliable(run_dir, cfg))
+    curves: dict[bool, dict[str, list]] = {False: {}, True: {}}
+    for ((variant, disturbed), cfg), run_dir in zip(jobs, dirs, strict=True):
+        rows = evaluations(run_dir, cfg)
+        curves[disturbed].setdefault(variant, []).append(rows)
+        found = reliable_episode(rows, cfg.success_threshold, cfg.reliable_window)
+        per_row.setdefault((variant, disturbed), []).append(found)
     lines = [
         "## Learning the paper scenario without the guide (`python benchmarks/bench_unguided.py`)",
         "",
@@ -101,7 +105,8 @@ def main() -> None:
         "selection). Reliable = the first of 4 consecutive successful greedy evaluations (one "
         f"every 10 episodes); a seed that never gets there counts as {args.episodes + 1} in "
         "the median. Target: reliable within 300 episodes for ≥ 4 of 5 seeds, calm and "
-        "disturbed.",
+        "disturbed. Learning curves (median and interquartile band over the seeds): "
+        "`results/unguided/curves.png`, `curves_disturbed.png`.",
         "",
         "| exploration | water | reliable per seed | reliable seeds | median |",
         "|---|---|---|---|---|",
@@ -118,6 +123,8 @@ def main() -> None:
     if not args.no_write:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "unguided.md").write_text(body + "\n", encoding="utf-8")
+        for disturbed, runs in curves.items():
+            band_figure(args.out / f"curves{'_disturbed' if disturbed else ''}.png", runs)
         update_section("bench_unguided", body)
 
 

@@ -227,13 +227,18 @@ def episode_figures(figures: Path, exp: Experiment, greedy, baseline, seed: int)
 
 def learning_curves(path: Path, out: Path, exps: list[Experiment], seeds: list[int]) -> None:
     """Greedy evaluation return over training, median and interquartile band over seeds."""
+    band_figure(path, {exp.name: [evaluations(out, exp, s) for s in seeds] for exp in exps})
+
+
+def band_figure(path: Path, runs: dict[str, list[list[dict]]]) -> None:
+    """``runs``: label -> each seed's evaluation rows; greedy return and final distance over
+    training, the median over seeds and the interquartile band, one line per label."""
     fig = Figure(figsize=(10, 4))
     axes = fig.subplots(1, 2)
     panels = ((axes[0], "mean_return", "greedy return"),
               (axes[1], "mean_final_distance", "final distance to goal [m]"))  # fmt: skip
     for ax, metric, label in panels:
-        for exp in exps:
-            curves = [evaluations(out, exp, s) for s in seeds]
+        for name, curves in runs.items():
             n = min(len(c) for c in curves)
             if n == 0:
                 continue
@@ -241,7 +246,7 @@ def learning_curves(path: Path, out: Path, exps: list[Experiment], seeds: list[i
             y = np.array([[row[metric] for row in c[:n]] for c in curves])
             median = np.median(y, axis=0)
             q1, q3 = np.percentile(y, [25, 75], axis=0)
-            (line,) = ax.plot(x, median, label=exp.name)
+            (line,) = ax.plot(x, median, label=name)
             ax.fill_between(x, q1, q3, color=line.get_color(), alpha=0.2)
         ax.set_xlabel("training episode")
         ax.set_ylabel(label)
