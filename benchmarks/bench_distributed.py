@@ -134,11 +134,9 @@ def sweep_once(spec: Path, out: Path, backend: str, workers: int) -> tuple[float
 
 
 def validate_once(onnx: Path, fmu: Path, episodes: int, **backend) -> tuple[float, float, list]:
-    """(seconds, this process's CPU seconds, the runs' summaries), no scenario drawn before."""
+    """(seconds, this process's CPU seconds, the runs' summaries)."""
     from cdrloa.validate.command import validate
-    from cdrloa.validate.scenarios import drawn_scenario
 
-    drawn_scenario.cache_clear()  # a one-process run draws its scenarios again, as a new one would
     t0, c0 = time.perf_counter(), time.process_time()
     outcome = validate(policy=onnx, fmu=fmu, scenarios=SCENARIOS.format(n=episodes),
                        disturbance="on", figures=False, **backend)  # fmt: skip
@@ -148,9 +146,8 @@ def validate_once(onnx: Path, fmu: Path, episodes: int, **backend) -> tuple[floa
 
 def drawing_seconds(episodes: int) -> float:
     """Drawing the validation's scenarios in one process."""
-    from cdrloa.validate.scenarios import drawn_scenario, parse_scenarios
+    from cdrloa.validate.scenarios import parse_scenarios
 
-    drawn_scenario.cache_clear()
     t0 = time.perf_counter()
     parse_scenarios(SCENARIOS.format(n=episodes))
     return time.perf_counter() - t0

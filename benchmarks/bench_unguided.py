@@ -29,13 +29,7 @@ import numpy as np
 from cdrloa.backend import make_backend
 from cdrloa.config import TrainConfig, preset
 from cdrloa.reproduce import band_figure
-from cdrloa.train import (
-    check_same_run,
-    eval_fields,
-    read_history,
-    reliable_episode,
-    train_or_reuse,
-)
+from cdrloa.train import check_same_run, read_evaluations, reliable_episode, train_or_reuse
 
 sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402
@@ -62,13 +56,6 @@ def config(variant: str, disturbed: bool, seed: int, episodes: int) -> TrainConf
     )
 
 
-def evaluations(run_dir: Path, cfg: TrainConfig) -> list[dict]:
-    every = cfg.eval_every
-    expected = list(range(every, cfg.episodes + 1, every))
-    return read_history(run_dir / "evaluations.csv", eval_fields(cfg), expected,
-                        f"{run_dir} ran {cfg.episodes} episodes", every)[1]  # fmt: skip
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=5)
@@ -93,7 +80,7 @@ def main() -> None:
     per_row: dict[tuple[str, bool], list] = {}
     curves: dict[bool, dict[str, list]] = {False: {}, True: {}}
     for ((variant, disturbed), cfg), run_dir in zip(jobs, dirs, strict=True):
-        rows = evaluations(run_dir, cfg)
+        rows = read_evaluations(run_dir, cfg)
         curves[disturbed].setdefault(variant, []).append(rows)
         found = reliable_episode(rows, cfg.success_threshold, cfg.reliable_window)
         per_row.setdefault((variant, disturbed), []).append(found)

@@ -316,7 +316,7 @@ class ModelPredictiveController:
             if len(thrust) <= self.width and not last:
                 continue  # nothing to prune yet, so nothing to score
             to_go, leg = route.cost_to_go(x, y)
-            score = penalty + to_go + self.w_heading * np.abs(_wrap(leg - psi))
+            score = penalty + to_go + self.w_heading * np.abs(wrap_angle(leg - psi))
             reached = np.isfinite(reach_time)
             # a plan that reaches the goal is scored by when, and by staying near it after
             near = np.hypot(gx - x, gy - y)
@@ -583,10 +583,6 @@ def _segments_blocked(ax, ay, bx, by, cx, cy, radius):
 def _state(u: float, v: float, r: float) -> tuple:
     """A one-element state array tuple at the body-frame origin."""
     return tuple(np.array([float(a)]) for a in (0.0, 0.0, 0.0, u, v, r))
-
-
-def _wrap(angle: np.ndarray) -> np.ndarray:
-    return (angle + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def _positive(name: str, value) -> float:

@@ -22,7 +22,7 @@ from .config import ConfigError, TrainConfig, preset
 from .controllers import RuleBasedController
 from .evaluation import EpisodeResult, run_episode
 from .render import plot_controls, plot_episode
-from .train import check_same_run, eval_fields, read_history, reliable_episode, train_or_reuse
+from .train import check_same_run, read_evaluations, reliable_episode, train_or_reuse
 
 REWARDS = ("basic", "end_enhancement", "comprehensive")
 
@@ -92,11 +92,7 @@ def evaluations(out: Path, exp: Experiment, seed: int) -> list[dict[str, float]]
     """The evaluation rows of one finished run: exactly those its budget implies (one every
     ``eval_every`` episodes), or ``RunDirectoryError`` naming the file -- an empty, damaged or
     short evaluations.csv would make a report from a partial history."""
-    every = exp.config(seed).eval_every
-    path = out / "runs" / exp.name / f"seed{seed}" / "evaluations.csv"
-    claim = f"the run was trained for {exp.episodes} episodes with an evaluation every {every}"
-    expected = list(range(every, exp.episodes + 1, every))
-    return read_history(path, eval_fields(exp.config(seed)), expected, claim, every)[1]
+    return read_evaluations(out / "runs" / exp.name / f"seed{seed}", exp.config(seed))
 
 
 # The check of each final policy: 20 perturbed starts from a stream of their own (the runs
@@ -340,7 +336,7 @@ def report(out: Path, exps: list[Experiment], seeds: list[int]) -> dict[str, dic
     noise = exps[0].config(seeds[0]).start_noise
     explore = (
         "unguided (`paper-unguided` preset: ez-greedy and a count bonus on the observed x, y)"
-        if exps[0].base == "paper-unguided"
+        if exps[0].config(seeds[0]).guide == "none"
         else "guided (80 % of the exploratory actions from the rule-based controller)"
     )
     header = "| " + " | ".join(h for _, h, _ in TABLE_COLUMNS) + " |"

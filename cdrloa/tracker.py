@@ -131,6 +131,7 @@ class PathTrackerController:
         points = points[np.r_[True, np.any(np.diff(points, axis=0) != 0.0, axis=1)]]
         self._points, self._seg = points, np.diff(points, axis=0)
         self._seg_len = np.hypot(*self._seg.T)
+        self._seg_len_sq = np.maximum(self._seg_len**2, 1e-12)  # for the per-step projection
         self._s = np.concatenate([[0.0], np.cumsum(self._seg_len)])  # arc length at each point
         self._progress = 0.0
         self._reached = False
@@ -173,8 +174,7 @@ class PathTrackerController:
         projection only moves forward, and only within reach of the last one, so a path that
         doubles back near the vessel cannot capture it."""
         rel = np.array((x, y)) - self._points[:-1]
-        length_sq = np.maximum(self._seg_len**2, 1e-12)
-        t = np.clip(np.einsum("ij,ij->i", rel, self._seg) / length_sq, 0.0, 1.0)
+        t = np.clip(np.einsum("ij,ij->i", rel, self._seg) / self._seg_len_sq, 0.0, 1.0)
         s = self._s[:-1] + t * self._seg_len
         distance = np.hypot(*(self._points[:-1] + t[:, None] * self._seg - (x, y)).T)
         window = (s >= self._progress - 0.5) & (s <= self._progress + 2.0 * self.lookahead)

@@ -309,6 +309,17 @@ def _episodes_text(episodes: list[int], step: int = 1) -> str:
     return ("episode " if len(episodes) == 1 else "episodes ") + ", ".join(parts) + every
 
 
+def read_evaluations(run_dir: Path, config: TrainConfig) -> list[dict[str, float]]:
+    """The evaluation rows of the finished run ``config`` in ``run_dir``: exactly those its
+    budget implies (one every ``eval_every`` episodes), else ``RunDirectoryError`` naming the
+    file."""
+    every, episodes = config.eval_every, config.episodes
+    claim = f"the run was trained for {episodes} episodes with an evaluation every {every}"
+    expected = list(range(every, episodes + 1, every))
+    path = Path(run_dir) / "evaluations.csv"
+    return read_history(path, eval_fields(config), expected, claim, every)[1]
+
+
 def read_history(
     path: Path,
     fields: tuple[str, ...],

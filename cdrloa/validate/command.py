@@ -18,7 +18,7 @@ from ..policy_metadata import PolicyMetadata, PolicyMetadataError
 from .closed_loop import DEFAULT_STEPS, Conditions, PolicyLoop, perturbed_start
 from .policies import onnx_policy, torch_policy
 from .report import ValidationInfo, write_report
-from .runner import FAMILIES, RunResult, Thresholds, plan, validate_runs
+from .runner import RunResult, Thresholds, check_families, plan, validate_runs
 from .scenarios import DrawnSet, parse_scenarios
 from .trace import EpisodeTrace
 
@@ -96,7 +96,7 @@ def validate(
         raise ValidationInputError(f"--fmu {plant_fmu}: no such FMU")
     base = Conditions(disturbance_gain=disturbance_gain(disturbance), seed=seed)
     if backend is not None or workers is not None:
-        _check_families(families)
+        check_families(families)
         # a drawn set (random:, certified:) is checked now and drawn by the workers, each
         # its own chunks; a file or the paper scenario is read now
         scenario_list = parse_scenarios(scenarios, lazy=True)
@@ -366,12 +366,6 @@ def chunk_size(total: int, parallel: int, batch_size: int, requested: int | None
     if size < 1:
         raise ValidationInputError(f"chunk_episodes = {requested} must be >= 1")
     return batch_size * math.ceil(size / batch_size)
-
-
-def _check_families(families: Sequence[str]) -> None:
-    unknown = sorted(set(families) - set(FAMILIES))
-    if unknown:
-        raise ValueError(f"unknown families {unknown}; known: {', '.join(FAMILIES)}")
 
 
 def _validate_on_backend(

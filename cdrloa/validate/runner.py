@@ -68,11 +68,15 @@ class Thresholds:
         return out
 
 
-def plan(scenarios: list[Scenario], base: Conditions, families: Sequence[str]):
-    """(family, label, scenarios, conditions) for every run, the nominal one first."""
+def check_families(families: Sequence[str]) -> None:
     unknown = sorted(set(families) - set(FAMILIES))
     if unknown:
         raise ValueError(f"unknown families {unknown}; known: {', '.join(FAMILIES)}")
+
+
+def plan(scenarios: list[Scenario], base: Conditions, families: Sequence[str]):
+    """(family, label, scenarios, conditions) for every run, the nominal one first."""
+    check_families(families)
     runs = [("nominal", "nominal", scenarios, base)]
     repeated = scenarios * max(1, math.ceil(STOCHASTIC_EPISODES / len(scenarios)))
     for family in (f for f in FAMILIES if f in families):

@@ -46,8 +46,8 @@ def parse_scenarios(spec: str, *, lazy: bool = False) -> Sequence[Scenario]:
     for kind in DRAWN_KINDS:
         if spec.startswith(f"{kind}:"):
             n, seed = _random_spec(spec)
-            drawn = DrawnSet(kind, seed, range(n))
-            return drawn if lazy else list(drawn)
+            return DrawnSet(kind, seed, range(n)) if lazy else [_draw(kind, seed, i)
+                                                                for i in range(n)]  # fmt: skip
     path = Path(spec)
     if path.is_dir():
         files = sorted(p for p in path.iterdir() if p.suffix.lower() in SUFFIXES)
@@ -80,19 +80,24 @@ def _random_spec(spec: str) -> tuple[int, int]:
     return n, seed
 
 
-DRAWN_KINDS = ("random", "certified")
 _DRAWERS = {"random": random_scenario, "certified": certified_random_scenario}
+DRAWN_KINDS = tuple(_DRAWERS)
 
 
-# A worker validating several families on one set (disturbance gains, delay) reads the same
-# scenarios again; drawing one costs ~0.2 ms (certified ~0.5 ms), keeping it ~1 kB.
-@lru_cache(maxsize=20_000)
-def drawn_scenario(kind: str, seed: int, index: int) -> Scenario:
-    """Scenario ``index`` of the held-out set ``kind:N:seed`` (any N > index)."""
+def _draw(kind: str, seed: int, index: int) -> Scenario:
     if kind not in _DRAWERS:
         raise ValueError(f"kind = {kind!r} must be one of {DRAWN_KINDS}")
     rng = np.random.default_rng([seed, HELD_OUT_TAG, index])
     return _DRAWERS[kind](rng, name=f"{kind}-{seed}-{index}")
+
+
+# What a DrawnSet reads. A worker validating several families on one set (disturbance gains,
+# delay) reads the same scenarios again; drawing one costs ~0.2 ms (certified ~0.5 ms),
+# keeping it ~1 kB. Sets drawn whole (random_set, certified_set) are not cached.
+@lru_cache(maxsize=20_000)
+def drawn_scenario(kind: str, seed: int, index: int) -> Scenario:
+    """Scenario ``index`` of the held-out set ``kind:N:seed`` (any N > index)."""
+    return _draw(kind, seed, index)
 
 
 @dataclass(frozen=True)
@@ -122,9 +127,9 @@ class DrawnSet(Sequence):
 
 def random_set(n: int, seed: int = DEFAULT_RANDOM_SEED) -> list[Scenario]:
     """The held-out random layouts ``random:n:seed``."""
-    return list(DrawnSet("random", seed, range(n)))
+    return [_draw("random", seed, i) for i in range(n)]
 
 
 def certified_set(n: int, seed: int = DEFAULT_RANDOM_SEED) -> list[Scenario]:
     """The held-out certified layouts ``certified:n:seed``."""
-    return list(DrawnSet("certified", seed, range(n)))
+    return [_draw("certified", seed, i) for i in range(n)]
