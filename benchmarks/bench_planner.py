@@ -20,6 +20,7 @@ results/generalisation/planner.md.
 from __future__ import annotations
 
 import argparse
+import inspect
 import math
 import time
 from dataclasses import dataclass
@@ -30,6 +31,7 @@ import numpy as np
 
 import cdrloa
 from cdrloa.controllers import RuleBasedController
+from cdrloa.evaluation import run_episode
 from cdrloa.planner import DEFAULT_MARGIN, DEFAULT_MAX_PATH_LENGTH, plan_path
 from cdrloa.scenario import Obstacle, Scenario, certification_stats, random_scenario
 from cdrloa.tracker import TUNING_TAG, PathTrackerController, tuning_scenarios
@@ -62,18 +64,8 @@ class Outcome:
 
 def fly(env, policy, scenario: Scenario, seed: int) -> Outcome:
     """``cdrloa.evaluation.run_episode`` on ``scenario``: every step until the env ends it."""
-    obs, _ = env.reset(seed=seed, options={"scenario": scenario})
-    first_reach = first_collision = None
-    step, done = 0, False
-    while not done:
-        obs, _, terminated, truncated, info = env.step(policy(obs))
-        step += 1
-        done = terminated or truncated
-        if info["reached"] and first_reach is None:
-            first_reach = step
-        if info["collided"] and first_collision is None:
-            first_collision = step
-    return Outcome(first_reach, first_collision)
+    result = run_episode(env, policy, seed, scenario=scenario)
+    return Outcome(result.first_reach_step, result.first_collision_step)
 
 
 def rate(k: int, n: int) -> str:
@@ -294,18 +286,23 @@ def tune_section(n: int) -> list[str]:
         "|---|---|---|---|",
     ]
     envs = [gym.make(cdrloa.ENV_ID, disturbance=d) for d in (False, True)]
+    defaults = inspect.signature(PathTrackerController).parameters
+    flown: dict[tuple, list[str]] = {}  # the cells of each distinct tracker: the default once
     for name, values in sweep.items():
         for value in values:
-            kwargs = {} if value is None else {name: value}
-            cells = []
-            for env in envs:
-                tracker = PathTrackerController(env, **kwargs)
-                ok = sum(
-                    fly(env, tracker.predict, s, seed=i).judged(False) == "success"
-                    for i, s in enumerate(scenarios)
-                )
-                cells.append(f"{ok / n:.3f}")
-            lines.append(f"| {name} | {value} | {' | '.join(cells)} |")
+            changed = value is not None and value != defaults[name].default
+            kwargs = {name: value} if changed else {}
+            key = tuple(kwargs.items())
+            if key not in flown:
+                flown[key] = []
+                for env in envs:
+                    tracker = PathTrackerController(env, **kwargs)
+                    ok = sum(
+                        fly(env, tracker.predict, s, seed=i).judged(False) == "success"
+                        for i, s in enumerate(scenarios)
+                    )
+                    flown[key].append(f"{ok / n:.3f}")
+            lines.append(f"| {name} | {value} | {' | '.join(flown[key])} |")
     confirm = tuning_scenarios(5 * n, 1)  # a fresh, larger draw of the stream
     cells = []
     for env in envs:

@@ -74,6 +74,7 @@ import numpy as np
 
 import cdrloa
 from cdrloa.controllers import ModelPredictiveController, RuleBasedController
+from cdrloa.evaluation import run_episode
 from cdrloa.scenario import random_scenario
 from cdrloa.validate.scenarios import HELD_OUT_TAG, parse_scenarios
 
@@ -126,17 +127,11 @@ class Outcome:
 
 def fly(env, policy, scenario) -> tuple[bool, bool, bool]:
     """One episode of ``cdrloa.evaluation.run_episode`` on ``scenario``: (reached, collided,
-    collided before the first goal entry)."""
-    obs, _ = env.reset(options={"scenario": scenario})
-    reached = collided = collided_first = False
-    done = False
-    while not done:
-        obs, _, terminated, truncated, info = env.step(policy(obs))
-        done = terminated or truncated
-        collided_first |= info["collided"] and not reached
-        reached |= info["reached"]
-        collided |= info["collided"]
-    return reached, collided, collided_first
+    collided before the first goal entry, or at its step)."""
+    r = run_episode(env, policy, None, scenario=scenario)
+    first_collision, first_reach = r.first_collision_step, r.first_reach_step
+    before = first_collision is not None and (first_reach is None or first_collision <= first_reach)
+    return r.reached, r.collided, before
 
 
 def evaluate(make_controller, scenarios, disturbance: bool) -> Outcome:

@@ -15,7 +15,7 @@ Policy = Callable[[np.ndarray], int]
 
 @dataclass
 class EpisodeResult:
-    seed: int
+    seed: int | None  # of the reset; None: the env's own stream went on
     episode_return: float
     steps: int
     reached: bool  # entered the goal disc at some step
@@ -25,6 +25,7 @@ class EpisodeResult:
     terminal_speed: float  # |u| + |v| at the last step
     drift_fraction: float  # share of steps with |u| < |v|
     first_reach_step: int | None
+    first_collision_step: int | None = None
     reward_terms: dict[str, float] = field(default_factory=dict)  # summed over the episode
     trajectory: np.ndarray | None = field(default=None, repr=False)
     controls: np.ndarray | None = field(default=None, repr=False)
@@ -43,13 +44,14 @@ class EpisodeResult:
 
 
 def run_episode(
-    env, policy: Policy, seed: int, keep_arrays: bool = False, scenario=None
+    env, policy: Policy, seed: int | None, keep_arrays: bool = False, scenario=None
 ) -> EpisodeResult:
     """One greedy episode from ``env.reset(seed=seed)``, on ``scenario`` instead of the env's
     own when given."""
     options = {"scenario": scenario} if scenario is not None else None
     obs, info = env.reset(seed=seed, options=options)
-    total, steps, reached, collided, first_reach = 0.0, 0, False, False, None
+    total, steps, reached, collided = 0.0, 0, False, False
+    first_reach = first_collision = None
     terms: dict[str, float] = {}
     done = False
     while not done:
@@ -59,6 +61,8 @@ def run_episode(
         steps += 1
         if info["reached"] and first_reach is None:
             first_reach = steps
+        if info["collided"] and first_collision is None:
+            first_collision = steps
         reached |= info["reached"]
         collided |= info["collided"]
         for k, v in info["reward_terms"].items():
@@ -77,6 +81,7 @@ def run_episode(
         terminal_speed=abs(u) + abs(v),
         drift_fraction=drift / steps,
         first_reach_step=first_reach,
+        first_collision_step=first_collision,
         reward_terms=terms,
         trajectory=inner.trajectory.copy() if keep_arrays else None,
         controls=inner.controls.copy() if keep_arrays else None,

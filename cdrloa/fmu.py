@@ -707,13 +707,16 @@ _EXTRACTIONS_LOCK = threading.Lock()
 _LOAD_LOCK = threading.Lock()  # fmpy's library loading changes the working directory
 
 
-def _new_lock_after_fork() -> None:  # a fork while another thread held one would keep it held
+def _after_fork_in_child() -> None:
+    """New locks (a fork while another thread held one would keep it held) and an empty
+    registry: the parent's extractions are not this process's to share."""
     global _EXTRACTIONS_LOCK, _LOAD_LOCK
     _EXTRACTIONS_LOCK, _LOAD_LOCK = threading.Lock(), threading.Lock()
+    _EXTRACTIONS.clear()
 
 
 if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_new_lock_after_fork)
+    os.register_at_fork(after_in_child=_after_fork_in_child)
 
 
 def _file_key(path: Path) -> tuple | None:
@@ -731,8 +734,6 @@ def _open_extraction(path: Path) -> tuple[tuple | None, _Extraction | None]:
     key = _file_key(path)
     with _EXTRACTIONS_LOCK:
         found = _EXTRACTIONS.get(key) if key is not None else None
-        if found is not None and found.pid != os.getpid():  # inherited through fork
-            found = None
     return key, found
 
 
@@ -744,7 +745,7 @@ def _acquire_extraction(path: Path, key: tuple | None, model_description) -> _Ex
     shared = key is not None and not once
     with _EXTRACTIONS_LOCK:
         found = _EXTRACTIONS.get(key) if shared else None
-        if found is None or found.pid != os.getpid():
+        if found is None:
             found = _extract(path, key if shared else None, model_description)
             if shared:
                 _EXTRACTIONS[key] = found

@@ -120,10 +120,12 @@ class PathTrackerController:
         scenario = self.env.scenario
         if scenario is None:
             raise RuntimeError("call env.reset() before predict()")
-        plans = [plan_path(scenario, margin=m, max_path_length=self.max_path_length)
-                 for m in self.margins]  # fmt: skip
-        fitting = [p for p in plans if p.solvable]
-        self.plan = fitting[0] if fitting else min(plans, key=lambda p: p.length)
+        plans = []  # the widest margin that fits; the narrower ones only if it does not
+        for margin in self.margins:
+            plans.append(plan_path(scenario, margin=margin, max_path_length=self.max_path_length))
+            if plans[-1].solvable:
+                break
+        self.plan = plans[-1] if plans[-1].solvable else min(plans, key=lambda p: p.length)
         self._scenario = scenario
         # without any path (the start inside even the last margin) the straight line it is
         route = self.plan.waypoints if self.plan.waypoints.shape[0] else [scenario.start[:2]]

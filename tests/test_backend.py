@@ -276,16 +276,19 @@ def test_local_workers_close_their_plants_and_leave_no_extraction_behind(relativ
 
 
 def test_the_workers_draw_the_scenarios_of_their_chunks(relative_onnx, vessel_fmu):
+    from cdrloa.validate.runner import HELD_OUT_RANDOM
     from cdrloa.validate.scenarios import drawn_scenario, random_set
 
     drawn_scenario.cache_clear()
     with LocalBackend(2) as backend:
         outcome = validate(policy=relative_onnx, fmu=vessel_fmu, scenarios="random:20:8",
-                           figures=False, backend=backend, chunk_episodes=8,
-                           batch_size=8)  # fmt: skip
-    assert drawn_scenario.cache_info().misses == 0  # none drawn here
-    assert outcome.results[0].scenarios == random_set(20, seed=8)  # the ones the workers drew
-    assert [e.scenario for e in outcome.results[0].episodes] == [f"random-8-{i}" for i in range(20)]
+                           families=["random"], seed=4, figures=False, backend=backend,
+                           chunk_episodes=8, batch_size=8)  # fmt: skip
+    assert drawn_scenario.cache_info().misses == 0  # none drawn here, the held-out family's neither
+    nominal, held_out = outcome.results
+    assert nominal.scenarios == random_set(20, seed=8)  # the ones the workers drew
+    assert [e.scenario for e in nominal.episodes] == [f"random-8-{i}" for i in range(20)]
+    assert held_out.family == "random" and held_out.scenarios == random_set(HELD_OUT_RANDOM, seed=5)
 
 
 def test_bad_scenarios_and_families_are_refused_before_a_worker_starts(relative_onnx, vessel_fmu):

@@ -84,6 +84,8 @@ def test_policy_loop_is_the_training_environment(onnx_files, vessel_fmu, mode, g
         assert metrics.final_distance == pytest.approx(expected.final_distance, rel=1e-12)
         if expected.first_reach_step is not None:
             assert metrics.time_to_goal == expected.first_reach_step * 0.5
+        hits = np.flatnonzero(trace.collided[1:])  # row 0 is the start, not judged
+        assert expected.first_collision_step == (hits[0] + 1 if hits.size else None)
 
 
 def test_batched_and_one_at_a_time_give_identical_traces(onnx_files, vessel_fmu):

@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -314,8 +314,8 @@ def run_chunk(spec: LoopSpec, scenarios: Sequence, conditions: Conditions, offse
     return pack(traces), drawn
 
 
-_TRACE_ARRAYS = ("states", "actions", "taus", "collided", "reached", "min_clearance",
-                 "distance_to_goal")  # fmt: skip
+# the per-step arrays of a trace: its fields but the coupling order, in field order
+_TRACE_ARRAYS = tuple(f.name for f in fields(EpisodeTrace) if f.name != "order")
 
 
 @dataclass
@@ -407,7 +407,7 @@ def _validate_on_backend(
         # fails its chunks with the same error
         for _ in range(parallel):
             backend.submit(open_loop, spec)
-        runs = plan(scenario_list, base, families)
+        runs = plan(scenario_list, base, families, lazy=True)
         if kind == "fmu":
             for run_ in runs:
                 _check_fmu_conditions(run_[3])

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field, replace
 from ..scenario import Scenario, paper_scenario
 from .closed_loop import Conditions
 from .metrics import EpisodeMetrics, aggregate, episode_metrics
-from .scenarios import random_set
+from .scenarios import DrawnSet, random_set
 from .trace import EpisodeTrace
 
 FAMILIES = ("paper", "random", "disturbance", "start", "noise", "delay")
@@ -74,8 +74,11 @@ def check_families(families: Sequence[str]) -> None:
         raise ValueError(f"unknown families {unknown}; known: {', '.join(FAMILIES)}")
 
 
-def plan(scenarios: list[Scenario], base: Conditions, families: Sequence[str]):
-    """(family, label, scenarios, conditions) for every run, the nominal one first."""
+def plan(
+    scenarios: Sequence[Scenario], base: Conditions, families: Sequence[str], *, lazy: bool = False
+):
+    """(family, label, scenarios, conditions) for every run, the nominal one first. ``lazy``:
+    the held-out ``random`` family as a ``DrawnSet`` (drawn where it runs), else drawn now."""
     check_families(families)
     runs = [("nominal", "nominal", scenarios, base)]
     repeated = scenarios * max(1, math.ceil(STOCHASTIC_EPISODES / len(scenarios)))
@@ -83,7 +86,9 @@ def plan(scenarios: list[Scenario], base: Conditions, families: Sequence[str]):
         if family == "paper":
             runs.append((family, "paper scenario", [paper_scenario()], base))
         elif family == "random":
-            held_out = random_set(HELD_OUT_RANDOM, seed=base.seed + 1)
+            seed = base.seed + 1
+            held_out = (DrawnSet("random", seed, range(HELD_OUT_RANDOM)) if lazy
+                        else random_set(HELD_OUT_RANDOM, seed=seed))  # fmt: skip
             runs.append((family, f"held-out random ×{HELD_OUT_RANDOM}", held_out, base))
         elif family == "disturbance":
             for gain in GAIN_SWEEP:
