@@ -73,6 +73,12 @@ class TrainConfig:
     start_noise: list[float] = field(default_factory=lambda: [0.0, 0.0])
     # Episodes over which random layouts grow from easy to full (cdrloa.curriculum); 0: none.
     curriculum_episodes: int = 0
+    # Training past the budget until the kept policy is robust: while, after `episodes`, the
+    # kept policy's selection success is below `selection_target` (or its evaluation success
+    # below `success_threshold`), training goes on, up to `extra_episodes` more, stopping at
+    # the first evaluation after which it is not. 0: the run ends at `episodes`.
+    selection_target: float = 0.0
+    extra_episodes: int = 0
 
     def __post_init__(self) -> None:
         _check_name(self.name)
@@ -106,6 +112,17 @@ class TrainConfig:
             raise ConfigError(
                 f"curriculum_episodes = {c} grows random layouts; it needs env.scenario = "
                 f"'random', not {self.env.get('scenario', 'paper')!r}"
+            )
+        x = self.extra_episodes
+        if isinstance(x, bool) or not isinstance(x, int) or x < 0:
+            raise ConfigError(f"extra_episodes = {x!r} must be an integer >= 0")
+        t = self.selection_target
+        if isinstance(t, bool) or not isinstance(t, int | float) or not 0 <= t <= 1:
+            raise ConfigError(f"selection_target = {t!r} must be a number in [0, 1]")
+        if x and not (t and self.selection_seeds):
+            raise ConfigError(
+                f"extra_episodes = {x} trains on until the kept policy reaches "
+                "selection_target on the selection_seeds: set both"
             )
         if (
             isinstance(self.seed, bool)
@@ -377,6 +394,8 @@ LATER_DEFAULTS: dict[str, Any] = {
     "selection_start_noise": [0.0, 0.0],
     "curriculum_episodes": 0,
     "start_noise": [0.0, 0.0],
+    "selection_target": 0.0,
+    "extra_episodes": 0,
 }
 
 

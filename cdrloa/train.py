@@ -151,10 +151,15 @@ def _reward_of(env: dict) -> Reward | None:
         return None
 
 
+# What a run may change when it is continued: the training before the budget's end does not
+# depend on them, so a continued run equals one started with the new values.
+BUDGET_KEYS = ("episodes", "extra_episodes", "selection_target")
+
+
 def check_same_run(run_dir: Path, config: TrainConfig, context: str, hint: str = "") -> None:
     """Raise unless ``run_dir/config.toml`` is ``config`` up to the episode budget (a continued
-    run may be longer; every other setting must be the one it started with). Both sides are
-    compared as TOML, as the file was written."""
+    run may be longer, or have another extension; every other setting must be the one it
+    started with). Both sides are compared as TOML, as the file was written."""
     saved_path = Path(run_dir) / "config.toml"
     if not saved_path.exists():
         return
@@ -171,7 +176,7 @@ def _check_settings(
     changed = [
         f"{key}: {old!r} there, {new!r} here"
         for key, old, new in _differences(saved, wanted)
-        if key != "episodes"
+        if key not in BUDGET_KEYS
     ]
     if changed:
         raise ValueError(
@@ -442,10 +447,10 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
         agent = DQN.load_checkpoint(checkpoint)
         _check_checkpoint_settings(checkpoint, agent.run_config, config, "--resume")
         done = agent.num_episodes
-        if done > config.episodes:  # before config.toml is rewritten
+        if done > config.episodes + config.extra_episodes:  # before config.toml is rewritten
             raise ValueError(
                 f"--resume: the checkpoint already holds {done} episodes, more "
-                f"than the {config.episodes} asked for"
+                f"than the {config.episodes} asked for (+ {config.extra_episodes} extra)"
             )
     elif checkpoint.exists():
         raise FileExistsError(f"{run_dir} already holds a run; use --resume or another --out")
@@ -490,8 +495,17 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
                 selector.restore(agent.attachments)
         start = time.perf_counter()
         steps_before = agent.num_timesteps
+        limit = config.episodes + config.extra_episodes
 
-        def on_episode(stats: EpisodeStats) -> None:
+        def ended(episode: int) -> bool:
+            """The run ends after ``episode``: the budget, or past it the kept policy robust
+            (judged at the budget's end and at each evaluation after it), or the limit."""
+            if episode >= limit:
+                return True
+            judged = episode == config.episodes or episode % config.eval_every == 0
+            return episode >= config.episodes and judged and selector.robust()
+
+        def on_episode(stats: EpisodeStats) -> bool:
             episode = stats.episode + 1  # 1-based: episodes completed
             info = env.last_info
             row = {
@@ -511,7 +525,8 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
                 eval_log.write(ev)
                 evaluations.append(ev)
                 _scalars(writer, "eval", ev, episode)
-            if episode % config.checkpoint_every == 0 or episode == config.episodes:
+            last = ended(episode)
+            if episode % config.checkpoint_every == 0 or last:
                 metrics.sync()  # the rows the checkpoint claims reach the disk before it does
                 eval_log.sync()
                 attachments = selector.attachments() if selector is not None else None
@@ -521,8 +536,10 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
                 ret=f"{stats.episode_return:.0f}", eps=f"{stats.epsilon:.2f}",
                 success=f"{evaluations[-1]['success_rate']:.2f}" if evaluations else "-",
             )  # fmt: skip
+            return not last
 
-        agent.learn(env, config.episodes - done, callback=on_episode, guide=guide)
+        if not (done and ended(done)):  # a resumed run that had ended: nothing to train
+            agent.learn(env, limit - done, callback=on_episode, guide=guide)
     elapsed = time.perf_counter() - start
     if selector is None or selector.best_episode is None:  # no evaluation to select by
         agent.save(run_dir / "policy.pt")
@@ -536,6 +553,8 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
     final = evaluations[-1]["success_rate"] if evaluations else 0.0
     summary = {
         "name": config.name, "seed": config.seed, "episodes": config.episodes,
+        "extra_episodes": config.extra_episodes, "selection_target": config.selection_target,
+        "episodes_trained": agent.num_episodes,
         "first_success_episode": first, "reliable_success_episode": reliable,
         "final_success_rate": final, "env_steps": agent.num_timesteps,
         "wall_seconds_this_session": round(elapsed, 2),
@@ -574,6 +593,13 @@ class PolicySelector:
                 f"{self.best_path.parent / 'checkpoint.pt'} does not carry the best policy of "
                 f"the evaluations it covers (episode {self.best_episode}); start the run again"
             )
+
+    def robust(self) -> bool:
+        """The kept policy meets the run's targets: its evaluation ``success_threshold``, its
+        selection episodes ``selection_target``."""
+        success, selection, _ = self.best_score
+        c = self.config
+        return success >= c.success_threshold and selection >= c.selection_target
 
     def _consider(self, row: dict) -> bool:
         score = (row["success_rate"], row["selection_success_rate"], row["selection_mean_return"])
@@ -638,13 +664,16 @@ def train_or_reuse(config: TrainConfig, run_dir: str | Path, *, progress: bool =
     run_dir = Path(run_dir)
     summary = run_dir / "summary.json"
     if summary.exists():
-        done = read_summary(summary)["episodes"]
+        saved = read_summary(summary)
+        done = saved["episodes"]
         if done > config.episodes:
             raise ValueError(
                 f"{run_dir} was trained for {done} episodes, more than the {config.episodes} "
                 "asked for; use another --out"
             )
-        if done == config.episodes and (run_dir / "policy.pt").exists():
+        extension = [saved.get(k, 0) for k in BUDGET_KEYS[1:]]  # none before they existed
+        same = extension == [getattr(config, k) for k in BUDGET_KEYS[1:]]
+        if done == config.episodes and same and (run_dir / "policy.pt").exists():
             return run_dir
     resume = (run_dir / "checkpoint.pt").exists()
     return train(config, run_dir, resume=resume, progress=progress).run_dir

@@ -201,6 +201,57 @@ def test_training_starts_are_perturbed_by_the_episode_seed_and_nothing_else_is(t
         train(SMALL.replace(start_noise=[0.3, 0.0]), tmp_path / "r", progress=False)
 
 
+def test_a_run_whose_kept_policy_is_not_robust_trains_on_until_the_limit(tmp_path):
+    """The SMALL runs never succeed, so the kept policy never reaches the target: the run
+    trains its extra episodes; continued with the extension from a run that ended at the
+    budget, it is that same run (the training before the budget's end does not depend on it);
+    a reused run with another extension is continued, not reused."""
+    from cdrloa.train import train_or_reuse
+
+    extended = SMALL.replace(episodes=4, selection_target=1.0, extra_episodes=4)
+    run = train(extended, tmp_path / "a", progress=False).run_dir
+    summary = json.loads((run / "summary.json").read_text())
+    assert (summary["episodes"], summary["episodes_trained"]) == (4, 8)
+    assert [int(r["episode"]) for r in read(run / "evaluations.csv")] == [2, 4, 6, 8]
+    assert "extra_episodes = 4" in (run / "config.toml").read_text()
+
+    budget_only = train(SMALL.replace(episodes=4), tmp_path / "b", progress=False).run_dir
+    assert json.loads((budget_only / "summary.json").read_text())["episodes_trained"] == 4
+    train_or_reuse(extended, budget_only)  # another extension: continued from its checkpoint
+    for name in ("metrics.csv", "evaluations.csv"):
+        assert read(budget_only / name) == read(run / name)
+    assert (budget_only / "policy.pt").read_bytes() == (run / "policy.pt").read_bytes()
+    mtime = (run / "summary.json").stat().st_mtime_ns
+    train_or_reuse(extended, run)  # the same extension: reused as it is
+    assert (run / "summary.json").stat().st_mtime_ns == mtime
+
+
+def test_a_robust_kept_policy_ends_the_run_at_the_budget(tmp_path, monkeypatch):
+    from cdrloa.train import PolicySelector
+
+    monkeypatch.setattr(PolicySelector, "robust", lambda self: True)
+    config = SMALL.replace(episodes=4, selection_target=1.0, extra_episodes=4)
+    run = train(config, tmp_path / "a", progress=False).run_dir
+    assert json.loads((run / "summary.json").read_text())["episodes_trained"] == 4
+    train(config, run, resume=True, progress=False)  # ended: nothing more to train
+    assert len(read(run / "metrics.csv")) == 4
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        ({"extra_episodes": 4}, "set both"),
+        ({"extra_episodes": 4, "selection_target": 1.0}, "set both"),  # no selection seeds
+        ({"extra_episodes": -1}, "extra_episodes"),
+        ({"selection_target": 1.5}, "selection_target"),
+        ({"selection_target": True}, "selection_target"),
+    ],
+)
+def test_extension_config_errors(changes, match):
+    with pytest.raises(ConfigError, match=match):
+        preset("smoke").replace(**changes)
+
+
 @pytest.mark.parametrize(
     "changes, match",
     [
