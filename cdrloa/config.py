@@ -295,17 +295,18 @@ PRESETS = {
         reliable_window=3,
     ),  # fmt: skip
     # Not the paper: a policy for layouts it has never seen (README "Training"). The mission
-    # ends at the goal or at a collision; the reward is the `goal` one; exploration is
-    # ez-greedy, no guide; layouts grow by a curriculum; the kept policy is the best on 100
-    # validation layouts (seeds far above any training seed; the held-out test sets of
-    # `cdrloa validate` come from another stream altogether).
+    # ends at the goal or at a collision; the reward is the `goal` one, a collision costing 40
+    # instead of 10; exploration is ez-greedy, no guide; layouts grow by a curriculum; the kept
+    # policy is the best on 100 validation layouts (seeds far above any training seed; the
+    # held-out test sets of `cdrloa validate` come from another stream altogether).
     "generalise": lambda: _preset(
         "generalise",
-        15000,
+        30000,
         env={
             "scenario": "random",
             "obs_mode": "relative",
             "reward": "goal",
+            "reward_weights": {"obstacles": -40.0},
             "terminate_on_goal": True,
             "terminate_on_collision": True,
             # not the paper's 30 N: capped, the policy keeps a speed at which an obstacle

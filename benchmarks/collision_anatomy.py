@@ -1,0 +1,76 @@
+"""Where a policy's collisions happen: for each collided episode of a validation report, the
+vessel's motion and the struck obstacle's bearing at the collision step.
+
+Replays the report's collided episodes in the env (the validator's loop is the env bit for bit,
+``tests/test_validate.py``) with the exported policy, and prints the share of collisions going
+astern (surge u < 0) and with the obstacle abaft the beam (|bearing| > 90 deg), and quantiles.
+
+Run: ``python benchmarks/collision_anatomy.py RUN_DIR POLICY.onnx REPORT_DIR [--scenarios S]
+[--disturbance G]``, with the REPORT_DIR that ``cdrloa validate --report`` wrote for the same
+policy, scenarios and disturbance (default: certified:1000, calm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import cdrloa
+from cdrloa.config import load_config
+from cdrloa.geometry import wrap_angle
+from cdrloa.onnx_policy import OnnxPolicy
+from cdrloa.validate.scenarios import parse_scenarios
+
+
+def collision_step(env, policy, scenario) -> tuple[float, float, float]:
+    """(bearing of the nearest obstacle [deg], surge u, sway v) at the first collision."""
+    obs, _ = env.reset(seed=0, options={"scenario": scenario})
+    obstacles = scenario.obstacle_array()
+    while True:
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        if info["collided"] or terminated or truncated:
+            break
+    x, y, psi, u, v, _ = env.unwrapped.plant.state
+    gaps = np.hypot(obstacles[:, 0] - x, obstacles[:, 1] - y) - 2 * obstacles[:, 2]
+    nearest = obstacles[int(np.argmin(gaps))]
+    bearing = wrap_angle(math.atan2(nearest[1] - y, nearest[0] - x) - psi)
+    return math.degrees(bearing), float(u), float(v)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path, help="the run directory (its env settings)")
+    parser.add_argument("policy", type=Path, help="its exported policy.onnx")
+    parser.add_argument("report", type=Path, help="the validation report directory")
+    parser.add_argument("--scenarios", default="certified:1000")
+    parser.add_argument("--disturbance", type=float, default=0.0, help="gain")
+    args = parser.parse_args()
+    with open(args.report / "episodes.csv") as f:
+        rows = [r for r in csv.DictReader(f) if r["family"] == "nominal"]
+    scenarios = {s.name: s for s in parse_scenarios(args.scenarios)}
+    env_settings = {k: v for k, v in load_config(args.run / "config.toml").env.items()
+                    if k != "scenario"}  # fmt: skip
+    env = gym.make(cdrloa.ENV_ID, **{**env_settings, "disturbance": args.disturbance})
+    policy = OnnxPolicy(args.policy)
+    hits = [collision_step(env, policy, scenarios[r["scenario"]])
+            for r in rows if r["collision"] == "True"]  # fmt: skip
+    env.close()
+    if not hits:
+        print(f"no collisions in {len(rows)} episodes")
+        return
+    bearing, u, v = (np.array(c) for c in zip(*hits, strict=True))
+    print(f"{len(hits)} collisions in {len(rows)} episodes: going astern (u < 0) "
+          f"{np.mean(u < 0):.2f}, obstacle abaft the beam (|bearing| > 90 deg) "
+          f"{np.mean(np.abs(bearing) > 90):.2f}")  # fmt: skip
+    for name, values in (("|bearing| deg", np.abs(bearing)), ("u m/s", u), ("v m/s", v)):
+        q = np.percentile(values, [10, 25, 50, 75, 90])
+        print(f"  {name}: 10/25/50/75/90 % = " + " / ".join(f"{x:.2f}" for x in q))
+
+
+if __name__ == "__main__":
+    main()
