@@ -333,10 +333,11 @@ def report(out: Path, exps: list[Experiment], seeds: list[int]) -> dict[str, dic
             learning_curves(figures / f"{name}.png", out, group, seeds)
 
     keys = [k for k, _, _ in TABLE_COLUMNS]
-    noise = exps[0].config(seeds[0]).start_noise
+    first = exps[0].config(seeds[0])  # the settings the report states
+    noise = first.start_noise
     explore = (
         "unguided (`paper-unguided` preset: ez-greedy and a count bonus on the observed x, y)"
-        if exps[0].config(seeds[0]).guide == "none"
+        if first.guide == "none"
         else "guided (80 % of the exploratory actions from the rule-based controller)"
     )
     header = "| " + " | ".join(h for _, h, _ in TABLE_COLUMNS) + " |"

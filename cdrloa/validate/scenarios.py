@@ -46,8 +46,7 @@ def parse_scenarios(spec: str, *, lazy: bool = False) -> Sequence[Scenario]:
     for kind in DRAWN_KINDS:
         if spec.startswith(f"{kind}:"):
             n, seed = _random_spec(spec)
-            return DrawnSet(kind, seed, range(n)) if lazy else [_draw(kind, seed, i)
-                                                                for i in range(n)]  # fmt: skip
+            return DrawnSet(kind, seed, range(n)) if lazy else _draw_set(kind, seed, n)
     path = Path(spec)
     if path.is_dir():
         files = sorted(p for p in path.iterdir() if p.suffix.lower() in SUFFIXES)
@@ -125,11 +124,16 @@ class DrawnSet(Sequence):
         return self if times == 1 else DrawnSet(self.kind, self.seed, tuple(self.indices) * times)
 
 
+def _draw_set(kind: str, seed: int, n: int) -> list[Scenario]:
+    """The held-out set ``kind:n:seed`` drawn whole (not cached)."""
+    return [_draw(kind, seed, i) for i in range(n)]
+
+
 def random_set(n: int, seed: int = DEFAULT_RANDOM_SEED) -> list[Scenario]:
     """The held-out random layouts ``random:n:seed``."""
-    return [_draw("random", seed, i) for i in range(n)]
+    return _draw_set("random", seed, n)
 
 
 def certified_set(n: int, seed: int = DEFAULT_RANDOM_SEED) -> list[Scenario]:
     """The held-out certified layouts ``certified:n:seed``."""
-    return [_draw("certified", seed, i) for i in range(n)]
+    return _draw_set("certified", seed, n)
