@@ -165,6 +165,42 @@ def test_ray_workers_import_the_preload_before_the_backend_returns(ray_started):
         RayBackend(2, preload=("no_such_module",))
 
 
+def _meet(item: tuple[str, int]) -> int:
+    """Waits until ``n`` tasks (this one too) have started in ``folder``: with as many tasks
+    in flight, every worker is up once it returns."""
+    folder, n = item
+    Path(folder, f"{os.getpid()}-{time.time_ns()}").touch()
+    deadline = time.time() + 60
+    while len(os.listdir(folder)) < n:
+        if time.time() > deadline:
+            raise TimeoutError(f"{n} tasks never ran at once")
+        time.sleep(0.02)
+    return os.getpid()
+
+
+def _timed_nap(_: int) -> tuple[float, float]:
+    start = time.time()
+    time.sleep(0.2)
+    return start, time.time()
+
+
+def _most_at_once(spans: list[tuple[float, float]]) -> int:
+    return max(sum(s <= t < e for s, e in spans) for t, _ in spans)
+
+
+@pytest.mark.slow
+def test_ray_runs_at_most_workers_tasks_at_once_on_a_larger_cluster_too(ray_started, tmp_path):
+    """One worker on the 2-CPU cluster: one task at a time (the submission window); two
+    workers: two at a time (Ray's own limit, with the next tasks queued behind them)."""
+    for workers in (1, 2):
+        with make_backend("ray", workers) as backend:
+            folder = tmp_path / str(workers)
+            folder.mkdir()
+            pids = backend.map(_meet, [(str(folder), workers)] * workers)
+            assert len(set(pids)) == workers
+            assert _most_at_once(backend.map(_timed_nap, range(6))) == workers
+
+
 def _square_trial(item: tuple[int, str]) -> dict:
     x, marker = item
     with open(marker, "a") as f:  # one line per run of this trial

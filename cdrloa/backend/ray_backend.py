@@ -167,10 +167,10 @@ class RayBackend(Backend):
         return future
 
     def map(self, fn, *iterables, return_exceptions=False, on_result=None) -> list:
-        """As ``Backend.map``, with at most ``workers`` tasks submitted at once (None: all)."""
+        """As ``Backend.map``, with at most ``workers`` tasks running at once (None: all)."""
         ray = self.ray
         calls = list(zip(*iterables, strict=True))
-        window = self.workers or len(calls) or 1
+        window = self._window(len(calls))
         results: list[Any] = [None] * len(calls)
         errors: dict[int, BaseException] = {}
         running: dict[Any, int] = {}
@@ -202,6 +202,15 @@ class RayBackend(Backend):
         for i, exc in errors.items():
             results[i] = exc
         return results
+
+    def _window(self, calls: int) -> int:
+        """Tasks submitted at once: ``workers``, so that no more run on a larger cluster; twice
+        that when the cluster has no more CPUs than ``workers`` (Ray itself then runs at most
+        ``workers``), so that a worker's next task is already queued when it finishes one and
+        starts without waiting for this process to see the result and submit it."""
+        if not self.workers:
+            return calls or 1
+        return 2 * self.workers if self.cluster_cpus <= self.workers else self.workers
 
     def _unwrap(self, exc: BaseException) -> BaseException:
         """The task's own exception for an error it raised, ``WorkerDied`` for a worker that

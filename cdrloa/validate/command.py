@@ -18,7 +18,15 @@ from ..policy_metadata import PolicyMetadata, PolicyMetadataError
 from .closed_loop import DEFAULT_STEPS, Conditions, PolicyLoop, perturbed_start
 from .policies import onnx_policy, torch_policy
 from .report import ValidationInfo, write_report
-from .runner import RunResult, Thresholds, check_families, plan, validate_runs
+from .runner import (
+    RunResult,
+    Thresholds,
+    check_families,
+    measure_episodes,
+    plan,
+    run_result,
+    validate_runs,
+)
 from .scenarios import DrawnSet, parse_scenarios
 from .trace import EpisodeTrace
 
@@ -268,33 +276,36 @@ def _stamp(*paths: Path) -> tuple:
     return tuple(out)
 
 
-_WORKER_LOOP: list = []  # [(spec, runner, close)]: this worker process's open loop
+_WORKER_LOOP: list = []  # [(spec, runner, metadata, close)]: this worker process's open loop
 
 
 def _worker_runner(spec: LoopSpec):
-    """This process's loop for ``spec``: opened on first use, kept for the next chunks."""
+    """This process's loop for ``spec`` and its controller's metadata: opened on first use,
+    kept for the next chunks."""
     if _WORKER_LOOP and _WORKER_LOOP[0][0] == spec:
-        return _WORKER_LOOP[0][1]
+        return _WORKER_LOOP[0][1:3]
     _close_worker_loop()
     plant_fmu = Path(spec.plant_fmu)
     if spec.kind == "fmu":
-        runner, _, close = _fmu_runner(Path(spec.source), plant_fmu, spec.order, spec.steps, None)
+        runner, metadata, close = _fmu_runner(Path(spec.source), plant_fmu, spec.order,
+                                              spec.steps, None)  # fmt: skip
     else:
         loaded = onnx_policy(spec.source) if spec.kind == "onnx" else torch_policy(spec.source)
-        loop = PolicyLoop(loaded.act, loaded.metadata, plant_fmu, batch_size=spec.batch_size,
+        metadata = loaded.metadata
+        loop = PolicyLoop(loaded.act, metadata, plant_fmu, batch_size=spec.batch_size,
                           steps=spec.steps)  # fmt: skip
 
         def runner(scenarios, conditions, offset=0):
             return loop.run(scenarios, conditions, offset=offset)
 
         close = loop.close
-    _WORKER_LOOP.append((spec, runner, close))
-    return runner
+    _WORKER_LOOP.append((spec, runner, metadata, close))
+    return runner, metadata
 
 
 def _close_worker_loop() -> None:
     while _WORKER_LOOP:
-        _WORKER_LOOP.pop()[2]()
+        _WORKER_LOOP.pop()[3]()
 
 
 at_worker_exit(_close_worker_loop)  # a local worker's stop, else this process's exit
@@ -307,11 +318,16 @@ def open_loop(spec: LoopSpec) -> None:
 
 def run_chunk(spec: LoopSpec, scenarios: Sequence, conditions: Conditions, offset: int):
     """A worker's task: the episodes ``offset ...`` of one run (their noise seeded by their
-    index in the run, as in a one-process run), packed for the way back (``unpack``), and
-    the scenarios if this worker drew them (a ``DrawnSet``; else None: the caller has them)."""
+    index in the run, as in a one-process run), packed for the way back (``unpack``), their
+    metrics (measured here, so the caller only merges), and the scenarios if this worker drew
+    them (a ``DrawnSet``; else None: the caller has them)."""
     drawn = list(scenarios) if isinstance(scenarios, DrawnSet) else None
-    traces = _worker_runner(spec)(drawn if drawn is not None else scenarios, conditions, offset)
-    return pack(traces), drawn
+    scenarios = drawn if drawn is not None else scenarios
+    runner, metadata = _worker_runner(spec)
+    traces = runner(scenarios, conditions, offset)
+    episodes = measure_episodes(traces, scenarios, metadata.control_interval,
+                                until_goal=metadata.ends_at_goal)  # fmt: skip
+    return pack(traces), episodes, drawn
 
 
 # the per-step arrays of a trace: its fields but the coupling order, in field order
@@ -425,16 +441,16 @@ def _validate_on_backend(
     finally:
         if backend_owned:
             backend.close()
-    per_run: list[list] = [[] for _ in runs]
+    traces: list[list] = [[] for _ in runs]
+    episodes: list[list] = [[] for _ in runs]
     drawn: list[list] = [[] for _ in runs]  # the scenarios of each DrawnSet run, as drawn
-    for (r, _, _), (traces, scenarios_drawn) in zip(pieces, done, strict=True):
-        per_run[r] += unpack(traces)
+    for (r, _, _), (packed, measured, scenarios_drawn) in zip(pieces, done, strict=True):
+        traces[r] += unpack(packed)
+        episodes[r] += measured
         drawn[r] += scenarios_drawn or []
     runs = [(f, label, drawn[r] if isinstance(s, DrawnSet) else s, c)
             for r, (f, label, s, c) in enumerate(runs)]  # fmt: skip
-    precomputed = iter(per_run)
-    results = validate_runs(lambda s, c: next(precomputed), runs, metadata.control_interval,
-                            until_goal=metadata.ends_at_goal)  # fmt: skip
+    results = [run_result(run, traces[r], episodes[r]) for r, run in enumerate(runs)]
     return _outcome(results, metadata, controller=controller, plant_fmu=plant_fmu, order=order,
                     scenarios=scenarios, thresholds=thresholds, started=started, report=report,
                     figures=figures)  # fmt: skip

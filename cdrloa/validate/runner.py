@@ -104,14 +104,29 @@ def plan(
     return runs
 
 
+def measure_episodes(
+    traces: Sequence[EpisodeTrace], scenarios: Sequence[Scenario], control_interval: float, *,
+    until_goal: bool = False,
+) -> list[EpisodeMetrics]:  # fmt: skip
+    """Each trace's metrics, scenario by scenario (what a distributed validation's workers
+    compute for their own chunks, so that the caller only merges)."""
+    return [episode_metrics(t, s.name, control_interval, until_goal=until_goal)
+            for t, s in zip(traces, scenarios, strict=True)]  # fmt: skip
+
+
+def run_result(run, traces: list[EpisodeTrace], episodes: list[EpisodeMetrics]) -> RunResult:
+    """The ``RunResult`` of ``run`` (a ``plan`` entry) from its traces and their metrics."""
+    family, label, scenarios, conditions = run
+    return RunResult(family, label, conditions, list(scenarios), traces, episodes,
+                     aggregate(episodes))  # fmt: skip
+
+
 def validate_runs(
     runner: Runner, runs, control_interval: float, *, until_goal: bool = False
 ) -> list[RunResult]:
     results = []
-    for family, label, scenarios, conditions in runs:
-        traces = runner(scenarios, conditions)
-        episodes = [episode_metrics(t, s.name, control_interval, until_goal=until_goal)
-                    for t, s in zip(traces, scenarios, strict=True)]  # fmt: skip
-        results.append(RunResult(family, label, conditions, list(scenarios), traces, episodes,
-                                 aggregate(episodes)))  # fmt: skip
+    for run in runs:
+        traces = runner(run[2], run[3])
+        episodes = measure_episodes(traces, run[2], control_interval, until_goal=until_goal)
+        results.append(run_result(run, traces, episodes))
     return results
