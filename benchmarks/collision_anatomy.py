@@ -3,7 +3,9 @@ vessel's motion and the struck obstacle's bearing at the collision step.
 
 Replays the report's collided episodes in the env (the validator's loop is the env bit for bit,
 ``tests/test_validate.py``) with the exported policy, and prints the share of collisions going
-astern (surge u < 0) and with the obstacle abaft the beam (|bearing| > 90 deg), and quantiles.
+astern (surge u < 0), with the obstacle abaft the beam (|bearing| > 90 deg) and with the struck
+obstacle on a sonar beam one step before the collision (seen, not slipped between two beams),
+and quantiles.
 
 Run: ``python benchmarks/collision_anatomy.py RUN_DIR POLICY.onnx REPORT_DIR [--scenarios S]
 [--disturbance G]``, with the REPORT_DIR that ``cdrloa validate --report`` wrote for the same
@@ -22,24 +24,29 @@ import numpy as np
 
 import cdrloa
 from cdrloa.config import load_config
-from cdrloa.geometry import wrap_angle
+from cdrloa.geometry import sonar_ranges, wrap_angle
 from cdrloa.onnx_policy import OnnxPolicy
 from cdrloa.validate.scenarios import parse_scenarios
 
 
-def collision_step(env, policy, scenario) -> tuple[float, float, float]:
-    """(bearing of the nearest obstacle [deg], surge u, sway v) at the first collision."""
+def collision_step(env, policy, scenario) -> tuple[float, float, float, float]:
+    """(bearing of the struck obstacle [deg], surge u, sway v) at the first collision, and what
+    the sonar read on that obstacle alone one step before (``sonar_range``: no beam on it)."""
     obs, _ = env.reset(seed=0, options={"scenario": scenario})
     obstacles = scenario.obstacle_array()
     while True:
+        before = env.unwrapped.plant.state.copy()
         obs, _, terminated, truncated, info = env.step(policy(obs))
         if info["collided"] or terminated or truncated:
             break
     x, y, psi, u, v, _ = env.unwrapped.plant.state
     gaps = np.hypot(obstacles[:, 0] - x, obstacles[:, 1] - y) - 2 * obstacles[:, 2]
-    nearest = obstacles[int(np.argmin(gaps))]
-    bearing = wrap_angle(math.atan2(nearest[1] - y, nearest[0] - x) - psi)
-    return math.degrees(bearing), float(u), float(v)
+    struck = obstacles[int(np.argmin(gaps))]
+    bearing = wrap_angle(math.atan2(struck[1] - y, struck[0] - x) - psi)
+    unwrapped = env.unwrapped
+    read = sonar_ranges(before[0], before[1], before[2], struck[None], unwrapped.beam_angles,
+                        unwrapped.sonar_range).min()  # fmt: skip
+    return math.degrees(bearing), float(u), float(v), float(read)
 
 
 def main() -> None:
@@ -63,11 +70,14 @@ def main() -> None:
     if not hits:
         print(f"no collisions in {len(rows)} episodes")
         return
-    bearing, u, v = (np.array(c) for c in zip(*hits, strict=True))
+    bearing, u, v, read = (np.array(c) for c in zip(*hits, strict=True))
+    seen = read < env.unwrapped.sonar_range
     print(f"{len(hits)} collisions in {len(rows)} episodes: going astern (u < 0) "
           f"{np.mean(u < 0):.2f}, obstacle abaft the beam (|bearing| > 90 deg) "
-          f"{np.mean(np.abs(bearing) > 90):.2f}")  # fmt: skip
-    for name, values in (("|bearing| deg", np.abs(bearing)), ("u m/s", u), ("v m/s", v)):
+          f"{np.mean(np.abs(bearing) > 90):.2f}, struck obstacle on a beam one step before "
+          f"{np.mean(seen):.2f}")  # fmt: skip
+    for name, values in (("|bearing| deg", np.abs(bearing)), ("u m/s", u), ("v m/s", v),
+                         ("beam range on it one step before, m", read[seen])):  # fmt: skip
         q = np.percentile(values, [10, 25, 50, 75, 90])
         print(f"  {name}: 10/25/50/75/90 % = " + " / ".join(f"{x:.2f}" for x in q))
 

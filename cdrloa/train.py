@@ -50,6 +50,7 @@ import numpy as np
 
 from . import ENV_ID
 from .agent import DQN, EpisodeStats, configure_torch_threads
+from .agent.config import DQNConfig
 from .agent.dqn import CheckpointError
 from .atomic import remove_stale_temp_files, write_bytes_atomic, write_text_atomic
 from .config import ConfigError, TrainConfig, as_toml_data, read_toml, to_toml
@@ -154,6 +155,9 @@ def _reward_of(env: dict) -> Reward | None:
 # What a run may change when it is continued: the training before the budget's end does not
 # depend on them, so a continued run equals one started with the new values.
 BUDGET_KEYS = ("episodes", "extra_episodes", "selection_target")
+# Settings added after runs were written: a saved config without one ran as this value.
+ADDED_SETTINGS = {f"agent.{name}": getattr(DQNConfig(), name) for name in (
+    "prioritized_replay", "priority_alpha", "priority_beta", "priority_beta_steps")}  # fmt: skip
 
 
 def check_same_run(run_dir: Path, config: TrainConfig, context: str, hint: str = "") -> None:
@@ -177,6 +181,7 @@ def _check_settings(
         f"{key}: {old!r} there, {new!r} here"
         for key, old, new in _differences(saved, wanted)
         if key not in BUDGET_KEYS
+        and not (old is _MISSING and ADDED_SETTINGS.get(key, _MISSING) == new)
     ]
     if changed:
         raise ValueError(

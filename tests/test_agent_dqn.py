@@ -229,10 +229,12 @@ def test_same_seed_identical_different_seed_differs():
     assert not torch.equal(a.q_net.trunk[0].weight, c.q_net.trunk[0].weight)
 
 
-@pytest.mark.parametrize("target_update", ["hard", "polyak"])
-def test_checkpoint_resume_equals_straight_run(tmp_path, target_update):
+@pytest.mark.parametrize(
+    "target_update, prioritized", [("hard", False), ("polyak", False), ("polyak", True)]
+)
+def test_checkpoint_resume_equals_straight_run(tmp_path, target_update, prioritized):
     env = ChainEnv()
-    cfg = small_config(target_update=target_update, tau=0.05)
+    cfg = small_config(target_update=target_update, tau=0.05, prioritized_replay=prioritized)
     n = 6
 
     # Straight run; a callback checkpoints after episode n/2 the way a trainer would.
@@ -377,8 +379,8 @@ def greedy_return(agent: DQN, env: gym.Env, seeds) -> float:
     return total / len(seeds)
 
 
-@pytest.mark.parametrize("seed", [0, 3])
-def test_learns_chain_much_better_than_random(seed):
+@pytest.mark.parametrize("seed, prioritized", [(0, False), (3, False), (0, True)])
+def test_learns_chain_much_better_than_random(seed, prioritized):
     env = ChainEnv()
     rng = np.random.default_rng(0)
     random_total = 0.0
@@ -393,7 +395,9 @@ def test_learns_chain_much_better_than_random(seed):
     assert random_return < -30  # random play stays far from the goal for ~all 50 steps
 
     # Default hyperparameters, except a budget-sized exploration phase.
-    agent = DQN.from_env(env, DQNConfig(learning_starts=200, eps_decay=1000, seed=seed))
+    config = DQNConfig(learning_starts=200, eps_decay=1000, seed=seed,
+                       prioritized_replay=prioritized)  # fmt: skip
+    agent = DQN.from_env(env, config)
     agent.learn(env, 60)  # ~1000 env steps
     learned = greedy_return(agent, env, seeds=range(1000, 1006))
     assert learned > -8, learned  # optimum ~ -3 (walk straight there: 8 steps)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +13,8 @@ import pytest
 from cdrloa.cli import main
 from cdrloa.config import PRESETS, ConfigError, TrainConfig, load_config, preset, to_toml
 from cdrloa.train import check_same_run, reliable_episode, resolved, train
+
+REPO = Path(__file__).resolve().parent.parent
 
 # the runs' environments use the session's FMU, not build/Vessel.fmu in the checkout
 pytestmark = pytest.mark.usefixtures("library_fmu")
@@ -161,3 +164,16 @@ def test_same_run_check_names_nested_keys_and_survives_awkward_values(tmp_path):
     other = config.replace(agent={**config.agent, "gamma": 0.9})
     with pytest.raises(ValueError, match=r"agent\.gamma: 0\.95 there, 0\.9 here.*--config"):
         check_same_run(tmp_path, other, "test")
+
+
+def test_a_run_written_before_prioritised_replay_existed_is_the_same_run_without_it(tmp_path):
+    """The committed runs' config.toml files lack the prioritised-replay keys: they ran with
+    uniform replay, the default, so they match it; asking for prioritised replay does not."""
+    saved = REPO / "results" / "generalisation" / "generalise" / "seed0" / "config.toml"
+    assert "prioritized_replay" not in saved.read_text()
+    (tmp_path / "config.toml").write_text(saved.read_text())
+    config = load_config(saved)
+    check_same_run(tmp_path, config, "test")
+    per = config.replace(agent={**config.agent, "prioritized_replay": True})
+    with pytest.raises(ValueError, match=r"agent\.prioritized_replay: '<not set>' there, True"):
+        check_same_run(tmp_path, per, "test")

@@ -51,6 +51,13 @@ class DQNConfig:
     double_dqn: bool = True
     dueling: bool = True
     n_step: int = 3  # 3-step returns: faster credit assignment over 50 steps, little bias
+    # proportional prioritised replay (cdrloa.agent.prioritized): windows drawn with
+    # probability ~ (|TD error| + eps)**priority_alpha, losses weighted by (N P)**-beta, beta
+    # rising linearly from priority_beta to 1 over priority_beta_steps env steps
+    prioritized_replay: bool = False
+    priority_alpha: float = 0.6
+    priority_beta: float = 0.4
+    priority_beta_steps: int = 1_000_000
     conv_channels: tuple[int, ...] = (32, 64)
     kernel_sizes: tuple[int, ...] = (2, 2)
     hidden: int = 128
@@ -91,6 +98,10 @@ class DQNConfig:
             # None or inf: no clipping (the gradient is still checked for NaN/inf)
             "max_grad_norm": lambda: self.max_grad_norm is None or self.max_grad_norm > 0,
             "n_step": lambda: self.n_step >= 1,
+            "prioritized_replay": lambda: isinstance(self.prioritized_replay, bool),
+            "priority_alpha": lambda: self.priority_alpha >= 0 and finite(self.priority_alpha),
+            "priority_beta": lambda: 0.0 <= self.priority_beta <= 1.0,
+            "priority_beta_steps": lambda: self.priority_beta_steps >= 1,
             "hidden": lambda: self.hidden >= 1,
         }
         for name, check in checks.items():

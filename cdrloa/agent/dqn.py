@@ -34,6 +34,7 @@ from .config import DQNConfig
 from .flat import FlatParameters
 from .network import QNetwork
 from .novelty import VisitCounts
+from .prioritized import PrioritizedReplayBuffer
 from .replay import ReplayBuffer
 from .runtime import atomic_torch_save
 
@@ -153,9 +154,13 @@ class DQN:
         self._online = FlatParameters(self.q_net)
         self._target = FlatParameters(self.target_net)
         self.optimizer = FlatAdam(self._online.flat, lr=cfg.lr)
-        self.replay = ReplayBuffer(
-            cfg.buffer_size, self.obs_shape, n_step=cfg.n_step, gamma=cfg.gamma, seed=cfg.seed
-        )
+        replay = dict(n_step=cfg.n_step, gamma=cfg.gamma, seed=cfg.seed)
+        self.replay = (
+            PrioritizedReplayBuffer(cfg.buffer_size, self.obs_shape, alpha=cfg.priority_alpha,
+                                    **replay)
+            if cfg.prioritized_replay
+            else ReplayBuffer(cfg.buffer_size, self.obs_shape, **replay)
+        )  # fmt: skip
         # Separate streams: exploration must not shift when predict() is used for evaluation.
         self.rng = np.random.default_rng([cfg.seed, 1])
         self.predict_rng = np.random.default_rng([cfg.seed, 2])
@@ -253,9 +258,20 @@ class DQN:
 
     # -- learning ----------------------------------------------------------------------------
 
+    @property
+    def priority_beta(self) -> float:
+        """Prioritised replay's importance exponent now: priority_beta rising to 1."""
+        cfg = self.config
+        frac = min(1.0, self.num_timesteps / cfg.priority_beta_steps)
+        return cfg.priority_beta + frac * (1.0 - cfg.priority_beta)
+
     def _train_step(self) -> float:
         cfg = self.config
-        batch = self.replay.sample(cfg.batch_size)
+        weights = None
+        if cfg.prioritized_replay:
+            batch, weights = self.replay.sample_weighted(cfg.batch_size, self.priority_beta)
+        else:
+            batch = self.replay.sample(cfg.batch_size)
         obs = torch.from_numpy(batch.obs)
         next_obs = torch.from_numpy(batch.next_obs)
         actions = torch.from_numpy(batch.actions)
@@ -269,11 +285,17 @@ class DQN:
                 next_q_online,
             )
         q = self.q_net(obs).gather(1, actions.unsqueeze(1)).squeeze(1)
-        loss = F.smooth_l1_loss(q, y) if cfg.huber else F.mse_loss(q, y)
+        if weights is None:
+            loss = F.smooth_l1_loss(q, y) if cfg.huber else F.mse_loss(q, y)
+        else:
+            each = F.smooth_l1_loss(q, y, reduction="none") if cfg.huber else (q - y).square()
+            loss = (torch.from_numpy(weights) * each).mean()
         self._online.set_grad_from(loss)
         # always called: it also refuses a non-finite gradient before it reaches the weights
         self._online.clip_grad_norm_(math.inf if cfg.max_grad_norm is None else cfg.max_grad_norm)
         self.optimizer.step()
+        if weights is not None:  # after the check above: the errors are finite
+            self.replay.update_priorities(batch.indices, (y - q).detach().numpy())
         self.num_updates += 1
 
         if cfg.target_update == "hard":
@@ -413,7 +435,7 @@ class DQN:
         ``attachments`` (name -> bytes, e.g. a run's best policy so far) come back as
         ``attachments``: they are part of the same atomic write."""
         replay = self.replay.state_dict()
-        for name in ReplayBuffer._ARRAYS:
+        for name in self.replay._ARRAYS:
             replay[name] = torch.from_numpy(replay[name])
         state = {
             "format": CHECKPOINT_FORMAT,
@@ -466,7 +488,7 @@ class DQN:
             agent.target_net.load_state_dict(state["target_net"])
             agent.optimizer.load_state_dict(state["optimizer"])
             replay = dict(state["replay"])
-            for name in ReplayBuffer._ARRAYS:
+            for name in agent.replay._ARRAYS:
                 replay[name] = replay[name].numpy()
             agent.replay.load_state_dict(replay)
             rng = state["rng"]
