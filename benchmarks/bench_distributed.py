@@ -317,7 +317,7 @@ def main() -> None:
     def overhead(job: str, workers: int) -> float:
         return rows[(job, "ray", workers)] / rows[(job, "local", workers)] - 1
 
-    # what this process does itself in a validation: the metrics after the chunks
+    # what this process does itself in a validation: merging the chunks the workers measured
     parent = " and ".join(f"{min(parent_cpu[(b, 1)]):.2f} / {min(parent_cpu[(b, 2)]):.2f} s {b}"
                           for b in ("local", "ray"))  # fmt: skip
     lines = [
@@ -371,7 +371,8 @@ def main() -> None:
         f"Drawing the {n} scenarios takes {draw:.2f} s in one process; each scenario has a "
         "stream of its own, so the workers draw those of their chunks and this process draws "
         "none: its CPU time in the validation rows (1 / 2 workers) is "
-        f"{parent} (Ray's includes its driver's threads), the metrics mostly; while it waits "
+        f"{parent} (Ray's includes its driver's threads): merging the chunks (the workers measure "
+        "their own episodes); while it waits "
         "it sleeps. "
         f"Ray's overhead over the local pool (target ≤ 10 %, backend starts not included): "
         f"sweep {100 * overhead('sweep', 1):+.0f} % (1 worker), "
