@@ -32,18 +32,18 @@ from cdrloa.validate.scenarios import parse_scenarios
 def collision_step(env, policy, scenario) -> tuple[float, float, float, float]:
     """(bearing of the struck obstacle [deg], surge u, sway v) at the first collision, and what
     the sonar read on that obstacle alone one step before (``sonar_range``: no beam on it)."""
+    unwrapped = env.unwrapped
     obs, _ = env.reset(seed=0, options={"scenario": scenario})
     obstacles = scenario.obstacle_array()
     while True:
-        before = env.unwrapped.plant.state.copy()
+        before = unwrapped.plant.state.copy()
         obs, _, terminated, truncated, info = env.step(policy(obs))
         if info["collided"] or terminated or truncated:
             break
-    x, y, psi, u, v, _ = env.unwrapped.plant.state
+    x, y, psi, u, v, _ = unwrapped.plant.state
     gaps = np.hypot(obstacles[:, 0] - x, obstacles[:, 1] - y) - 2 * obstacles[:, 2]
     struck = obstacles[int(np.argmin(gaps))]
     bearing = wrap_angle(math.atan2(struck[1] - y, struck[0] - x) - psi)
-    unwrapped = env.unwrapped
     read = sonar_ranges(before[0], before[1], before[2], struck[None], unwrapped.beam_angles,
                         unwrapped.sonar_range).min()  # fmt: skip
     return math.degrees(bearing), float(u), float(v), float(read)

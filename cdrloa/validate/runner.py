@@ -126,7 +126,8 @@ def validate_runs(
 ) -> list[RunResult]:
     results = []
     for run in runs:
-        traces = runner(run[2], run[3])
-        episodes = measure_episodes(traces, run[2], control_interval, until_goal=until_goal)
+        _, _, scenarios, conditions = run
+        traces = runner(scenarios, conditions)
+        episodes = measure_episodes(traces, scenarios, control_interval, until_goal=until_goal)
         results.append(run_result(run, traces, episodes))
     return results
