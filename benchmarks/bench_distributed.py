@@ -1,9 +1,13 @@
 """Execution backends, measured side by side in one run: the same jobs on 1 and 2 workers, on
 the local process pool and on Ray (started on this machine, ``num_cpus`` = workers):
 
-1. an 8-trial sweep (``smoke`` base, 2 learning rates × 2 discount factors × 2 seeds, 100
-   episodes per trial, so that the seconds each command costs to start are a small share;
-   fresh output directories, so every trial trains) — ``run_sweep``, on Ray as a Ray Tune grid;
+1. an 8-trial sweep (``paper`` base, 2 learning rates × 2 discount factors × 2 seeds, 300
+   episodes per trial: the paper's budget, a trial as a user's sweep runs it; fresh output
+   directories, so every trial trains) — ``run_sweep``, on Ray as a Ray Tune grid. Ray Tune
+   costs about 5 s per command that the local pool does not (Tune starts, and its trials run in
+   processes of their own that import Ray Tune, torch and cdrloa with their first trial: Ray
+   gives an actor a fresh process, so they cannot be warmed beforehand), 12-14 % of a sweep of
+   100-episode trials on 2 workers; ``--episodes`` sets the trials' length;
 2. a 4000-episode closed-loop validation (held-out random scenarios, relative-mode committed
    policy exported to ONNX, disturbance on, figures off) — ``validate(backend=..., workers=...)``,
    and the same in this one process for reference;
@@ -48,7 +52,7 @@ from report import update_section  # noqa: E402
 RUN = Path(__file__).resolve().parent.parent / "results" / "generalisation" / "seed0"
 SWEEP = """
 name = "bench"
-base = "smoke"
+base = "paper"
 seeds = 2
 episodes = {episodes}
 agent.lr = [1e-3, 5e-4]
@@ -60,19 +64,16 @@ SCENARIOS = "random:{n}:5"
 # --- backends, started as the commands start them -----------------------------------------------
 
 
-def start_ray(workers: int, preload: tuple[str, ...]) -> float:
-    """``ray.init`` as ``RayBackend`` calls it, and its task workers importing ``preload``
-    (what ``RayBackend(preload=...)`` does before it returns; Tune's trial processes are
-    others, which import it with their first trial)."""
-    from cdrloa.backend import THREAD_ENV
+def start_ray(workers: int, preload: tuple[str, ...], tune: bool) -> float:
+    """``RayBackend`` started as the command starts it: ``ray.init`` with its task workers
+    importing ``preload`` (validation), or with ``ray.tune`` imported in this process meanwhile
+    (sweep: Tune's trial processes are others, which import the training code with their
+    first trial). Ray is left running for the command's own backend, which then uses it."""
     from cdrloa.backend.ray_backend import RayBackend, import_ray
 
-    ray = import_ray()  # on 127.0.0.1 only
-
+    import_ray()  # on 127.0.0.1 only
     t0 = time.perf_counter()
-    ray.init(num_cpus=workers, include_dashboard=False, logging_level="warning",
-             runtime_env={"env_vars": dict(THREAD_ENV)})  # fmt: skip
-    RayBackend(workers, preload=preload)  # warms the workers; leaves this Ray running
+    RayBackend(workers, preload=preload, tune=tune)  # not closed: Ray stays up
     return time.perf_counter() - t0
 
 
@@ -106,8 +107,10 @@ def stop_forkserver() -> None:
     stop()
 
 
-def start_backend(backend: str, workers: int, preload: tuple[str, ...]) -> float:
-    return start_ray(workers, preload) if backend == "ray" else start_local(preload)
+def start_backend(backend: str, workers: int, job: str, preload: tuple[str, ...]) -> float:
+    if backend == "ray":
+        return start_ray(workers, preload, tune=job == "sweep")
+    return start_local(preload)
 
 
 def stop_backend(backend: str) -> None:
@@ -224,7 +227,7 @@ def load() -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--episodes", type=int, default=100, help="training episodes per trial")
+    parser.add_argument("--episodes", type=int, default=300, help="training episodes per trial")
     parser.add_argument("--validation-episodes", type=int, default=4000)
     parser.add_argument(
         "--repeats",
@@ -278,7 +281,7 @@ def main() -> None:
                     for job in jobs:
                         key = (job, backend, workers)
                         starts.setdefault(key, []).append(
-                            start_backend(backend, workers, preload[job])
+                            start_backend(backend, workers, job, preload[job])
                         )
                         try:
                             if job == "sweep":
@@ -324,7 +327,7 @@ def main() -> None:
         "## Execution backends: local pool vs Ray, 1 vs 2 workers "
         "(`python benchmarks/bench_distributed.py`)",
         "",
-        f"Sweep: 8 trials (`smoke` base, `agent.lr` × `agent.gamma` × 2 seeds, {args.episodes} "
+        f"Sweep: 8 trials (`paper` base, `agent.lr` × `agent.gamma` × 2 seeds, {args.episodes} "
         "episodes each, fresh output directories) with `run_sweep`, on Ray a Ray Tune grid. "
         f"Validation: {n} episodes (`random:{n}:5`, relative-mode committed policy as ONNX, "
         "disturbance on, figures off) with `validate(backend=..., workers=...)`, chunks of whole "

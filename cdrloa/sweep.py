@@ -461,7 +461,7 @@ def run_sweep(
     bar = _progress(len(trials), progress)
     on_result = _reporter(bar, trials)
     try:
-        with make_backend(backend, workers, max_retries=retries) as runner:
+        with make_backend(backend, workers, max_retries=retries, tune=True) as runner:
             if runner.name == "ray":
                 results = runner.tune_map(
                     run_trial, trials, storage_path=out / "tune",

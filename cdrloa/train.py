@@ -157,7 +157,8 @@ def _reward_of(env: dict) -> Reward | None:
 BUDGET_KEYS = ("episodes", "extra_episodes", "selection_target")
 # Settings added after runs were written: a saved config without one ran as this value.
 ADDED_SETTINGS = {f"agent.{name}": getattr(DQNConfig(), name) for name in (
-    "prioritized_replay", "priority_alpha", "priority_beta", "priority_beta_steps")}  # fmt: skip
+    "prioritized_replay", "priority_alpha", "priority_beta", "priority_beta_steps",
+    "lr_end", "lr_decay_steps")}  # fmt: skip
 
 
 def check_same_run(run_dir: Path, config: TrainConfig, context: str, hint: str = "") -> None:

@@ -230,11 +230,14 @@ def test_same_seed_identical_different_seed_differs():
 
 
 @pytest.mark.parametrize(
-    "target_update, prioritized", [("hard", False), ("polyak", False), ("polyak", True)]
-)
-def test_checkpoint_resume_equals_straight_run(tmp_path, target_update, prioritized):
+    "target_update, prioritized, lr_end",
+    [("hard", False, None), ("polyak", False, None), ("polyak", True, None),
+     ("polyak", False, 1e-5)],
+)  # fmt: skip
+def test_checkpoint_resume_equals_straight_run(tmp_path, target_update, prioritized, lr_end):
     env = ChainEnv()
-    cfg = small_config(target_update=target_update, tau=0.05, prioritized_replay=prioritized)
+    cfg = small_config(target_update=target_update, tau=0.05, prioritized_replay=prioritized,
+                       lr_end=lr_end, lr_decay_steps=200)  # fmt: skip
     n = 6
 
     # Straight run; a callback checkpoints after episode n/2 the way a trainer would.
@@ -265,6 +268,30 @@ def test_checkpoint_resume_equals_straight_run(tmp_path, target_update, prioriti
     assert returns(run(resumed_cb, env, n // 2)) == straight_returns[n // 2 :]
     assert_same_training_state(resumed_cb, straight)
     assert straight.num_updates > 100  # the comparison covered real training
+
+
+def test_learning_rate_falls_linearly_to_lr_end_and_stays():
+    env = ChainEnv()
+    constant = DQN.from_env(env, small_config(lr=1e-3))
+    decaying = DQN.from_env(env, small_config(lr=1e-3, lr_end=1e-4, lr_decay_steps=400))
+    for steps, expected in [(0, 1e-3), (100, 7.75e-4), (200, 5.5e-4), (400, 1e-4), (900, 1e-4)]:
+        constant.num_timesteps = decaying.num_timesteps = steps
+        assert constant.learning_rate == 1e-3
+        assert decaying.learning_rate == pytest.approx(expected, rel=1e-12)
+    # the step size Adam uses is the schedule's at the update's env step
+    decaying.num_timesteps = 0
+    run(decaying, env, 2)
+    assert decaying.num_updates > 0
+    assert decaying.optimizer.lr == pytest.approx(
+        1e-3 + (decaying.num_timesteps / 400) * (1e-4 - 1e-3), rel=1e-12
+    )
+
+
+@pytest.mark.parametrize("bad", [dict(lr_end=0.0), dict(lr_end=-1e-4), dict(lr_end=math.inf),
+                                 dict(lr_decay_steps=0)])  # fmt: skip
+def test_bad_lr_schedule_is_refused_by_name(bad):
+    with pytest.raises(ValueError, match=f"DQNConfig.{next(iter(bad))} "):
+        small_config(**bad)
 
 
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):

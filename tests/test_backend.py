@@ -151,6 +151,8 @@ def test_ray_gives_the_local_results_with_the_same_thread_hygiene(ray_started, l
         assert isinstance(errors[2], KeyError) and errors[:2] == [0, 1]
         for info in ray_backend.map(worker_info, [True, True]):
             assert info["env"] == ONE_THREAD and info["torch_threads"] == 1
+            # not Ray's default nice 15: the workers are the job, as the local pool's are
+            assert info["niceness"] == os.getpriority(os.PRIO_PROCESS, 0)
     assert ray_started.is_initialized()  # someone else's Ray is left running
 
 
@@ -163,6 +165,24 @@ def test_ray_workers_import_the_preload_before_the_backend_returns(ray_started):
         assert backend.map(_slow_square, [3]) == [9]
     with pytest.raises(ModuleNotFoundError, match="no_such_module"):
         RayBackend(2, preload=("no_such_module",))
+
+
+TUNE_PROBE = """
+import sys
+from cdrloa.backend import make_backend
+with make_backend("ray", 1, tune=True) as backend:
+    print("ray.tune" in sys.modules, backend.warmed, backend.map(abs, [-4]))
+"""
+
+
+@pytest.mark.slow
+def test_a_backend_for_tune_grids_imports_ray_tune_and_warms_no_task_worker(tmp_path):
+    """Tune's trials run in processes of their own: warming task workers would only cost time;
+    ``ray.tune`` is what this process needs. In a fresh process, which starts its own Ray."""
+    done = subprocess.run([sys.executable, "-c", TUNE_PROBE], capture_output=True, text=True,
+                          cwd=tmp_path, timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1] == "True [] [4]"
 
 
 def _meet(item: tuple[str, int]) -> int:

@@ -167,13 +167,18 @@ def test_same_run_check_names_nested_keys_and_survives_awkward_values(tmp_path):
 
 
 def test_a_run_written_before_prioritised_replay_existed_is_the_same_run_without_it(tmp_path):
-    """The committed runs' config.toml files lack the prioritised-replay keys: they ran with
-    uniform replay, the default, so they match it; asking for prioritised replay does not."""
+    """The committed runs' config.toml files lack the prioritised-replay and learning-rate
+    schedule keys: they ran with uniform replay and a constant step size, the defaults, so they
+    match them; asking for prioritised replay or a schedule does not."""
     saved = REPO / "results" / "generalisation" / "generalise" / "seed0" / "config.toml"
     assert "prioritized_replay" not in saved.read_text()
+    assert "lr_decay_steps" not in saved.read_text()
     (tmp_path / "config.toml").write_text(saved.read_text())
     config = load_config(saved)
     check_same_run(tmp_path, config, "test")
     per = config.replace(agent={**config.agent, "prioritized_replay": True})
     with pytest.raises(ValueError, match=r"agent\.prioritized_replay: '<not set>' there, True"):
         check_same_run(tmp_path, per, "test")
+    scheduled = config.replace(agent={**config.agent, "lr_end": 5e-5})
+    with pytest.raises(ValueError, match=r"agent\.lr_end: '<not set>' there, 5e-05"):
+        check_same_run(tmp_path, scheduled, "test")

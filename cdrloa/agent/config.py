@@ -16,6 +16,10 @@ class DQNConfig:
     episodes (the paper reports solving the undisturbed task within 300 episodes)."""
 
     lr: float = 5e-4  # Adam
+    # lr falls linearly to lr_end over the first lr_decay_steps env steps, then stays there;
+    # None keeps lr constant (the default and the paper's)
+    lr_end: float | None = None
+    lr_decay_steps: int = 1_000_000
     gamma: float = 0.99  # horizon ~100 steps > T_c = 50, so the goal stays visible from step 1
     batch_size: int = 64
     buffer_size: int = 50_000  # 1000 episodes: all of a typical run, so nothing is forgotten
@@ -71,6 +75,8 @@ class DQNConfig:
         finite = math.isfinite
         checks = {
             "lr": lambda: self.lr > 0 and finite(self.lr),
+            "lr_end": lambda: self.lr_end is None or (self.lr_end > 0 and finite(self.lr_end)),
+            "lr_decay_steps": lambda: self.lr_decay_steps >= 1,
             "reward_scale": lambda: self.reward_scale > 0 and finite(self.reward_scale),
             "guide_fraction": lambda: 0.0 <= self.guide_fraction <= 1.0,
             "explore_repeat": lambda: self.explore_repeat in ("none", "zeta"),

@@ -265,8 +265,18 @@ class DQN:
         frac = min(1.0, self.num_timesteps / cfg.priority_beta_steps)
         return cfg.priority_beta + frac * (1.0 - cfg.priority_beta)
 
+    @property
+    def learning_rate(self) -> float:
+        """The step size now: lr, or on its way down to lr_end."""
+        cfg = self.config
+        if cfg.lr_end is None:
+            return cfg.lr
+        frac = min(1.0, self.num_timesteps / cfg.lr_decay_steps)
+        return cfg.lr + frac * (cfg.lr_end - cfg.lr)
+
     def _train_step(self) -> float:
         cfg = self.config
+        self.optimizer.lr = self.learning_rate
         weights = None
         if cfg.prioritized_replay:
             batch, weights = self.replay.sample_weighted(cfg.batch_size, self.priority_beta)

@@ -91,14 +91,15 @@ def run_worker_exit() -> None:
 
 
 def worker_info(load_torch: bool = False, modules: Sequence[str] = ()) -> dict:
-    """Where a task runs: pid, host, the thread environment, which of ``modules`` were
-    imported before this task, and (if loaded) torch's thread counts. ``backend.map(worker_info,
-    ...)`` shows what the workers see."""
+    """Where a task runs: pid, host, niceness, the thread environment, which of ``modules``
+    were imported before this task, and (if loaded) torch's thread counts.
+    ``backend.map(worker_info, ...)`` shows what the workers see."""
     import socket
 
     info: dict[str, Any] = {
         "pid": os.getpid(),
         "host": socket.gethostname(),
+        "niceness": os.getpriority(os.PRIO_PROCESS, 0),
         "env": {k: os.environ.get(k) for k in THREAD_ENV},
         "loaded": [m for m in modules if m in sys.modules],
     }
@@ -199,6 +200,7 @@ def make_backend(
     *,
     max_retries: int = DEFAULT_MAX_RETRIES,
     preload: Sequence[str] | None = None,
+    tune: bool = False,
 ) -> Backend:
     """``local`` (``workers`` processes, default one per core) or ``ray`` (``workers`` tasks at
     once, default: the cluster's CPUs; a locally started Ray gets ``workers`` CPUs). A
@@ -207,7 +209,8 @@ def make_backend(
     ``preload``: the modules the tasks will need (default ``TRAINING_PRELOAD``), imported once
     by the local pool's forkserver before it forks the first worker (see ``LocalBackend``),
     and on Ray by each task worker before the backend is returned (Ray Tune's trials run in
-    processes of their own, which import them with their first trial)."""
+    processes of their own, which import them with their first trial). ``tune``: the
+    backend will run Ray Tune grids (``RayBackend(tune=True)``; nothing for the local pool)."""
     if isinstance(name, Backend):
         return name
     check_workers(workers)
@@ -219,7 +222,7 @@ def make_backend(
     if name == "ray":
         from .ray_backend import RayBackend
 
-        return RayBackend(workers, max_retries=max_retries, preload=preload)
+        return RayBackend(workers, max_retries=max_retries, preload=preload, tune=tune)
     raise BackendError(f"--backend {name!r} must be one of {', '.join(BACKENDS)}")
 
 

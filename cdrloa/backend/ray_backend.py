@@ -38,12 +38,19 @@ INSTALL_HINT = "--backend ray needs Ray: pip install 'cdrloa[distributed]' (ray[
 
 
 def import_ray():
-    """``ray``; for a Ray started on this machine (no ``RAY_ADDRESS``), first
-    ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` (unless set): Ray's single-machine mode, whose
-    processes listen and talk on 127.0.0.1 only, not on the machine's network address. It is read
-    when ray is imported, so it applies only if ray is not imported yet."""
-    if "ray" not in sys.modules and not os.environ.get("RAY_ADDRESS"):
-        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    """``ray``; for a Ray started on this machine (no ``RAY_ADDRESS``), first (unless set):
+
+    - ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``: Ray's single-machine mode, whose processes
+      listen and talk on 127.0.0.1 only, not on the machine's network address. It is read when
+      ray is imported, so it applies only if ray is not imported yet;
+    - ``RAY_worker_niceness=0``: Ray starts its workers at nice 15, below every other process,
+      so that they never starve its own daemons; here the workers are the job, as the local
+      pool's are (measured beside two busy processes: an 8-trial sweep took 560 s on Ray's
+      nice-15 workers, 40 s on the local pool's). Read by the raylet when it starts."""
+    if not os.environ.get("RAY_ADDRESS"):
+        if "ray" not in sys.modules:
+            os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+        os.environ.setdefault("RAY_worker_niceness", "0")
     try:
         import ray
     except ImportError as exc:
@@ -63,6 +70,35 @@ def _import(modules: Sequence[str]) -> int:
     for name in modules:
         importlib.import_module(name)
     return os.getpid()
+
+
+class _ImportInThread:
+    """``import module`` in a thread of this process, started now; ``join`` waits for it. An
+    import that failed in the thread (e.g. Python's import deadlock detection, should the main
+    thread import the same modules at once) is made again in the calling thread, where a real
+    ImportError raises."""
+
+    def __init__(self, module: str):
+        import threading
+
+        self.module, self.failed = module, False
+        self.thread = threading.Thread(target=self._run, name=f"import {module}", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        import importlib
+
+        try:
+            importlib.import_module(self.module)
+        except BaseException:  # noqa: BLE001 - retried (and raised) in join
+            self.failed = True
+
+    def join(self) -> None:
+        import importlib
+
+        self.thread.join()
+        if self.failed:
+            importlib.import_module(self.module)
 
 
 _PROGRESS: dict[str, Callable[[int, dict], None]] = {}  # experiment -> its progress callback
@@ -106,13 +142,19 @@ class RayBackend(Backend):
         num_cpus: int | None = None,
         max_retries: int = DEFAULT_MAX_RETRIES,
         preload: Sequence[str] = (),
+        tune: bool = False,
     ):
         """``preload``: modules each worker imports before ``__init__`` returns (one warm-up
         task per CPU), so that a command's first tasks do not wait for them: the local
-        pool's forkserver does the same before it forks."""
+        pool's forkserver does the same before it forks. ``tune``: this backend runs Ray Tune
+        grids (``tune_map``): ``ray.tune`` (~1.6 s to import) is imported in a thread while
+        Ray starts, and no task worker is warmed (Tune's trials run in processes of its own)."""
         check_workers(workers)
         check_workers(num_cpus, "num_cpus")
         self.ray = ray = import_ray()
+        tune_import = _ImportInThread("ray.tune") if tune else None
+        if tune:
+            preload = ()
         self.workers, self.max_retries = workers, max_retries
         self._started = False
         options: dict[str, Any] = dict(num_cpus=1, max_retries=max_retries, retry_exceptions=False)
@@ -138,6 +180,8 @@ class RayBackend(Backend):
             options["runtime_env"] = {"env_vars": dict(THREAD_ENV)}
         self._remote = ray.remote(_run).options(**options)
         self._closed = False
+        if tune_import is not None:
+            tune_import.join()
         self.warmed: list[int] = []  # pids of the workers that imported the preload
         if preload:
             warm = [self._remote.remote(_import, (tuple(preload),), {})
