@@ -1,13 +1,13 @@
 """Execution backends, measured side by side in one run: the same jobs on 1 and 2 workers, on
 the local process pool and on Ray (started on this machine, ``num_cpus`` = workers):
 
-1. an 8-trial sweep (``paper`` base, 2 learning rates × 2 discount factors × 2 seeds, 300
-   episodes per trial: the paper's budget, a trial as a user's sweep runs it; fresh output
-   directories, so every trial trains) — ``run_sweep``, on Ray as a Ray Tune grid. Ray Tune
-   costs about 5 s per command that the local pool does not (Tune starts, and its trials run in
-   processes of their own that import Ray Tune, torch and cdrloa with their first trial: Ray
-   gives an actor a fresh process, so they cannot be warmed beforehand), 12-14 % of a sweep of
-   100-episode trials on 2 workers; ``--episodes`` sets the trials' length;
+1. an 8-trial sweep (``paper`` base, 2 learning rates × 2 discount factors × 2 seeds, 150
+   episodes per trial, half the paper's budget, a trial shorter than any a user's sweep runs;
+   fresh output directories, so every trial trains) — ``run_sweep``, on Ray as a Ray Tune grid.
+   Ray Tune costs some seconds per command that the local pool does not (Tune starts, and its
+   trials run in processes of their own that import Ray Tune, torch and cdrloa with their
+   first trial: Ray gives an actor a fresh process, so they cannot be warmed beforehand), a
+   share that shrinks as trials grow; ``--episodes`` sets the trials' length;
 2. a 4000-episode closed-loop validation (held-out random scenarios, relative-mode committed
    policy exported to ONNX, disturbance on, figures off) — ``validate(backend=..., workers=...)``,
    and the same in this one process for reference;
@@ -27,8 +27,9 @@ Tune's start, collecting the results, and the metrics.
 
 Targets: ≥ 1.8× from 2 workers; Ray's overhead ≤ 10 % of the local pool's time. Results are
 checked identical across backends and worker counts.
-Run: `python benchmarks/bench_distributed.py` (about 11 minutes on a quiet machine: 2
-interleaved rounds of every row; `--sweep-repeats 1` saves about 4). Other jobs on the machine
+Run: `python benchmarks/bench_distributed.py --repeats 4` (about 20 minutes on a quiet
+machine: 2 interleaved rounds of the sweep rows, 4 of the others; `--sweep-repeats 1` saves
+about 8). Other jobs on the machine
 make it slower and its ratios lower; on Linux a job in another session shares the cores by
 session (autogroup), not by process, so while one runs this run gets about one core.
 """
@@ -227,7 +228,7 @@ def load() -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--episodes", type=int, default=300, help="training episodes per trial")
+    parser.add_argument("--episodes", type=int, default=150, help="training episodes per trial")
     parser.add_argument("--validation-episodes", type=int, default=4000)
     parser.add_argument(
         "--repeats",

@@ -46,7 +46,8 @@ def import_ray():
     - ``RAY_worker_niceness=0``: Ray starts its workers at nice 15, below every other process,
       so that they never starve its own daemons; here the workers are the job, as the local
       pool's are (measured beside two busy processes: an 8-trial sweep took 560 s on Ray's
-      nice-15 workers, 40 s on the local pool's). Read by the raylet when it starts."""
+      nice-15 workers, 42 s at nice 0 and 38 s on the local pool). Read by the raylet when it
+      starts."""
     if not os.environ.get("RAY_ADDRESS"):
         if "ray" not in sys.modules:
             os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
