@@ -17,7 +17,8 @@ the local process pool and on Ray (started on this machine, ``num_cpus`` = worke
 
 Each backend row gets a backend of its own, started just before it as the command would start
 it, and that start is timed on its own and reported beside: for Ray, ``ray.init`` and its
-task workers importing the command's preload (``RayBackend(preload=...)``); for the local
+task workers importing the command's preload (``RayBackend(preload=...)``), or for the sweep
+``ray.tune`` imported meanwhile (``RayBackend(tune=True)``); for the local
 pool, a fresh forkserver that imports the command's preload (the training code for the sweep,
 torch included; the validator's code for the validation) and forks one worker. Inside each
 row's time is everything else a user waits for: starting the workers (forked from that
@@ -333,8 +334,9 @@ def main() -> None:
         f"Validation: {n} episodes (`random:{n}:5`, relative-mode committed policy as ONNX, "
         "disturbance on, figures off) with `validate(backend=..., workers=...)`, chunks of whole "
         "128-lane batches. Each backend row has a backend of its own, started just before it "
-        "and timed apart (start column): Ray = `ray.init` (`num_cpus` = workers) and its task "
-        "workers importing the command's preload; local = a "
+        "and timed apart (start column): Ray = `ray.init` (`num_cpus` = workers, workers at "
+        "nice 0) and, for the validation, its task workers importing the command's preload, "
+        "for the sweep `ray.tune` imported meanwhile; local = a "
         "fresh forkserver importing the command's preload (sweep: the training code with torch; "
         "validation: the validator's code) and forking one worker, what a fresh process's first "
         "local backend does. A row's time is the rest of what a user waits for: the workers "
