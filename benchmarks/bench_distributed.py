@@ -67,15 +67,21 @@ SCENARIOS = "random:{n}:5"
 
 
 def start_ray(workers: int, preload: tuple[str, ...], tune: bool) -> float:
-    """``RayBackend`` started as the command starts it: ``ray.init`` with its task workers
-    importing ``preload`` (validation), or with ``ray.tune`` imported in this process meanwhile
-    (sweep: Tune's trial processes are others, which import the training code with their
-    first trial). Ray is left running for the command's own backend, which then uses it."""
+    """``ray.init`` as ``RayBackend`` calls it, then ``RayBackend`` as the command makes it:
+    its task workers importing ``preload`` (validation), or ``ray.tune`` imported (sweep:
+    Tune's trial processes are others, which import the training code with their first trial).
+    Ray is started here, not by that backend, so that the command's own backend finds it
+    running and its tasks carry the same per-task runtime environment as the warm-up's: Ray
+    gives tasks of another runtime environment other worker processes."""
+    from cdrloa.backend import THREAD_ENV
     from cdrloa.backend.ray_backend import RayBackend, import_ray
 
-    import_ray()  # on 127.0.0.1 only
+    ray = import_ray()  # on 127.0.0.1 only, workers at nice 0
+
     t0 = time.perf_counter()
-    RayBackend(workers, preload=preload, tune=tune)  # not closed: Ray stays up
+    ray.init(num_cpus=workers, include_dashboard=False, logging_level="warning",
+             runtime_env={"env_vars": dict(THREAD_ENV)})  # fmt: skip
+    RayBackend(workers, preload=preload, tune=tune)  # leaves this Ray running
     return time.perf_counter() - t0
 
 
