@@ -195,8 +195,7 @@ class DQN:
     def epsilon(self) -> float:
         cfg = self.config
         t = self.num_timesteps if cfg.eps_decay_unit == "steps" else self.num_episodes
-        frac = min(1.0, t / cfg.eps_decay) if cfg.eps_decay > 0 else 1.0
-        return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
+        return _linear(cfg.eps_start, cfg.eps_end, t, cfg.eps_decay)
 
     def _greedy(self, obs: np.ndarray) -> int:
         np.copyto(self._act_np[0], obs, casting="unsafe")
@@ -262,8 +261,7 @@ class DQN:
     def priority_beta(self) -> float:
         """Prioritised replay's importance exponent now: priority_beta rising to 1."""
         cfg = self.config
-        frac = min(1.0, self.num_timesteps / cfg.priority_beta_steps)
-        return cfg.priority_beta + frac * (1.0 - cfg.priority_beta)
+        return _linear(cfg.priority_beta, 1.0, self.num_timesteps, cfg.priority_beta_steps)
 
     @property
     def learning_rate(self) -> float:
@@ -271,8 +269,7 @@ class DQN:
         cfg = self.config
         if cfg.lr_end is None:
             return cfg.lr
-        frac = min(1.0, self.num_timesteps / cfg.lr_decay_steps)
-        return cfg.lr + frac * (cfg.lr_end - cfg.lr)
+        return _linear(cfg.lr, cfg.lr_end, self.num_timesteps, cfg.lr_decay_steps)
 
     def _train_step(self) -> float:
         cfg = self.config
@@ -531,6 +528,13 @@ class DQN:
 
 _POLICY_KEYS = ("config", "obs_low", "obs_high", "n_actions", "action_start", "q_net")
 _CHECKPOINT_KEYS = (*_POLICY_KEYS, "target_net", "optimizer", "replay", "rng", "counters")
+
+
+def _linear(start: float, end: float, t: float, length: float) -> float:
+    """A schedule: ``start`` moving linearly to ``end`` over ``length`` (of t), then ``end``
+    (at once for a length of 0)."""
+    frac = min(1.0, t / length) if length > 0 else 1.0
+    return start + frac * (end - start)
 
 
 def _np_global_state() -> tuple:

@@ -14,13 +14,14 @@ directory on a shared filesystem mounted at the same path everywhere.
 from __future__ import annotations
 
 import hashlib
+import importlib
 import logging
 import os
 import shutil
 import sys
 import tempfile
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -66,40 +67,9 @@ def _run(fn: Callable, args: tuple, kwargs: dict) -> Any:
 
 def _import(modules: Sequence[str]) -> int:
     """A warm-up task: import ``modules`` in this worker process; its pid."""
-    import importlib
-
     for name in modules:
         importlib.import_module(name)
     return os.getpid()
-
-
-class _ImportInThread:
-    """``import module`` in a thread of this process, started now; ``join`` waits for it. An
-    import that failed in the thread (e.g. Python's import deadlock detection, should the main
-    thread import the same modules at once) is made again in the calling thread, where a real
-    ImportError raises."""
-
-    def __init__(self, module: str):
-        import threading
-
-        self.module, self.failed = module, False
-        self.thread = threading.Thread(target=self._run, name=f"import {module}", daemon=True)
-        self.thread.start()
-
-    def _run(self) -> None:
-        import importlib
-
-        try:
-            importlib.import_module(self.module)
-        except BaseException:  # noqa: BLE001 - retried (and raised) in join
-            self.failed = True
-
-    def join(self) -> None:
-        import importlib
-
-        self.thread.join()
-        if self.failed:
-            importlib.import_module(self.module)
 
 
 _PROGRESS: dict[str, Callable[[int, dict], None]] = {}  # experiment -> its progress callback
@@ -153,7 +123,8 @@ class RayBackend(Backend):
         check_workers(workers)
         check_workers(num_cpus, "num_cpus")
         self.ray = ray = import_ray()
-        tune_import = _ImportInThread("ray.tune") if tune else None
+        importer = ThreadPoolExecutor(1, thread_name_prefix="import-ray.tune") if tune else None
+        tune_import = importer.submit(importlib.import_module, "ray.tune") if tune else None
         if tune:
             preload = ()
         self.workers, self.max_retries = workers, max_retries
@@ -182,7 +153,11 @@ class RayBackend(Backend):
         self._remote = ray.remote(_run).options(**options)
         self._closed = False
         if tune_import is not None:
-            tune_import.join()
+            try:
+                tune_import.result()
+            except Exception:  # noqa: BLE001 - e.g. an import deadlock with this thread: again
+                importlib.import_module("ray.tune")  # here, where a real ImportError raises
+            importer.shutdown()
         self.warmed: list[int] = []  # pids of the workers that imported the preload
         if preload:
             warm = [self._remote.remote(_import, (tuple(preload),), {})
