@@ -4,10 +4,11 @@ the local process pool and on Ray (started on this machine, ``num_cpus`` = worke
 1. an 8-trial sweep (``paper`` base, 2 learning rates × 2 discount factors × 2 seeds, 150
    episodes per trial, half the paper's budget, a trial shorter than any a user's sweep runs;
    fresh output directories, so every trial trains) — ``run_sweep``, on Ray as a Ray Tune grid.
-   Ray Tune costs some seconds per command that the local pool does not (Tune starts, and its
-   trials run in processes of their own that import Ray Tune, torch and cdrloa with their
-   first trial: Ray gives an actor a fresh process, so they cannot be warmed beforehand), a
-   share that shrinks as trials grow; ``--episodes`` sets the trials' length;
+   Ray Tune costs some seconds per command that the local pool does not (Tune starts; its
+   trials run in the workers Ray prestarted, which may still be importing Ray Tune, torch and
+   cdrloa when the first trials are due, where the local pool forks its workers from a
+   forkserver that imported them before the row), a share that shrinks as trials grow;
+   ``--episodes`` sets the trials' length;
 2. a 4000-episode closed-loop validation (held-out random scenarios, relative-mode committed
    policy exported to ONNX, disturbance on, figures off) — ``validate(backend=..., workers=...)``,
    and the same in this one process for reference;
@@ -16,22 +17,25 @@ the local process pool and on Ray (started on this machine, ``num_cpus`` = worke
    process stepping them twice in a row. No backend can beat that ratio here.
 
 Each backend row gets a backend of its own, started just before it as the command would start
-it, and that start is timed on its own and reported beside: for Ray, ``ray.init`` and its
-task workers importing the command's preload (``RayBackend(preload=...)``), or for the sweep
-``ray.tune`` imported meanwhile (``RayBackend(tune=True)``); for the local
+it, and that start is timed on its own and reported beside: for Ray, ``RayBackend`` as the
+command makes it (Ray started, each of its workers importing the command's preload as it
+starts; for the validation, until they have; for the sweep, ``ray.tune`` imported here
+meanwhile), and the command is handed that backend; for the local
 pool, a fresh forkserver that imports the command's preload (the training code for the sweep,
 torch included; the validator's code for the validation) and forks one worker. Inside each
 row's time is everything else a user waits for: starting the workers (forked from that
-forkserver; Ray Tune's trial processes), each importing what else it needs, drawing the
+forkserver), each importing what else it needs (on Ray, the rest of the preload), drawing the
 scenarios of its chunks and opening its own plants and onnxruntime session, the tasks, Ray
 Tune's start, collecting the results, and the metrics.
 
 Targets: ≥ 1.8× from 2 workers; Ray's overhead ≤ 10 % of the local pool's time. Results are
-checked identical across backends and worker counts.
-Run: `python benchmarks/bench_distributed.py --repeats 4` (about 20 minutes on a quiet
-machine: 2 interleaved rounds of the sweep rows, 4 of the others; `--sweep-repeats 1` saves
-about 8). Other jobs on the machine
-make it slower and its ratios lower; on Linux a job in another session shares the cores by
+checked identical across backends and worker counts. Each ratio is taken within one round,
+where the rows it compares ran back to back (local and Ray next to each other, in an order
+reversed every other round), and the median over the rounds counts: this machine's speed
+changes by up to 2× within minutes, so rows of different rounds do not compare.
+Run: `python benchmarks/bench_distributed.py` (about 20 minutes on a quiet machine: 2 rounds
+of the sweep rows, 4 of the others; `--sweep-repeats 1` saves about 8). Other jobs on the
+machine make it slower and its ratios lower; on Linux a job in another session shares the cores by
 session (autogroup), not by process, so while one runs this run gets about one core.
 """
 
@@ -44,6 +48,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from statistics import median
 
 sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402
@@ -66,41 +71,29 @@ SCENARIOS = "random:{n}:5"
 # --- backends, started as the commands start them -----------------------------------------------
 
 
-def start_ray(workers: int, preload: tuple[str, ...], tune: bool) -> float:
-    """``ray.init`` as ``RayBackend`` calls it, then ``RayBackend`` as the command makes it:
-    its task workers importing ``preload`` (validation), or ``ray.tune`` imported (sweep:
-    Tune's trial processes are others, which import the training code with their first trial).
-    Ray is started here, not by that backend, so that the command's own backend finds it
-    running and its tasks carry the same per-task runtime environment as the warm-up's: Ray
-    gives tasks of another runtime environment other worker processes."""
-    from cdrloa.backend import THREAD_ENV
-    from cdrloa.backend.ray_backend import RayBackend, import_ray
-
-    ray = import_ray()  # on 127.0.0.1 only, workers at nice 0
+def start_ray(workers: int, preload: tuple[str, ...], tune: bool):
+    """``RayBackend`` as the command makes it (Ray started on this machine, its workers
+    importing ``preload`` as they start; for the validation it also waits until they have;
+    for the sweep ``ray.tune`` imported meanwhile): (the seconds it took, the backend), which
+    the command is given and uses as it is."""
+    from cdrloa.backend.ray_backend import RayBackend
 
     t0 = time.perf_counter()
-    ray.init(num_cpus=workers, include_dashboard=False, logging_level="warning",
-             runtime_env={"env_vars": dict(THREAD_ENV)})  # fmt: skip
-    RayBackend(workers, preload=preload, tune=tune)  # leaves this Ray running
-    return time.perf_counter() - t0
+    backend = RayBackend(workers, preload=preload, tune=tune)
+    return time.perf_counter() - t0, backend
 
 
-def stop_ray() -> None:
-    import ray
-
-    ray.shutdown()
-
-
-def start_local(preload: tuple[str, ...]) -> float:
+def start_local(preload: tuple[str, ...]):
     """A fresh forkserver importing ``preload`` (as the first local backend of a fresh process
-    starts it), up and forking: the seconds until its first worker ran."""
+    starts it), up and forking: (the seconds until its first worker ran, "local"); the
+    command makes its own pool, whose workers fork from that forkserver."""
     from cdrloa.backend.local import LocalBackend
 
     stop_forkserver()
     t0 = time.perf_counter()
     with LocalBackend(1, preload=preload) as backend:
         backend.map(abs, [0])
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, "local"
 
 
 def stop_forkserver() -> None:
@@ -115,15 +108,16 @@ def stop_forkserver() -> None:
     stop()
 
 
-def start_backend(backend: str, workers: int, job: str, preload: tuple[str, ...]) -> float:
+def start_backend(backend: str, workers: int, job: str, preload: tuple[str, ...]):
+    """(seconds, what the command is given as its backend)."""
     if backend == "ray":
         return start_ray(workers, preload, tune=job == "sweep")
     return start_local(preload)
 
 
-def stop_backend(backend: str) -> None:
-    if backend == "ray":
-        stop_ray()
+def stop_backend(backend) -> None:
+    if not isinstance(backend, str):
+        backend.close()
 
 
 # --- the jobs ------------------------------------------------------------------------------------
@@ -233,6 +227,21 @@ def load() -> str:
     return "/".join(f"{x:.1f}" for x in os.getloadavg())
 
 
+# each round runs a job's rows in this order, reversed in every other round: local and Ray at one
+# worker count run next to each other, and a drift of the machine's speed across a round hits
+# the two backends alike over two rounds
+ROW_ORDER = ((1, "local"), (1, "ray"), (2, "ray"), (2, "local"))
+
+
+def row_order(repeat: int) -> tuple[tuple[int, str], ...]:
+    return ROW_ORDER if repeat % 2 == 0 else ROW_ORDER[::-1]
+
+
+def paired(times: dict, key_a, key_b) -> list[float]:
+    """Per round, row ``key_a`` over row ``key_b`` (rows of the same round)."""
+    return [a / b for a, b in zip(times[key_a], times[key_b], strict=True)]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--episodes", type=int, default=150, help="training episodes per trial")
@@ -240,8 +249,8 @@ def main() -> None:
     parser.add_argument(
         "--repeats",
         type=int,
-        default=2,
-        help="rounds of the validation and ceiling rows; each row's best counts",
+        default=4,
+        help="rounds of the validation and ceiling rows (ratios: the median over rounds)",
     )
     parser.add_argument("--sweep-repeats", type=int, default=2, help="rounds of the sweep rows")
     parser.add_argument("--no-write", action="store_true", help="print only")
@@ -270,7 +279,7 @@ def main() -> None:
         same_validation, same_sweep = True, True
         reference = sweep_reference = None
         rounds = {"sweep": args.sweep_repeats, "validation": args.repeats}
-        for repeat in range(max(rounds.values())):  # rows interleave: load hits them alike
+        for repeat in range(max(rounds.values())):
             jobs = [job for job, count in rounds.items() if repeat < count]
             if repeat < args.repeats:
                 seconds, _, reference_now = validate_once(onnx, fmu, n)
@@ -284,53 +293,61 @@ def main() -> None:
                 print(f"round {repeat + 1}: validation, one process: {seconds:.1f} s; "
                       f"stepping {2 * half} episodes alone {ceiling[1][-1]:.2f} s, {half} each in "
                       f"two processes at once {ceiling[2][-1]:.2f} s", flush=True)  # fmt: skip
-            for workers in (1, 2):
-                for backend in ("local", "ray"):
-                    for job in jobs:
-                        key = (job, backend, workers)
-                        starts.setdefault(key, []).append(
-                            start_backend(backend, workers, job, preload[job])
-                        )
-                        try:
-                            if job == "sweep":
-                                out = tmp / f"sweep-{backend}-{workers}-{repeat}"
-                                seconds, files = sweep_once(spec, out, backend, workers)
-                                sweep_reference = sweep_reference or files
-                                same_sweep &= files == sweep_reference
-                            else:
-                                seconds, cpu, summaries = validate_once(
-                                    onnx, fmu, n, backend=backend, workers=workers
-                                )
-                                same_validation &= summaries == reference
-                                parent_cpu.setdefault((backend, workers), []).append(cpu)
-                        finally:
-                            stop_backend(backend)
-                        times.setdefault(key, []).append(seconds)
-                        print(
-                            f"round {repeat + 1}: {job}, {backend}, {workers} worker(s): "
-                            f"{seconds:.1f} s (start {starts[key][-1]:.1f} s)",
-                            flush=True,
-                        )
-                    loads.append(load())
+            for job in jobs:
+                for workers, backend in row_order(repeat):
+                    key = (job, backend, workers)
+                    began, given = start_backend(backend, workers, job, preload[job])
+                    starts.setdefault(key, []).append(began)
+                    try:
+                        if job == "sweep":
+                            out = tmp / f"sweep-{backend}-{workers}-{repeat}"
+                            seconds, files = sweep_once(spec, out, given, workers)
+                            sweep_reference = sweep_reference or files
+                            same_sweep &= files == sweep_reference
+                        else:
+                            seconds, cpu, summaries = validate_once(
+                                onnx, fmu, n, backend=given, workers=workers
+                            )
+                            same_validation &= summaries == reference
+                            parent_cpu.setdefault((backend, workers), []).append(cpu)
+                    finally:
+                        stop_backend(given)
+                    times.setdefault(key, []).append(seconds)
+                    print(
+                        f"round {repeat + 1}: {job}, {backend}, {workers} worker(s): "
+                        f"{seconds:.1f} s (start {starts[key][-1]:.1f} s)",
+                        flush=True,
+                    )
+                loads.append(load())
         stop_forkserver()
-    rows = {k: min(v) for k, v in times.items()}  # best of the rounds
-    start = {k: min(v) for k, v in starts.items()}
+    rows = {k: median(v) for k, v in times.items()}
+    start = {k: median(v) for k, v in starts.items()}
     serial = rows[("validation", "one process", 1)]
-    alone, together = min(ceiling[1]), min(ceiling[2])
-    draw = min(drawing)
+    ceilings = [a / b for a, b in zip(ceiling[1], ceiling[2], strict=True)]
+    draw = median(drawing)
+    speedups = {(job, backend): paired(times, (job, backend, 1), (job, backend, 2))
+                for job in rounds for backend in ("local", "ray")}  # fmt: skip
+    overheads = {(job, w): [r - 1 for r in paired(times, (job, "ray", w), (job, "local", w))]
+                 for job in rounds for w in (1, 2)}  # fmt: skip
 
     def ratio(job: str, backend: str) -> float:
-        return rows[(job, backend, 1)] / rows[(job, backend, 2)]
-
-    def extra(job: str, workers: int) -> float:
-        return rows[(job, "ray", workers)] - rows[(job, "local", workers)]
+        return median(speedups[(job, backend)])
 
     def overhead(job: str, workers: int) -> float:
-        return rows[(job, "ray", workers)] / rows[(job, "local", workers)] - 1
+        return median(overheads[(job, workers)])
+
+    def extra(job: str, workers: int) -> float:
+        ray_rows, local_rows = times[(job, "ray", workers)], times[(job, "local", workers)]
+        return median(a - b for a, b in zip(ray_rows, local_rows, strict=True))
+
+    def per_round(values: list[float], percent: bool = False) -> str:
+        if percent:
+            return " / ".join(f"{100 * v:+.0f} %" for v in values)
+        return " / ".join(f"{v:.2f}×" for v in values)
 
     # what this process does itself in a validation: merging the chunks the workers measured
-    parent = " and ".join(f"{min(parent_cpu[(b, 1)]):.2f} / {min(parent_cpu[(b, 2)]):.2f} s {b}"
-                          for b in ("local", "ray"))  # fmt: skip
+    parent = " and ".join(f"{median(parent_cpu[(b, 1)]):.2f} / {median(parent_cpu[(b, 2)]):.2f} "
+                          f"s {b}" for b in ("local", "ray"))  # fmt: skip
     lines = [
         "## Execution backends: local pool vs Ray, 1 vs 2 workers "
         "(`python benchmarks/bench_distributed.py`)",
@@ -340,23 +357,29 @@ def main() -> None:
         f"Validation: {n} episodes (`random:{n}:5`, relative-mode committed policy as ONNX, "
         "disturbance on, figures off) with `validate(backend=..., workers=...)`, chunks of whole "
         "128-lane batches. Each backend row has a backend of its own, started just before it "
-        "and timed apart (start column): Ray = `ray.init` (`num_cpus` = workers, workers at "
-        "nice 0) and, for the validation, its task workers importing the command's preload, "
-        "for the sweep `ray.tune` imported meanwhile; local = a "
+        "and timed apart (start column): Ray = `RayBackend` as the command makes it (Ray "
+        "started with `num_cpus` = workers, its workers at nice 0, each importing the command's "
+        "preload as it starts; for the validation, until they have; for the sweep, `ray.tune` "
+        "imported here meanwhile), handed to the command; local = a "
         "fresh forkserver importing the command's preload (sweep: the training code with torch; "
         "validation: the validator's code) and forking one worker, what a fresh process's first "
         "local backend does. A row's time is the rest of what a user waits for: the workers "
-        "starting (forked, or Tune's trial processes), importing the rest, drawing the scenarios "
-        "of their chunks and opening their plants and onnxruntime session, Ray Tune starting, "
-        "the tasks, the results coming back, and the metrics. "
+        "starting (forked) and importing the rest (Ray's: finishing the preload), drawing the "
+        "scenarios of their chunks and opening their plants and onnxruntime session, Ray Tune "
+        "starting, the tasks, the results coming back, and the metrics. "
         f"Ceiling: the validation's stepping for {half} episodes in two independent processes at "
         f"once against one process stepping them twice ({2 * half} episodes), no backend, "
         "processes up and plants open before the clock. One run, side by side: "
-        f"{args.sweep_repeats} round(s) of the sweep rows, {args.repeats} of the others, "
-        "interleaved; the best of each row counts (other processes share the 2 cores at times; "
-        f"all times: {_all_times(times)}; ceiling {' / '.join(f'{s:.2f}' for s in ceiling[1])} "
-        f"alone, {' / '.join(f'{s:.2f}' for s in ceiling[2])} two at once). Load average "
-        f"(1/5/15 min) at the start and after each pair of rows: {', '.join(loads)}.",
+        f"{args.sweep_repeats} round(s) of the sweep rows, {args.repeats} of the others. In a "
+        "round a job's four rows run back to back, local and Ray at one worker count next to "
+        "each other, in the order 1 local, 1 Ray, 2 Ray, 2 local, reversed in every other "
+        "round; each ratio is taken within a round (the machine's speed changes by up to 2× "
+        "within minutes here, which would move a ratio of rows from different rounds by as "
+        "much) and the median over the rounds counts; the table's times are each row's median "
+        f"(all times, by round: {_all_times(times)}; ceiling "
+        f"{' / '.join(f'{s:.2f}' for s in ceiling[1])} alone, "
+        f"{' / '.join(f'{s:.2f}' for s in ceiling[2])} two at once). Load average "
+        f"(1/5/15 min) at the start and after each job's rows: {', '.join(loads)}.",
         "",
         "| job | backend | 1 worker s | 2 workers s | speed-up from 2 workers "
         "| backend start s (1 / 2 workers) |",
@@ -372,14 +395,19 @@ def main() -> None:
     lines += [
         f"| validation | one process (no backend) | {serial:.1f} | – | – | – |",
         f"| validation's stepping, {2 * half} episodes | 1 vs 2 independent processes (no "
-        f"backend): the machine's ceiling | {alone:.2f} | {together:.2f} | "
-        f"**{alone / together:.2f}×** | – |",
+        f"backend): the machine's ceiling | {median(ceiling[1]):.2f} | "
+        f"{median(ceiling[2]):.2f} | **{median(ceilings):.2f}×** | – |",
         "",
         f"Speed-up from 2 workers (target ≥ 1.8×): sweep {ratio('sweep', 'local'):.2f}× local, "
         f"{ratio('sweep', 'ray'):.2f}× Ray; validation {ratio('validation', 'local'):.2f}× local, "
-        f"{ratio('validation', 'ray'):.2f}× Ray; this machine's ceiling for the validation's "
-        f"work {alone / together:.2f}× (CPU seconds of the stepping: "
-        f"{min(ceiling_cpu[1]):.2f} alone, {min(ceiling_cpu[2]):.2f} in two processes). "
+        f"{ratio('validation', 'ray'):.2f}× Ray (by round: sweep "
+        f"{per_round(speedups[('sweep', 'local')])} local, "
+        f"{per_round(speedups[('sweep', 'ray')])} Ray; validation "
+        f"{per_round(speedups[('validation', 'local')])} local, "
+        f"{per_round(speedups[('validation', 'ray')])} Ray); this machine's ceiling for the "
+        f"validation's work {median(ceilings):.2f}× (by round {per_round(ceilings)}; CPU "
+        f"seconds of the stepping: {median(ceiling_cpu[1]):.2f} alone, "
+        f"{median(ceiling_cpu[2]):.2f} in two processes). "
         f"Drawing the {n} scenarios takes {draw:.2f} s in one process; each scenario has a "
         "stream of its own, so the workers draw those of their chunks and this process draws "
         "none: its CPU time in the validation rows (1 / 2 workers) is "
@@ -389,12 +417,17 @@ def main() -> None:
         f"Ray's overhead over the local pool (target ≤ 10 %, backend starts not included): "
         f"sweep {100 * overhead('sweep', 1):+.0f} % (1 worker), "
         f"{100 * overhead('sweep', 2):+.0f} % (2 workers); validation "
-        f"{100 * overhead('validation', 1):+.0f} % / {100 * overhead('validation', 2):+.0f} %; "
-        f"in seconds {extra('sweep', 1):+.1f} / {extra('sweep', 2):+.1f} and "
+        f"{100 * overhead('validation', 1):+.0f} % / {100 * overhead('validation', 2):+.0f} % "
+        f"(by round: sweep {per_round(overheads[('sweep', 1)], True)} and "
+        f"{per_round(overheads[('sweep', 2)], True)}, validation "
+        f"{per_round(overheads[('validation', 1)], True)} and "
+        f"{per_round(overheads[('validation', 2)], True)}); in seconds (median of the "
+        f"rounds) {extra('sweep', 1):+.1f} / {extra('sweep', 2):+.1f} and "
         f"{extra('validation', 1):+.1f} / {extra('validation', 2):+.1f}: about constant per "
-        "command (Ray Tune starts, and its trials run in processes of their own, which import "
-        "torch and cdrloa with their first trial; the local pool's workers fork from a "
-        "forkserver that has), so it shrinks as a share with longer jobs. "
+        "command (Ray Tune starts, and its first trials wait for Ray's prestarted workers to "
+        "finish importing Ray Tune, torch and cdrloa; the local pool's workers fork from a "
+        "forkserver that imported them before the row), so it shrinks as a share with longer "
+        "jobs. "
         f"Identical results: sweep trials' metrics.csv across backends and worker counts "
         f"{same_sweep}; validation summaries equal to the one-process run {same_validation}.",
     ]

@@ -68,7 +68,7 @@ def run_all(
 ) -> None:
     """Train (or reuse, or continue) every run on ``backend`` (``cdrloa.backend``: ``local``
     worker processes or ``ray`` tasks), ``workers`` at once."""
-    from .backend import make_backend
+    from .backend import using_backend
 
     jobs = [(e.config(s), out / "runs" / e.name / f"seed{s}") for e in exps for s in seeds]
     # longest first so the two workers finish together
@@ -81,7 +81,7 @@ def run_all(
 
     bar = tqdm(total=len(jobs), unit="run", desc="training")
     try:
-        with make_backend(backend, workers) as runner:
+        with using_backend(backend, workers) as runner:
             runner.map(train_or_reuse, [c for c, _ in jobs], [d.resolve() for _, d in jobs],
                        on_result=lambda i, r: bar.update(1))  # fmt: skip
     finally:

@@ -47,12 +47,15 @@ import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .atomic import atomic_open, remove_stale_temp_files, write_text_atomic
 from .config import ConfigError, TrainConfig, load_config, preset
+
+if TYPE_CHECKING:
+    from .backend import Backend
 
 SETTINGS = ("name", "base", "seeds", "search", "samples", "seed", "validation")
 SEARCHES = ("grid", "random")
@@ -437,13 +440,14 @@ def run_sweep(
     sweep: Sweep | str | Path,
     out: str | Path,
     *,
-    backend: str = "local",
+    backend: str | Backend = "local",
     workers: int | None = None,
     progress: bool = True,
     max_retries: int | None = None,
 ) -> SweepOutcome:
-    """Run every trial of ``sweep`` into ``out`` on ``backend`` and write the summary."""
-    from .backend import DEFAULT_MAX_RETRIES, make_backend
+    """Run every trial of ``sweep`` into ``out`` on ``backend`` (a name, or a ``Backend``,
+    which is used as it is and left open) and write the summary."""
+    from .backend import DEFAULT_MAX_RETRIES, using_backend
     from .fmu_builder import ensure_fmu
     from .train import check_same_run
 
@@ -461,7 +465,7 @@ def run_sweep(
     bar = _progress(len(trials), progress)
     on_result = _reporter(bar, trials)
     try:
-        with make_backend(backend, workers, max_retries=retries, tune=True) as runner:
+        with using_backend(backend, workers, max_retries=retries, tune=True) as runner:
             if runner.name == "ray":
                 results = runner.tune_map(
                     run_trial, trials, storage_path=out / "tune",

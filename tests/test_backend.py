@@ -16,7 +16,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdrloa.backend import BackendError, LocalBackend, WorkerDied, make_backend, worker_info
+from cdrloa.backend import (
+    BackendError,
+    LocalBackend,
+    WorkerDied,
+    make_backend,
+    using_backend,
+    worker_info,
+)
 from cdrloa.export import export
 from cdrloa.validate.command import (
     WORKER_PRELOAD,
@@ -95,6 +102,17 @@ def test_a_killed_local_worker_costs_only_its_task_which_runs_again(local, tmp_p
     killed = {int(Path(m).read_text()) for m in markers}
     assert len(killed) == 3 and killed <= set(local.pids[: started + 3])  # fresh ones, lazily
     assert local.map(_always_die, [0], return_exceptions=True)[0].__class__ is WorkerDied
+
+
+def test_a_backend_handed_to_a_command_is_left_open_and_one_it_made_is_closed():
+    with LocalBackend(1) as given:
+        with using_backend(given) as backend:
+            assert backend is given
+        assert given.map(abs, [-3]) == [3]  # still open: its maker closes it
+    with using_backend("local", 1) as made:
+        assert made.map(abs, [-2]) == [2]
+    with pytest.raises(RuntimeError):
+        made.map(abs, [-1])
 
 
 def test_unpicklable_work_and_bad_backends_are_refused():
@@ -183,6 +201,42 @@ def test_a_backend_for_tune_grids_imports_ray_tune_and_warms_no_task_worker(tmp_
                           cwd=tmp_path, timeout=300)  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip().splitlines()[-1] == "True [] [4]"
+
+
+TRIAL_PROBE = """
+import json, os, sys, tempfile, time
+from cdrloa.backend import make_backend
+
+def started(pid):  # seconds since boot at which process pid started
+    ticks = int(open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[19])
+    return ticks / os.sysconf("SC_CLK_TCK")
+
+def trial(i):
+    keys = ("OMP_NUM_THREADS", "CDRLOA_TORCH_THREADS", "PL_DISABLE_FORK")
+    return {"loaded": all(m in sys.modules for m in ("torch", "cdrloa.train", "ray.tune")),
+            "env": [os.environ.get(k) for k in keys], "started": started(os.getpid())}
+
+if __name__ == "__main__":
+    with make_backend("ray", 2, tune=True) as backend:
+        called = time.clock_gettime(time.CLOCK_BOOTTIME)
+        results = backend.tune_map(trial, [0, 1], storage_path=tempfile.mkdtemp())
+    print(json.dumps([dict(r, before=r["started"] < called) for r in results]))
+"""
+
+
+@pytest.mark.slow
+def test_tune_trials_run_in_workers_ray_started_with_the_training_code_imported(tmp_path):
+    """A Ray the backend starts: its workers start with the command's code imported and the
+    thread environment, and Ray Tune's trials run in those prestarted workers rather than in
+    processes started on demand (which import torch with their first trial: ~4 s, measured)."""
+    script = tmp_path / "probe.py"  # a file: Tune pickles the trial function by reference
+    script.write_text(TRIAL_PROBE)
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          cwd=tmp_path, timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    for trial in json.loads(done.stdout.strip().splitlines()[-1]):
+        assert trial["loaded"] and trial["env"] == ["1", "1", "1"]
+        assert trial["before"], "a trial ran in a worker started after tune_map was called"
 
 
 def _meet(item: tuple[str, int]) -> int:

@@ -27,9 +27,11 @@ from __future__ import annotations
 import atexit
 import os
 import sys
+import threading
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future
+from contextlib import contextmanager
 from typing import Any
 
 BACKENDS = ("local", "ray")
@@ -54,6 +56,26 @@ class BackendError(ValueError):
 
 class WorkerDied(RuntimeError):
     """A task's worker process died (signal, out of memory) on every one of its attempts."""
+
+
+_ENV_LOCK = threading.Lock()
+
+
+@contextmanager
+def environment(values: dict[str, str]) -> Iterator[None]:
+    """``values`` in this process's environment for the block, then as they were: for starting
+    processes that copy it (a spawned worker, a locally started Ray's raylet and its workers)."""
+    with _ENV_LOCK:
+        saved = {k: os.environ.get(k) for k in values}
+        os.environ.update(values)
+        try:
+            yield
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
 
 
 def worker_setup() -> None:
@@ -226,6 +248,19 @@ def make_backend(
     raise BackendError(f"--backend {name!r} must be one of {', '.join(BACKENDS)}")
 
 
+@contextmanager
+def using_backend(name: str | Backend = "local", workers: int | None = None,
+                  **options: Any) -> Iterator[Backend]:  # fmt: skip
+    """``make_backend(name, workers, **options)`` for a ``with`` block, closed at its end,
+    unless ``name`` is a ``Backend``: whoever made that one closes it."""
+    backend = make_backend(name, workers, **options)
+    try:
+        yield backend
+    finally:
+        if backend is not name:
+            backend.close()
+
+
 def check_preload(preload: Sequence[str] | None) -> tuple[str, ...]:
     """``preload`` as a tuple of module names (default ``TRAINING_PRELOAD``)."""
     if preload is None:
@@ -261,6 +296,7 @@ __all__ = [
     "at_worker_exit",
     "default_workers",
     "make_backend",
+    "using_backend",
     "worker_info",
     "worker_setup",
 ]

@@ -54,11 +54,11 @@ from . import (
     WorkerDied,
     check_preload,
     default_workers,
+    environment,
 )
 from . import run_worker_exit as _run_worker_exit
 from . import worker_setup as _worker_setup
 
-_ENV_LOCK = threading.Lock()
 _LIVE: weakref.WeakSet = weakref.WeakSet()  # backends to stop at interpreter exit
 
 
@@ -127,17 +127,8 @@ class _Worker:
         self.process = ctx.Process(
             target=_worker_main, args=(child,), name=f"cdrloa-worker-{number}", daemon=False
         )
-        with _ENV_LOCK:  # spawn copies this process's environment: set it just for the start
-            saved = {k: os.environ.get(k) for k in THREAD_ENV}
-            os.environ.update(THREAD_ENV)
-            try:
-                self.process.start()
-            finally:
-                for k, v in saved.items():
-                    if v is None:
-                        os.environ.pop(k, None)
-                    else:
-                        os.environ[k] = v
+        with environment(THREAD_ENV):  # spawn copies this process's environment
+            self.process.start()
         child.close()
         self.conn = parent
         self.task: _Task | None = None

@@ -32,10 +32,15 @@ from . import (
     BackendError,
     WorkerDied,
     check_workers,
+    environment,
     worker_setup,
 )
 
 INSTALL_HINT = "--backend ray needs Ray: pip install 'cdrloa[distributed]' (ray[tune])"
+# what a Ray Tune trial's process imports besides the command's preload (the trainable's module)
+TUNE_PRELOAD = ("ray.tune", "cdrloa.backend.ray_backend")
+# the runtime environment Ray Tune gives every trial actor: PyTorch Lightning's fork switch
+TUNE_ACTOR_ENV = {"PL_DISABLE_FORK": "1"}
 
 
 def import_ray():
@@ -58,6 +63,32 @@ def import_ray():
     except ImportError as exc:
         raise BackendError(f"{INSTALL_HINT} ({exc})") from None
     return ray
+
+
+def _job_env() -> dict:
+    """The runtime environment of this job's workers on a Ray not started here."""
+    return {"env_vars": dict(THREAD_ENV)}
+
+
+def _tune_actor_defaults() -> dict:
+    """Ray Tune's defaults for its trial actors' environment (a dict it copies for each)."""
+    from ray.tune.execution import class_cache
+
+    defaults = getattr(class_cache, "DEFAULT_ENV_VARS", None)
+    return defaults if isinstance(defaults, dict) else {}
+
+
+def _trial_actors_without_runtime_env() -> dict:
+    """Ray Tune gives each trial actor ``TUNE_ACTOR_ENV`` as its runtime environment, so no
+    trial would run in a prestarted worker (see ``RayBackend._init``); a Ray started here has it
+    in every worker's environment instead, and this process's Tune stops adding it until the
+    backend closes. Anything else Tune adds (AWS or Ray Train variables set here) is left:
+    those trials start workers of their own, as before. What was taken out."""
+    defaults = _tune_actor_defaults()
+    removed = {k: v for k, v in TUNE_ACTOR_ENV.items() if defaults.get(k) == v}
+    for key in removed:
+        del defaults[key]
+    return removed
 
 
 def _run(fn: Callable, args: tuple, kwargs: dict) -> Any:
@@ -117,39 +148,27 @@ class RayBackend(Backend):
     ):
         """``preload``: modules each worker imports before ``__init__`` returns (one warm-up
         task per CPU), so that a command's first tasks do not wait for them: the local
-        pool's forkserver does the same before it forks. ``tune``: this backend runs Ray Tune
-        grids (``tune_map``): ``ray.tune`` (~1.6 s to import) is imported in a thread while
-        Ray starts, and no task worker is warmed (Tune's trials run in processes of its own)."""
+        pool's forkserver does the same before it forks. A Ray started here has its workers
+        import them as they start (see ``_init``). ``tune``: this backend runs Ray Tune grids
+        (``tune_map``): ``ray.tune`` (~1.6 s to import) is imported in a thread while Ray
+        starts, and no warm-up task runs (Ray never gives a trial actor a worker that ran a
+        task): the workers a Ray started here prestarts import ``preload`` and
+        ``TUNE_PRELOAD`` as they start, and the trials run in them."""
         check_workers(workers)
         check_workers(num_cpus, "num_cpus")
         self.ray = ray = import_ray()
         importer = ThreadPoolExecutor(1, thread_name_prefix="import-ray.tune") if tune else None
         tune_import = importer.submit(importlib.import_module, "ray.tune") if tune else None
-        if tune:
-            preload = ()
+        modules = (*preload, *TUNE_PRELOAD) if tune else tuple(preload)
         self.workers, self.max_retries = workers, max_retries
-        self._started = False
+        self._started = self._local = False
+        self._tune_defaults: dict = {}  # taken out of Tune's trial environment, put back at close
         options: dict[str, Any] = dict(num_cpus=1, max_retries=max_retries, retry_exceptions=False)
         if not ray.is_initialized():
-            kwargs: dict[str, Any] = dict(
-                runtime_env={"env_vars": dict(THREAD_ENV)},  # every worker of this job
-                include_dashboard=False,
-                configure_logging=True,
-                logging_level="warning",
-            )
-            if not os.environ.get("RAY_ADDRESS"):
-                kwargs["num_cpus"] = num_cpus or workers
-            try:
-                ray.init(**kwargs)
-            except (ValueError, RuntimeError) as exc:
-                # a cluster found on this machine does not take num_cpus: connect to it as it is
-                if "num_cpus" not in kwargs or "existing cluster" not in str(exc):
-                    raise
-                kwargs.pop("num_cpus")
-                ray.init(**kwargs)
+            self._local = self._init(num_cpus or workers, modules, tune)
             self._started = True
         else:  # someone else's Ray: the thread environment on each task instead
-            options["runtime_env"] = {"env_vars": dict(THREAD_ENV)}
+            options["runtime_env"] = _job_env()
         self._remote = ray.remote(_run).options(**options)
         self._closed = False
         if tune_import is not None:
@@ -158,6 +177,10 @@ class RayBackend(Backend):
             except Exception:  # noqa: BLE001 - e.g. an import deadlock with this thread: again
                 importlib.import_module("ray.tune")  # here, where a real ImportError raises
             importer.shutdown()
+            if self._local:
+                self._tune_defaults = _trial_actors_without_runtime_env()
+        if tune:  # Tune's trial actors never run in a worker that ran a task
+            preload = ()
         self.warmed: list[int] = []  # pids of the workers that imported the preload
         if preload:
             warm = [self._remote.remote(_import, (tuple(preload),), {})
@@ -167,6 +190,39 @@ class RayBackend(Backend):
             except Exception as exc:  # a module that does not import: its own error
                 self.close()
                 raise self._unwrap(exc) from None
+
+    def _init(self, cpus: int | None, modules: tuple[str, ...], tune: bool) -> bool:
+        """Starts a Ray on this machine, or connects to the cluster of ``RAY_ADDRESS`` or one
+        found running here; True for a Ray started here.
+
+        A Ray started here takes the thread environment from this process's environment (its
+        raylet starts with a copy, every worker inherits it) rather than from a runtime
+        environment, and each of its workers imports ``modules`` as it starts, before it takes
+        work: Ray prestarts a worker per CPU when it starts, and gives those only to tasks and
+        actors without a runtime environment of their own. So the command's tasks, or Ray
+        Tune's trial actors, run in processes that started and imported the command's code
+        while this process was still starting. Measured with 8 trivial trials on 2 workers:
+        the first trials began 2.7-3.4 s after ``tune_map`` was called, in prestarted workers
+        that had just finished importing; in workers Ray started on demand they began after
+        2.1-2.4 s and then spent 1.8-2.4 s importing torch and cdrloa. A cluster is not
+        started here: the thread environment goes with the job (``runtime_env``), and its
+        nodes import what they are told when they start (``RAY_preload_python_modules``)."""
+        ray = self.ray
+        kwargs: dict[str, Any] = dict(include_dashboard=False, configure_logging=True,
+                                      logging_level="warning")  # fmt: skip
+        if not os.environ.get("RAY_ADDRESS"):
+            here = {**THREAD_ENV, **(TUNE_ACTOR_ENV if tune else {})}
+            try:
+                with environment(here):
+                    ray.init(num_cpus=cpus, **kwargs,
+                             _system_config={"preload_python_modules": list(modules)})  # fmt: skip
+                return True
+            except (ValueError, RuntimeError) as exc:
+                # a cluster found on this machine takes neither: connect to it as it is
+                if "existing cluster" not in str(exc):
+                    raise
+        ray.init(runtime_env=_job_env(), **kwargs)
+        return False
 
     @property
     def cluster_cpus(self) -> int:
@@ -389,4 +445,7 @@ class RayBackend(Backend):
     def close(self) -> None:
         if not self._closed and self._started:
             self.ray.shutdown()
+        if self._tune_defaults:
+            _tune_actor_defaults().update(self._tune_defaults)
+            self._tune_defaults = {}
         self._closed = True
