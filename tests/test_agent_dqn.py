@@ -95,7 +95,10 @@ def run(agent: DQN, env: gym.Env, episodes: int, also=None) -> list[EpisodeStats
 
 
 def assert_same_training_state(a: DQN, b: DQN):
-    for net in ("q_net", "target_net"):
+    assert (a.average_net is None) == (b.average_net is None)
+    for net in ("q_net", "target_net", "average_net"):
+        if getattr(a, net) is None:
+            continue
         sa, sb = getattr(a, net).state_dict(), getattr(b, net).state_dict()
         assert sa.keys() == sb.keys()
         for k in sa:
@@ -230,14 +233,15 @@ def test_same_seed_identical_different_seed_differs():
 
 
 @pytest.mark.parametrize(
-    "target_update, prioritized, lr_end",
-    [("hard", False, None), ("polyak", False, None), ("polyak", True, None),
-     ("polyak", False, 1e-5)],
+    "target_update, prioritized, lr_end, average",
+    [("hard", False, None, None), ("polyak", False, None, None), ("polyak", True, None, None),
+     ("polyak", False, 1e-5, None), ("hard", False, None, 0.02)],
 )  # fmt: skip
-def test_checkpoint_resume_equals_straight_run(tmp_path, target_update, prioritized, lr_end):
+def test_checkpoint_resume_equals_straight_run(tmp_path, target_update, prioritized, lr_end,
+                                               average):  # fmt: skip
     env = ChainEnv()
     cfg = small_config(target_update=target_update, tau=0.05, prioritized_replay=prioritized,
-                       lr_end=lr_end, lr_decay_steps=200)  # fmt: skip
+                       lr_end=lr_end, lr_decay_steps=200, policy_average=average)  # fmt: skip
     n = 6
 
     # Straight run; a callback checkpoints after episode n/2 the way a trainer would.
@@ -285,6 +289,43 @@ def test_learning_rate_falls_linearly_to_lr_end_and_stays():
     assert decaying.optimizer.lr == pytest.approx(
         1e-3 + (decaying.num_timesteps / 400) * (1e-4 - 1e-3), rel=1e-12
     )
+
+
+def test_the_averaged_policy_is_the_moving_average_of_the_online_weights(tmp_path):
+    """With ``policy_average = a`` the policy (``predict``, ``save``) is theta_bar <- (1 - a)
+    theta_bar + a theta after every update, while exploration acts with the online network;
+    the saved policy and its reload act as the average, and a checkpoint keeps both."""
+    env = ChainEnv()
+    a = 0.05
+    agent = DQN.from_env(env, small_config(policy_average=a))
+    flat = lambda net: torch.cat([p.detach().flatten() for p in net.parameters()])  # noqa: E731
+    expected = flat(agent.q_net).clone()
+    original_step = agent._train_step
+
+    def step():  # the closed form, one update at a time
+        loss = original_step()
+        expected.mul_(1 - a).add_(a * flat(agent.q_net))
+        return loss
+
+    agent._train_step = step
+    run(agent, env, 4)
+    assert agent.num_updates > 50
+    torch.testing.assert_close(flat(agent.average_net), expected, rtol=1e-5, atol=1e-6)
+    assert not torch.equal(flat(agent.average_net), flat(agent.q_net))
+    obs = np.stack([env.reset(seed=i)[0] for i in range(8)]).astype(np.float32)
+    obs += np.random.default_rng(0).normal(size=obs.shape).astype(np.float32)
+    with torch.inference_mode():
+        average_q = agent.average_net(torch.from_numpy(obs))
+        online_q = agent.q_net(torch.from_numpy(obs))
+    np.testing.assert_array_equal(agent.predict(obs), average_q.argmax(1).numpy())
+    assert agent._greedy(obs[0]) == int(online_q[0].argmax())
+    loaded = DQN.load(agent.save(tmp_path / "policy.pt"))
+    with torch.inference_mode():
+        torch.testing.assert_close(loaded.policy_net(torch.from_numpy(obs)), average_q)
+    resumed = DQN.load_checkpoint(agent.save_checkpoint(tmp_path / "ckpt.pt"))
+    assert_same_training_state(resumed, agent)
+    with pytest.raises(ValueError, match="DQNConfig.policy_average "):
+        small_config(policy_average=0.0)
 
 
 @pytest.mark.parametrize("bad", [dict(lr_end=0.0), dict(lr_end=-1e-4), dict(lr_end=math.inf),

@@ -167,9 +167,10 @@ def test_same_run_check_names_nested_keys_and_survives_awkward_values(tmp_path):
 
 
 def test_a_run_written_before_prioritised_replay_existed_is_the_same_run_without_it(tmp_path):
-    """The committed runs' config.toml files lack the prioritised-replay and learning-rate
-    schedule keys: they ran with uniform replay and a constant step size, the defaults, so they
-    match them; asking for prioritised replay or a schedule does not."""
+    """The committed runs' config.toml files lack the prioritised-replay, learning-rate
+    schedule and policy-averaging keys: they ran with uniform replay, a constant step size and
+    the online network as the policy, the defaults, so they match them; asking for any of
+    those does not."""
     saved = REPO / "results" / "generalisation" / "generalise" / "seed0" / "config.toml"
     assert "prioritized_replay" not in saved.read_text()
     assert "lr_decay_steps" not in saved.read_text()
@@ -182,3 +183,6 @@ def test_a_run_written_before_prioritised_replay_existed_is_the_same_run_without
     scheduled = config.replace(agent={**config.agent, "lr_end": 5e-5})
     with pytest.raises(ValueError, match=r"agent\.lr_end: '<not set>' there, 5e-05"):
         check_same_run(tmp_path, scheduled, "test")
+    averaged = config.replace(agent={**config.agent, "policy_average": 5e-4})
+    with pytest.raises(ValueError, match=r"agent\.policy_average: '<not set>' there, 0\.0005"):
+        check_same_run(tmp_path, averaged, "test")

@@ -65,6 +65,11 @@ class DQNConfig:
     conv_channels: tuple[int, ...] = (32, 64)
     kernel_sizes: tuple[int, ...] = (2, 2)
     hidden: int = 128
+    # the policy that is evaluated, kept and saved: an exponential moving average of the online
+    # network's weights, theta_bar <- (1 - a) theta_bar + a theta after every update (a =
+    # policy_average; ~1 / a updates of memory), while exploration acts with the online network;
+    # None: the online network itself (the default and the paper's)
+    policy_average: float | None = None
     seed: int = 0
     torch_deterministic: bool = True
 
@@ -109,6 +114,9 @@ class DQNConfig:
             "priority_beta": lambda: 0.0 <= self.priority_beta <= 1.0,
             "priority_beta_steps": lambda: self.priority_beta_steps >= 1,
             "hidden": lambda: self.hidden >= 1,
+            "policy_average": lambda: (
+                self.policy_average is None or (0.0 < self.policy_average <= 1.0)
+            ),
         }
         for name, check in checks.items():
             try:

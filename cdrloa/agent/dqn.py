@@ -16,6 +16,7 @@ replay sampling use their own numpy Generators, and episode ``e`` starts with
 
 from __future__ import annotations
 
+import copy
 import math
 import random
 from collections.abc import Callable
@@ -150,9 +151,15 @@ class DQN:
             )
         self.target_net.load_state_dict(self.q_net.state_dict())  # theta- = theta (line 5)
         self.target_net.requires_grad_(False)
+        # the policy: the online network, or the moving average of its weights
+        self.average_net = None
+        if cfg.policy_average is not None:
+            self.average_net = copy.deepcopy(self.q_net).requires_grad_(False)
+        self.policy_net = self.average_net if self.average_net is not None else self.q_net
         # One flat tensor per network: Adam, clipping and target updates are single ops.
         self._online = FlatParameters(self.q_net)
         self._target = FlatParameters(self.target_net)
+        self._average = FlatParameters(self.average_net) if self.average_net is not None else None
         self.optimizer = FlatAdam(self._online.flat, lr=cfg.lr)
         replay = dict(n_step=cfg.n_step, gamma=cfg.gamma, seed=cfg.seed)
         self.replay = (
@@ -247,7 +254,7 @@ class DQN:
             )
         batch = obs[None] if single else obs
         with torch.inference_mode():
-            actions = self.q_net(torch.from_numpy(batch)).argmax(dim=1).numpy()
+            actions = self.policy_net(torch.from_numpy(batch)).argmax(dim=1).numpy()
         if not deterministic:
             explore = self.predict_rng.random(len(actions)) < self.config.eps_end
             random_actions = self.predict_rng.integers(self.n_actions, size=len(actions))
@@ -310,6 +317,8 @@ class DQN:
                 self._target.copy_from(self._online)
         else:
             self._target.lerp_towards(self._online, cfg.tau)
+        if self._average is not None:
+            self._average.lerp_towards(self._online, cfg.policy_average)
         return loss.item()
 
     def learn(
@@ -396,7 +405,9 @@ class DQN:
             "obs_high": torch.from_numpy(np.array(space.high, dtype=np.float32)),
             "n_actions": self.n_actions,
             "action_start": self._action_start,
-            "q_net": self.q_net.state_dict(),  # incl. the obs_scale / obs_offset buffers
+            # the policy (the averaged network if there is one), incl. the obs_scale /
+            # obs_offset buffers
+            "q_net": self.policy_net.state_dict(),
         }
 
     @classmethod
@@ -406,8 +417,9 @@ class DQN:
         )
         action_space = gym.spaces.Discrete(state["n_actions"], start=state["action_start"])
         agent = cls(obs_space, action_space, DQNConfig.from_dict(state["config"]))
-        agent.q_net.load_state_dict(state["q_net"])
-        agent.target_net.load_state_dict(state["q_net"])
+        for net in (agent.q_net, agent.target_net, agent.average_net):
+            if net is not None:
+                net.load_state_dict(state["q_net"])
         return agent
 
     def save(self, path: str | Path) -> Path:
@@ -449,6 +461,8 @@ class DQN:
             **self._policy_state(),
             "target_net": self.target_net.state_dict(),
             "optimizer": self.optimizer.state_dict(),
+            # the network that learns, when the policy ("q_net") is its average
+            **({"online_net": self.q_net.state_dict()} if self.average_net is not None else {}),
             "replay": replay,
             "rng": {
                 "explore": self.rng.bit_generator.state,
@@ -492,6 +506,10 @@ class DQN:
             )
         with _state_errors(path, "checkpoint"):
             agent = cls._from_policy_state(state)
+            if agent.average_net is not None:
+                if "online_net" not in state:
+                    raise KeyError("online_net (the network whose weights the policy averages)")
+                agent.q_net.load_state_dict(state["online_net"])
             agent.target_net.load_state_dict(state["target_net"])
             agent.optimizer.load_state_dict(state["optimizer"])
             replay = dict(state["replay"])

@@ -52,9 +52,9 @@ def export(
         raise ExportError(f"--out {out} exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
     metadata = metadata_for(run)
-    onnx_path = export_onnx(run.agent.q_net, metadata, out / "policy.onnx")
+    onnx_path = export_onnx(run.agent.policy_net, metadata, out / "policy.onnx")
     result = ExportResult(out, onnx_path, metadata)
-    result.self_check_max_rel = _self_check(run.agent.q_net, onnx_path, metadata)
+    result.self_check_max_rel = _self_check(run.agent.policy_net, onnx_path, metadata)
     if fmu_versions and not c_code:
         raise ExportError("the controller FMU is built from the generated C: keep c_code on")
     if c_code:
