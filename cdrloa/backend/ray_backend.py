@@ -212,10 +212,12 @@ class RayBackend(Backend):
                                       logging_level="warning")  # fmt: skip
         if not os.environ.get("RAY_ADDRESS"):
             here = {**THREAD_ENV, **(TUNE_ACTOR_ENV if tune else {})}
+            # a _system_config, even one naming no module, is refused by a cluster found on this
+            # machine (as num_cpus is): so this start never joins one without the runtime_env
+            preload = {"preload_python_modules": list(modules)}
             try:
                 with environment(here):
-                    ray.init(num_cpus=cpus, **kwargs,
-                             _system_config={"preload_python_modules": list(modules)})  # fmt: skip
+                    ray.init(num_cpus=cpus, _system_config=preload, **kwargs)
                 return True
             except (ValueError, RuntimeError) as exc:
                 # a cluster found on this machine takes neither: connect to it as it is
