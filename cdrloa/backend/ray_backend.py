@@ -179,11 +179,11 @@ class RayBackend(Backend):
             importer.shutdown()
             if self._local:
                 self._tune_defaults = _trial_actors_without_runtime_env()
-        if tune:  # Tune's trial actors never run in a worker that ran a task
-            preload = ()
+        # no warm-up task for Tune: its trial actors never run in a worker that ran a task
+        warm_up = () if tune else tuple(preload)
         self.warmed: list[int] = []  # pids of the workers that imported the preload
-        if preload:
-            warm = [self._remote.remote(_import, (tuple(preload),), {})
+        if warm_up:
+            warm = [self._remote.remote(_import, (warm_up,), {})
                     for _ in range(self.workers or self.cluster_cpus)]  # fmt: skip
             try:
                 self.warmed = sorted(set(ray.get(warm)))

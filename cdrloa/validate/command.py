@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import fmu_builder
-from ..backend import Backend, at_worker_exit, make_backend
+from ..backend import Backend, at_worker_exit, using_backend
 from ..policy_metadata import PolicyMetadata, PolicyMetadataError
 from .closed_loop import DEFAULT_STEPS, Conditions, PolicyLoop, perturbed_start
 from .policies import onnx_policy, torch_policy
@@ -109,8 +109,7 @@ def validate(
         # its own chunks; a file or the paper scenario is read now
         scenario_list = parse_scenarios(scenarios, lazy=True)
         return _validate_on_backend(
-            make_backend(backend or "local", workers, preload=WORKER_PRELOAD),
-            backend_owned=not isinstance(backend, Backend), policy=policy,
+            backend or "local", workers, policy=policy,
             controller_fmu=controller_fmu, run=run, plant_fmu=plant_fmu, scenarios=scenarios,
             scenario_list=scenario_list, base=base, families=families, order=order,
             thresholds=thresholds, report=report, figures=figures, batch_size=batch_size,
@@ -385,14 +384,14 @@ def chunk_size(total: int, parallel: int, batch_size: int, requested: int | None
 
 
 def _validate_on_backend(
-    backend: Backend, *, backend_owned: bool, policy, controller_fmu, run, plant_fmu: Path,
+    backend: str | Backend, workers: int | None, *, policy, controller_fmu, run, plant_fmu: Path,
     scenarios: str, scenario_list: Sequence, base: Conditions, families: Sequence[str],
     order: str, thresholds: Thresholds, report, figures: bool, batch_size: int, steps: int,
     progress: bool, chunk_episodes: int | None,
 ) -> ValidationOutcome:  # fmt: skip
     """The workers start and open their loops (``open_loop``, one task each); then the chunks
     run on them, each worker drawing the scenarios of its chunks of a ``DrawnSet``."""
-    try:
+    with using_backend(backend, workers, preload=WORKER_PRELOAD) as backend:
         started = time.perf_counter()
         if controller_fmu is not None:  # metadata and checks here; the loops in the workers
             from ..policy_metadata import read_controller_metadata
@@ -438,9 +437,6 @@ def _validate_on_backend(
             )  # fmt: skip
         finally:
             bar.close()
-    finally:
-        if backend_owned:
-            backend.close()
     traces: list[list] = [[] for _ in runs]
     episodes: list[list] = [[] for _ in runs]
     drawn: list[list] = [[] for _ in runs]  # the scenarios of each DrawnSet run, as drawn
