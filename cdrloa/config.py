@@ -113,6 +113,11 @@ class TrainConfig:
                 f"curriculum_episodes = {c} grows random layouts; it needs env.scenario = "
                 f"'random', not {self.env.get('scenario', 'paper')!r}"
             )
+        if self.agent.get("mirror_augment") and self.env.get("obs_mode", "paper") != "relative":
+            raise ConfigError(
+                "agent.mirror_augment = true mirrors relative observations; it needs "
+                f"env.obs_mode = 'relative', not {self.env.get('obs_mode', 'paper')!r}"
+            )
         x = self.extra_episodes
         if isinstance(x, bool) or not isinstance(x, int) or x < 0:
             raise ConfigError(f"extra_episodes = {x!r} must be an integer >= 0")

@@ -109,6 +109,9 @@ class VesselAvoidEnv(gym.Env):
         self.action_space = spaces.Discrete(len(ACTIONS))
         # typical magnitude of each feature, for normalisation inside the Q-network
         self.observation_scale = scale
+        # the port-starboard reflection of an observation, for mirror augmentation (relative
+        # observations only: the paper's absolute pose has no such symmetry)
+        self.observation_mirror = config.mirror() if config.obs_mode == "relative" else None
 
         self.plant = Plant(
             fmu_path, step_size=self.control_interval,

@@ -34,6 +34,7 @@ from functools import cached_property
 import numpy as np
 
 from . import geometry
+from .mirror import ObservationMirror
 
 # (thrust change sign, rudder sign) per action: 0 = more thrust + port (counter-clockwise)
 # rudder, 1 = more thrust + starboard rudder, 2 = less thrust + port, 3 = less thrust + starboard
@@ -123,6 +124,25 @@ class ObservationConfig:
     @property
     def n_features(self) -> int:
         return len(self.features)
+
+    def mirror(self) -> ObservationMirror:
+        """The port-starboard reflection of a relative frame and of the actions: the goal
+        bearing, sway, yaw rate and rudder change sign, beam k (at angle a_k) swaps with the beam
+        at -a_k, and each action with the one of the opposite rudder. Paper mode has none: its
+        absolute x, y, psi are not reflected with the vessel."""
+        if self.obs_mode != "relative":
+            raise ValueError(
+                f"obs_mode = {self.obs_mode!r} has no mirror symmetry (the absolute pose does not "
+                "reflect with the vessel); mirror augmentation needs obs_mode = 'relative'"
+            )
+        flipped = {"goal_bearing_sin", "v", "r", "tau_r_prev"}
+        index = {name: j for j, name in enumerate(self.features)}
+        k = self.n_beams
+        order = [index[f"sonar_{(k - int(name[6:])) % k}"] if name.startswith("sonar_") else j
+                 for j, name in enumerate(self.features)]  # fmt: skip
+        signs = [-1.0 if name in flipped else 1.0 for name in self.features]
+        actions = [ACTIONS.index((thrust, -rudder)) for thrust, rudder in ACTIONS]
+        return ObservationMirror(tuple(order), tuple(signs), tuple(actions))
 
     def feature_bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per feature (low, high, typical scale), float32: the observation space's bounds and

@@ -306,7 +306,8 @@ class ClosedLoop:
     thresholds on the nominal run), ``.info`` and ``.results`` (the nominal run first, then one
     per robustness family; ``results[0].summary["success"]["rate"]``, ``["ci95"]``,
     ``results[0].episodes``). ``scenarios``: ``paper``, ``random:N[:SEED]``,
-    ``certified:N[:SEED]``, a scenario file or a directory of them. ``families``: a sequence, a
+    ``certified:N[:SEED]``, a scenario file or a directory of them, each optionally after
+    ``mirrored:``. ``families``: a sequence, a
     comma list or ``"all"``. Other keywords (``seed``, ``steps``, ``order``, ``batch_size``,
     ``report``, ``figures``, ``progress``) go to
     ``validate``.

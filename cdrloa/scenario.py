@@ -144,6 +144,24 @@ class Scenario:
         """Obstacles as a read-only ``(N, 3)`` float array of ``x, y, radius`` (built once)."""
         return self._obstacle_array
 
+    def mirrored(self) -> Scenario:
+        """This scenario reflected in the start's centre line (through the start, along its
+        heading): what lay to port lies to starboard, the start stays. A port-starboard
+        symmetric vessel lives through the mirror image of each of its episodes here, so a
+        policy's success on both says whether it favours one side (``mirrored:`` in
+        ``cdrloa validate --scenarios``)."""
+        x0, y0, psi = self.start
+        c, s = math.cos(2.0 * psi), math.sin(2.0 * psi)
+
+        def reflect(x: float, y: float) -> tuple[float, float]:
+            dx, dy = x - x0, y - y0
+            return x0 + c * dx + s * dy, y0 + s * dx - c * dy
+
+        return dataclasses.replace(
+            self, name=f"{self.name}-mirrored", goal=reflect(*self.goal),
+            obstacles=tuple((*reflect(o.x, o.y), o.radius) for o in self.obstacles),
+        )  # fmt: skip
+
     def to_dict(self) -> dict:
         """The file schema as plain dicts, lists and floats (JSON- and TOML-serialisable)."""
         x, y, psi = self.start

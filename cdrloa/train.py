@@ -158,7 +158,7 @@ BUDGET_KEYS = ("episodes", "extra_episodes", "selection_target")
 # Settings added after runs were written: a saved config without one ran as this value.
 ADDED_SETTINGS = {f"agent.{name}": getattr(DQNConfig(), name) for name in (
     "prioritized_replay", "priority_alpha", "priority_beta", "priority_beta_steps",
-    "lr_end", "lr_decay_steps", "policy_average")}  # fmt: skip
+    "lr_end", "lr_decay_steps", "policy_average", "mirror_augment")}  # fmt: skip
 
 
 def check_same_run(run_dir: Path, config: TrainConfig, context: str, hint: str = "") -> None:

@@ -11,6 +11,7 @@ import torch
 
 import cdrloa.agent.runtime as runtime
 from cdrloa.agent import DQN, DQNConfig, EpisodeStats, configure_torch_threads
+from cdrloa.mirror import ObservationMirror
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -232,16 +233,26 @@ def test_same_seed_identical_different_seed_differs():
     assert not torch.equal(a.q_net.trunk[0].weight, c.q_net.trunk[0].weight)
 
 
+# A made-up reflection of ChainEnv's frames and actions: not a symmetry of its dynamics, but
+# an involution of the right sizes, which is all that resuming and refusing need.
+CHAIN_MIRROR = ObservationMirror((0, 1, 2, 3, 4, 5, 6, 7, 8), (1, -1, 1, 1, 1, 1, 1, 1, -1),
+                                 (1, 0, 3, 2))  # fmt: skip
+
+
 @pytest.mark.parametrize(
-    "target_update, prioritized, lr_end, average",
-    [("hard", False, None, None), ("polyak", False, None, None), ("polyak", True, None, None),
-     ("polyak", False, 1e-5, None), ("hard", False, None, 0.02)],
+    "target_update, prioritized, lr_end, average, mirror",
+    [("hard", False, None, None, False), ("polyak", False, None, None, False),
+     ("polyak", True, None, None, False), ("polyak", False, 1e-5, None, False),
+     ("hard", False, None, 0.02, False), ("polyak", True, None, None, True)],
 )  # fmt: skip
 def test_checkpoint_resume_equals_straight_run(tmp_path, target_update, prioritized, lr_end,
-                                               average):  # fmt: skip
+                                               average, mirror):  # fmt: skip
     env = ChainEnv()
+    if mirror:
+        env.observation_mirror = CHAIN_MIRROR
     cfg = small_config(target_update=target_update, tau=0.05, prioritized_replay=prioritized,
-                       lr_end=lr_end, lr_decay_steps=200, policy_average=average)  # fmt: skip
+                       lr_end=lr_end, lr_decay_steps=200, policy_average=average,
+                       mirror_augment=mirror)  # fmt: skip
     n = 6
 
     # Straight run; a callback checkpoints after episode n/2 the way a trainer would.
@@ -326,6 +337,44 @@ def test_the_averaged_policy_is_the_moving_average_of_the_online_weights(tmp_pat
     assert_same_training_state(resumed, agent)
     with pytest.raises(ValueError, match="DQNConfig.policy_average "):
         small_config(policy_average=0.0)
+
+
+def test_mirror_augment_trains_on_each_transition_or_its_mirror_image_half_and_half(tmp_path):
+    env = ChainEnv()
+    env.observation_mirror = CHAIN_MIRROR
+    agent = DQN.from_env(env, small_config(mirror_augment=True, batch_size=400))
+    run(agent, env, 3)
+    plain = DQN.from_env(env, small_config(batch_size=400))
+    run(plain, env, 3)
+    assert agent.num_updates == plain.num_updates > 0
+    assert not torch.equal(agent._online.flat, plain._online.flat)  # the updates used it
+    batch = agent.replay.get(np.arange(400) % len(agent.replay))
+    augmented = agent._mirror_half(batch)
+    flipped = augmented.actions != batch.actions  # the map moves every action
+    assert 150 < flipped.sum() < 250
+    for field in ("obs", "next_obs"):
+        original, seen = getattr(batch, field), getattr(augmented, field)
+        np.testing.assert_array_equal(seen[flipped], CHAIN_MIRROR.observations(original[flipped]))
+        np.testing.assert_array_equal(seen[~flipped], original[~flipped])
+    np.testing.assert_array_equal(augmented.actions[flipped],
+                                  CHAIN_MIRROR.actions(batch.actions[flipped]))  # fmt: skip
+    for field in ("rewards", "discounts", "indices", "n_steps"):
+        np.testing.assert_array_equal(getattr(augmented, field), getattr(batch, field))
+    assert not np.shares_memory(augmented.obs, agent.replay.obs)  # the replay is left as it was
+    # the saved policy and the checkpoint carry the map, so both load with it
+    assert DQN.load(agent.save(tmp_path / "policy.pt")).mirror == CHAIN_MIRROR
+    assert DQN.load_checkpoint(agent.save_checkpoint(tmp_path / "ckpt.pt")).mirror == CHAIN_MIRROR
+
+
+def test_mirror_augment_without_a_mirror_map_or_with_one_of_another_size_is_refused():
+    env = ChainEnv()
+    with pytest.raises(ValueError, match=r"mirror_augment = True needs the observation's mirror"):
+        DQN.from_env(env, small_config(mirror_augment=True))
+    narrow = ObservationMirror((1, 0), (1, 1), (1, 0, 3, 2))
+    with pytest.raises(ValueError, match=r"mirror maps 2 features and 4 actions; the obse.* 9 per"):
+        DQN.from_env(env, small_config(), mirror=narrow)
+    with pytest.raises(ValueError, match=r"DQNConfig.mirror_augment has invalid value 1"):
+        small_config(mirror_augment=1)
 
 
 @pytest.mark.parametrize("bad", [dict(lr_end=0.0), dict(lr_end=-1e-4), dict(lr_end=math.inf),

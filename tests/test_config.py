@@ -33,6 +33,10 @@ def write(tmp_path, text: str):
         ("[env]\nreward_weights = 5\n", r"env\.reward_weights = 5 must be a table"),
         ("name = 5\n", r"name = 5 must be a non-empty string"),
         ("seed = -1\n", r"seed = -1 must be a non-negative integer"),
+        (
+            "[agent]\nmirror_augment = true\n",
+            r"agent\.mirror_augment = true .* needs env\.obs_mode = 'relative', not 'paper'",
+        ),
     ],
 )
 def test_bad_config_files_name_the_file_and_the_field(tmp_path, text, match):

@@ -168,9 +168,9 @@ def test_same_run_check_names_nested_keys_and_survives_awkward_values(tmp_path):
 
 def test_a_run_written_before_prioritised_replay_existed_is_the_same_run_without_it(tmp_path):
     """The committed runs' config.toml files lack the prioritised-replay, learning-rate
-    schedule and policy-averaging keys: they ran with uniform replay, a constant step size and
-    the online network as the policy, the defaults, so they match them; asking for any of
-    those does not."""
+    schedule, policy-averaging and mirror keys: they ran with uniform replay, a constant step
+    size, the online network as the policy and no mirror images, the defaults, so they match
+    them; asking for any of those does not."""
     saved = REPO / "results" / "generalisation" / "generalise" / "seed0" / "config.toml"
     assert "prioritized_replay" not in saved.read_text()
     assert "lr_decay_steps" not in saved.read_text()
@@ -186,3 +186,6 @@ def test_a_run_written_before_prioritised_replay_existed_is_the_same_run_without
     averaged = config.replace(agent={**config.agent, "policy_average": 5e-4})
     with pytest.raises(ValueError, match=r"agent\.policy_average: '<not set>' there, 0\.0005"):
         check_same_run(tmp_path, averaged, "test")
+    mirrored = config.replace(agent={**config.agent, "mirror_augment": True})
+    with pytest.raises(ValueError, match=r"agent\.mirror_augment: '<not set>' there, True"):
+        check_same_run(tmp_path, mirrored, "test")

@@ -161,10 +161,25 @@ def test_drawn_sets_are_seekable_and_pickle_as_numbers():
         drawn_scenario("grid", 4, 0)
 
 
+def test_mirrored_sets_are_the_reflections_of_the_sets_drawn_or_read(tmp_path):
+    import pickle
+
+    plain, mirrored = parse_scenarios("certified:4:3"), parse_scenarios("mirrored:certified:4:3")
+    assert mirrored == [s.mirrored() for s in plain]
+    assert [s.name for s in mirrored] == [f"certified-3-{i}-mirrored" for i in range(4)]
+    lazy = parse_scenarios("mirrored:certified:4:3", lazy=True)
+    assert list(lazy) == mirrored and list(lazy[1:3]) == mirrored[1:3]
+    assert list(lazy * 2) == mirrored * 2 and pickle.loads(pickle.dumps(lazy)) == lazy
+    assert parse_scenarios("mirrored:paper")[0].goal == (10.0, -8.0)
+    save_scenario(plain[0], tmp_path / "one.toml")
+    assert parse_scenarios(f"mirrored:{tmp_path / 'one.toml'}") == mirrored[:1]
+
+
 @pytest.mark.parametrize(
     ("spec", "message"),
     [("random:x", "expected random:N"), ("random:0", "N must be in"), ("nope", "is not 'paper'"),
-     ("missing.toml", "no such scenario file")],
+     ("missing.toml", "no such scenario file"), ("mirrored:nope", "optionally after 'mirrored:'"),
+     ("mirrored:mirrored:paper", "mirrored twice is the set itself")],
 )  # fmt: skip
 def test_bad_scenario_specs_are_named(spec, message):
     with pytest.raises(ScenarioError, match=message):

@@ -70,6 +70,10 @@ class DQNConfig:
     # policy_average; ~1 / a updates of memory), while exploration acts with the online network;
     # None: the online network itself (the default and the paper's)
     policy_average: float | None = None
+    # train on each sampled transition or, with probability 1/2, on its port-starboard mirror
+    # image (cdrloa.mirror): twice the situations from the same experience. Needs the
+    # observation's mirror map (relative observations); False: the paper's plain replay
+    mirror_augment: bool = False
     seed: int = 0
     torch_deterministic: bool = True
 
@@ -114,6 +118,7 @@ class DQNConfig:
             "priority_beta": lambda: 0.0 <= self.priority_beta <= 1.0,
             "priority_beta_steps": lambda: self.priority_beta_steps >= 1,
             "hidden": lambda: self.hidden >= 1,
+            "mirror_augment": lambda: isinstance(self.mirror_augment, bool),
             "policy_average": lambda: (
                 self.policy_average is None or (0.0 < self.policy_average <= 1.0)
             ),

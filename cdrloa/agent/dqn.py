@@ -30,13 +30,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..mirror import ObservationMirror
 from .adam import FlatAdam
 from .config import DQNConfig
 from .flat import FlatParameters
 from .network import QNetwork
 from .novelty import VisitCounts
 from .prioritized import PrioritizedReplayBuffer
-from .replay import ReplayBuffer
+from .replay import ReplayBuffer, ReplaySample
 from .runtime import atomic_torch_save
 
 Guide = Callable[[np.ndarray], int]  # a prior policy (e.g. a rule-based controller)
@@ -112,6 +113,7 @@ class DQN:
         *,
         obs_scale=None,
         obs_offset=None,
+        mirror: ObservationMirror | None = None,
     ) -> None:
         if not isinstance(observation_space, gym.spaces.Box):
             raise TypeError(f"observation_space must be a Box, got {observation_space!r}")
@@ -184,6 +186,19 @@ class DQN:
                     f"{frame} features of a frame"
                 )
             self.novelty = VisitCounts(cfg.novelty_bonus, cfg.novelty_features, cfg.novelty_cell)
+        self.mirror = mirror
+        sizes = (self.obs_shape[-1], self.n_actions)
+        if mirror is not None and (mirror.n_features, mirror.n_actions) != sizes:
+            raise ValueError(
+                f"mirror maps {mirror.n_features} features and {mirror.n_actions} actions; the "
+                f"observations have {self.obs_shape[-1]} per frame and there are "
+                f"{self.n_actions} actions"
+            )
+        if cfg.mirror_augment and mirror is None:
+            raise ValueError(
+                "DQNConfig.mirror_augment = True needs the observation's mirror map (mirror=, or "
+                "an env with observation_mirror: obs_mode = 'relative')"
+            )
         # Act path: one preallocated input tensor sharing memory with a numpy array.
         self._act_np = np.zeros((1, *self.obs_shape), dtype=np.float32)
         self._act_t = torch.from_numpy(self._act_np)
@@ -195,6 +210,7 @@ class DQN:
         unwrapped = env.unwrapped
         kwargs.setdefault("obs_scale", getattr(unwrapped, "observation_scale", None))
         kwargs.setdefault("obs_offset", getattr(unwrapped, "observation_offset", None))
+        kwargs.setdefault("mirror", getattr(unwrapped, "observation_mirror", None))
         return cls(env.observation_space, env.action_space, config, **kwargs)
 
     # -- acting ------------------------------------------------------------------------------
@@ -286,6 +302,8 @@ class DQN:
             batch, weights = self.replay.sample_weighted(cfg.batch_size, self.priority_beta)
         else:
             batch = self.replay.sample(cfg.batch_size)
+        if cfg.mirror_augment:
+            batch = self._mirror_half(batch)
         obs = torch.from_numpy(batch.obs)
         next_obs = torch.from_numpy(batch.next_obs)
         actions = torch.from_numpy(batch.actions)
@@ -320,6 +338,17 @@ class DQN:
         if self._average is not None:
             self._average.lerp_towards(self._online, cfg.policy_average)
         return loss.item()
+
+    def _mirror_half(self, batch: ReplaySample) -> ReplaySample:
+        """The batch with each transition replaced by its mirror image with probability 1/2
+        (drawn from the replay's generator, so a resumed run draws the same)."""
+        flip = self.replay.rng.random(len(batch.actions)) < 0.5
+        mirror = self.mirror
+        obs, next_obs, actions = batch.obs.copy(), batch.next_obs.copy(), batch.actions.copy()
+        obs[flip] = mirror.observations(obs[flip])
+        next_obs[flip] = mirror.observations(next_obs[flip])
+        actions[flip] = mirror.actions(actions[flip])
+        return batch._replace(obs=obs, next_obs=next_obs, actions=actions)
 
     def learn(
         self,
@@ -408,6 +437,7 @@ class DQN:
             # the policy (the averaged network if there is one), incl. the obs_scale /
             # obs_offset buffers
             "q_net": self.policy_net.state_dict(),
+            **({"mirror": self.mirror.to_dict()} if self.mirror is not None else {}),
         }
 
     @classmethod
@@ -416,7 +446,9 @@ class DQN:
             state["obs_low"].numpy(), state["obs_high"].numpy(), dtype=np.float32
         )
         action_space = gym.spaces.Discrete(state["n_actions"], start=state["action_start"])
-        agent = cls(obs_space, action_space, DQNConfig.from_dict(state["config"]))
+        mirror = state.get("mirror")
+        mirror = ObservationMirror.from_dict(mirror) if mirror is not None else None
+        agent = cls(obs_space, action_space, DQNConfig.from_dict(state["config"]), mirror=mirror)
         for net in (agent.q_net, agent.target_net, agent.average_net):
             if net is not None:
                 net.load_state_dict(state["q_net"])

@@ -21,7 +21,8 @@ def add_validate_parser(sub) -> None:
     controller.add_argument("--run", type=Path, help="a training run (its torch policy)")
     p.add_argument("--fmu", type=Path, help="vessel FMU (default: the built Vessel.fmu)")
     p.add_argument("--scenarios", default="random:200",
-                   help="paper | random:N[:SEED] | certified:N[:SEED] | FILE | DIR "
+                   help="paper | random:N[:SEED] | certified:N[:SEED] | FILE | DIR, each "
+                        "optionally after mirrored: (reflected port-starboard) "
                         "(default random:200)")  # fmt: skip
     p.add_argument("--disturbance", default="off", help="off | on | GAIN (default off)")
     p.add_argument(

@@ -1,5 +1,6 @@
 """The scenario sets a validation runs on: ``paper``, ``random:N[:SEED]``,
-``certified:N[:SEED]``, a scenario file, or a directory of them.
+``certified:N[:SEED]``, a scenario file, or a directory of them; ``mirrored:`` before any of
+them reflects each scenario in its start's centre line (``Scenario.mirrored``).
 
 Random sets are held out from training: training draws its layouts from the env's
 ``np_random`` (seeded with the episode seed); here scenario ``i`` of a set comes from its own
@@ -16,6 +17,7 @@ stream that ``cdrloa.planner`` certifies solvable within an episode
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -35,12 +37,22 @@ from ..scenario import (
 
 HELD_OUT_TAG = 0x5CE9A  # separates validation streams from every training seed
 DEFAULT_RANDOM_SEED = 2026
+MIRRORED = "mirrored:"
 
 
 def parse_scenarios(spec: str, *, lazy: bool = False) -> Sequence[Scenario]:
     """``paper`` | ``random:N[:SEED]`` | ``certified:N[:SEED]`` | a .toml/.json file | a
-    directory of them. ``lazy``: a drawn set (random, certified) as a ``DrawnSet``, whose
-    scenarios are drawn when read (by whoever reads them); otherwise a list."""
+    directory of them, each optionally after ``mirrored:``. ``lazy``: a drawn set (random,
+    certified) as a ``DrawnSet``, whose scenarios are drawn when read (by whoever reads them);
+    otherwise a list."""
+    if spec.startswith(MIRRORED):
+        inner = spec[len(MIRRORED) :]
+        if inner.startswith(MIRRORED):
+            raise ScenarioError(f"--scenarios {spec!r}: mirrored twice is the set itself")
+        scenarios = parse_scenarios(inner, lazy=lazy)
+        if isinstance(scenarios, DrawnSet):
+            return dataclasses.replace(scenarios, mirrored=True)
+        return [s.mirrored() for s in scenarios]
     if spec == "paper":
         return [paper_scenario()]
     for kind in DRAWN_KINDS:
@@ -59,7 +71,7 @@ def parse_scenarios(spec: str, *, lazy: bool = False) -> Sequence[Scenario]:
         return [load_scenario(path)]
     raise ScenarioError(
         f"--scenarios {spec!r} is not 'paper', 'random:N[:SEED]', 'certified:N[:SEED]', a "
-        ".toml/.json file or a directory of them"
+        ".toml/.json file or a directory of them (each optionally after 'mirrored:')"
     )
 
 
@@ -83,20 +95,22 @@ _DRAWERS = {"random": random_scenario, "certified": certified_random_scenario}
 DRAWN_KINDS = tuple(_DRAWERS)
 
 
-def _draw(kind: str, seed: int, index: int) -> Scenario:
+def _draw(kind: str, seed: int, index: int, mirrored: bool = False) -> Scenario:
     if kind not in _DRAWERS:
         raise ValueError(f"kind = {kind!r} must be one of {DRAWN_KINDS}")
     rng = np.random.default_rng([seed, HELD_OUT_TAG, index])
-    return _DRAWERS[kind](rng, name=f"{kind}-{seed}-{index}")
+    scenario = _DRAWERS[kind](rng, name=f"{kind}-{seed}-{index}")
+    return scenario.mirrored() if mirrored else scenario
 
 
 # What a DrawnSet reads. A worker validating several families on one set (disturbance gains,
 # delay) reads the same scenarios again; drawing one costs ~0.2 ms (certified ~0.5 ms),
 # keeping it ~1 kB. Sets drawn whole (random_set, certified_set) are not cached.
 @lru_cache(maxsize=20_000)
-def drawn_scenario(kind: str, seed: int, index: int) -> Scenario:
-    """Scenario ``index`` of the held-out set ``kind:N:seed`` (any N > index)."""
-    return _draw(kind, seed, index)
+def drawn_scenario(kind: str, seed: int, index: int, mirrored: bool = False) -> Scenario:
+    """Scenario ``index`` of the held-out set ``kind:N:seed`` (any N > index), or its mirror
+    image."""
+    return _draw(kind, seed, index, mirrored)
 
 
 @dataclass(frozen=True)
@@ -108,20 +122,23 @@ class DrawnSet(Sequence):
     kind: str
     seed: int
     indices: Sequence[int]
+    mirrored: bool = False
 
     def __len__(self) -> int:
         return len(self.indices)
 
     def __getitem__(self, item):
         if isinstance(item, slice):
-            return DrawnSet(self.kind, self.seed, self.indices[item])
-        return drawn_scenario(self.kind, self.seed, self.indices[item])
+            return dataclasses.replace(self, indices=self.indices[item])
+        return drawn_scenario(self.kind, self.seed, self.indices[item], self.mirrored)
 
     def __iter__(self) -> Iterator[Scenario]:
-        return (drawn_scenario(self.kind, self.seed, i) for i in self.indices)
+        return (drawn_scenario(self.kind, self.seed, i, self.mirrored) for i in self.indices)
 
     def __mul__(self, times: int) -> DrawnSet:
-        return self if times == 1 else DrawnSet(self.kind, self.seed, tuple(self.indices) * times)
+        if times == 1:
+            return self
+        return dataclasses.replace(self, indices=tuple(self.indices) * times)
 
 
 def _draw_set(kind: str, seed: int, n: int) -> list[Scenario]:
