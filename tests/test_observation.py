@@ -311,4 +311,9 @@ def test_the_module_needs_no_plant_no_gymnasium_env_and_no_torch():
         "print(sorted(m for m in sys.modules if m.startswith(('cdrloa', 'fmpy', 'torch'))))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.split() == ["['cdrloa',", "'cdrloa.geometry',", "'cdrloa.observation']"]
+    assert out.stdout.split() == [
+        "['cdrloa',",
+        "'cdrloa.geometry',",
+        "'cdrloa.mirror',",
+        "'cdrloa.observation']",
+    ]
