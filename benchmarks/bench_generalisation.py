@@ -92,6 +92,34 @@ def learning_curve(runs: list[Path], path: Path) -> str:
     return f"`{path.relative_to(ROOT)}` ({len(runs)} seed(s): {', '.join(r.name for r in runs)})"
 
 
+def seed_table(runs: list[Path], spec: str) -> list[str]:
+    """Every seed's kept policy on the same scenarios, calm and disturbed (torch policy in the
+    validator's loop, which is the exported ONNX policy's closed loop), and the median."""
+    from cdrloa.validate.command import validate
+
+    lines = ["| seed | kept from episode | validation success | calm: success [95 % CI] | "
+             "calm: collision | disturbed: success [95 % CI] | disturbed: collision |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    rates = []
+    for run in runs:
+        summary = json.loads((run / "summary.json").read_text())
+        cells = []
+        for gain in (0.0, 1.0):
+            episodes = validate(run=run, scenarios=spec, disturbance=gain).results[0].episodes
+            success = sum(e.success for e in episodes)
+            collision = sum(e.collision for e in episodes)
+            cells += [rate(success, len(episodes)), f"{collision / len(episodes):.3f}"]
+            rates += [(gain, success / len(episodes), collision / len(episodes))]
+        lines.append(
+            f"| {summary['seed']} | {summary['selected_episode']} | "
+            f"{summary['selected_selection_success_rate']:.2f} | {' | '.join(cells)} |"
+        )
+    medians = [f"{np.median([r[k] for r in rates if r[0] == gain]):.3f}"
+               for gain in (0.0, 1.0) for k in (1, 2)]  # fmt: skip
+    lines.append(f"| median of {len(runs)} | | | {' | '.join(medians)} |")
+    return lines
+
+
 def run_line(run: Path) -> str:
     """What the DQN row's policy is: preset, seed, budget, the episode it was kept from."""
     summary = json.loads((run / "summary.json").read_text())
@@ -159,7 +187,9 @@ def main() -> None:
     ]
     runs = sorted((OUT / "generalise").glob("seed*"))
     if runs:
-        lines += ["", "Learning curve: " + learning_curve(runs, OUT / "generalise" / "curve.png")]
+        lines += ["", "Learning curve: " + learning_curve(runs, OUT / "generalise" / "curve.png"),
+                  "", f"### every seed's kept policy on `{args.scenarios}`", "",
+                  *seed_table(runs, args.scenarios)]  # fmt: skip
     report = "\n".join(lines)
     print(report)
     OUT.mkdir(parents=True, exist_ok=True)

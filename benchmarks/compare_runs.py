@@ -2,9 +2,9 @@
 validation layouts: mean success and collision rates over the evaluations both runs made in a
 window of episodes, and each run's best success up to the last shared episode.
 
-Used for the lever comparisons in the README (a stopped lever run against the preset's run):
-``python benchmarks/compare_runs.py LEVER_RUN REFERENCE_RUN [--from EPISODE]``, each a run
-directory with its ``evaluations.csv``.
+Used for the lever comparisons in ``results/generalisation/levers.md`` (a lever run against
+the preset's run): ``python benchmarks/compare_runs.py LEVER_RUN REFERENCE_RUN [--from
+EPISODE]``, each a run directory with its ``evaluations.csv``.
 """
 
 from __future__ import annotations

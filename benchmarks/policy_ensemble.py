@@ -1,9 +1,10 @@
 """Q-value ensembles of trained policies, flown in the validator's closed loop: the greedy action
 of the mean of the members' Q-values, against each member alone, on the same scenarios.
 
-A lever measured for the README (it did not help): ``python benchmarks/policy_ensemble.py
-RUN_DIR MEMBER.pt [MEMBER.pt ...] [--scenarios S] [--disturbance G]``. RUN_DIR gives the
-observation and plant settings (its policy metadata); every member must observe and act alike.
+A lever measured in ``results/generalisation/levers.md`` (it did not help): ``python
+benchmarks/policy_ensemble.py RUN_DIR MEMBER.pt [MEMBER.pt ...] [--scenarios S] [--disturbance
+G]``. RUN_DIR gives the observation and plant settings (its policy metadata); every member must
+observe and act alike.
 The default scenarios are a held-out stream of their own (seed 7), not the test set.
 """
 
