@@ -79,6 +79,8 @@ def main() -> None:
     config = metadata.observation_config()
     if config.obs_mode != "relative":
         raise SystemExit(f"{args.run}: observes in {config.obs_mode} mode; the shield reads beams")
+    if any(not 0 < d <= config.sonar_range for d in args.distance):
+        raise SystemExit(f"--distance {args.distance}: each must be in (0, {config.sonar_range}] m")
     if not 0 <= args.sector < config.n_beams // 4:
         raise SystemExit(f"--sector {args.sector}: must be in [0, {config.n_beams // 4})")
     agent = DQN.load(args.run / "policy.pt")
