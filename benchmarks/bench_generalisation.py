@@ -33,6 +33,7 @@ from cdrloa.validate.scenarios import parse_scenarios  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "results" / "generalisation"
+CONDITIONS = (("calm", 0.0), ("disturbance gain 1", 1.0))  # (label, disturbance gain)
 
 
 def rate(hits: int, n: int) -> str:
@@ -100,22 +101,21 @@ def seed_table(runs: list[Path], spec: str) -> list[str]:
     lines = ["| seed | kept from episode | validation success | calm: success [95 % CI] | "
              "calm: collision | disturbed: success [95 % CI] | disturbed: collision |",
              "|---|---|---|---|---|---|---|"]  # fmt: skip
-    rates = []
+    rates = {gain: [] for _, gain in CONDITIONS}  # gain: [(success, collision) per seed]
     for run in runs:
         summary = json.loads((run / "summary.json").read_text())
         cells = []
-        for gain in (0.0, 1.0):
+        for _, gain in CONDITIONS:
             episodes = validate(run=run, scenarios=spec, disturbance=gain).results[0].episodes
             success = sum(e.success for e in episodes)
             collision = sum(e.collision for e in episodes)
             cells += [rate(success, len(episodes)), f"{collision / len(episodes):.3f}"]
-            rates += [(gain, success / len(episodes), collision / len(episodes))]
+            rates[gain].append((success / len(episodes), collision / len(episodes)))
         lines.append(
             f"| {summary['seed']} | {summary['selected_episode']} | "
             f"{summary['selected_selection_success_rate']:.2f} | {' | '.join(cells)} |"
         )
-    medians = [f"{np.median([r[k] for r in rates if r[0] == gain]):.3f}"
-               for gain in (0.0, 1.0) for k in (1, 2)]  # fmt: skip
+    medians = [f"{m:.3f}" for per_seed in rates.values() for m in np.median(per_seed, axis=0)]
     lines.append(f"| median of {len(runs)} | | | {' | '.join(medians)} |")
     return lines
 
@@ -158,7 +158,7 @@ def main() -> None:
     scenarios = parse_scenarios(args.scenarios)
     env = dict(preset("generalise").env)
     sections, data = [], {}
-    for label, gain in (("calm", 0.0), ("disturbance gain 1", 1.0)):
+    for label, gain in CONDITIONS:
         kwargs = {**env, "disturbance": gain}
         few = scenarios[: args.baseline_episodes]
         started = time.perf_counter()

@@ -25,15 +25,19 @@ from cdrloa.validate.runner import measure_episodes
 from cdrloa.validate.scenarios import parse_scenarios
 
 
+def mean_q_values(agents: list[DQN], obs: np.ndarray) -> np.ndarray:
+    """(B, frames, features) -> (B, actions): the members' mean Q-values, a writable array."""
+    batch = torch.from_numpy(np.asarray(obs, dtype=np.float32))
+    with torch.inference_mode():
+        return torch.stack([a.policy_net(batch) for a in agents]).mean(dim=0).numpy()
+
+
 def ensemble_policy(agents: list[DQN]):
     """(B, frames, features) -> (B,) actions: argmax of the members' mean Q-values."""
     start = agents[0]._action_start
 
     def act(obs: np.ndarray) -> np.ndarray:
-        batch = torch.from_numpy(np.asarray(obs, dtype=np.float32))
-        with torch.inference_mode():
-            q = torch.stack([a.policy_net(batch) for a in agents]).mean(dim=0)
-        return q.argmax(dim=1).numpy().astype(np.int64) + start
+        return mean_q_values(agents, obs).argmax(axis=1).astype(np.int64) + start
 
     return act
 

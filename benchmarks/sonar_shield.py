@@ -19,8 +19,7 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-import torch
-from policy_ensemble import rates
+from policy_ensemble import ensemble_policy, mean_q_values, rates
 
 from cdrloa.agent.dqn import DQN
 from cdrloa.export.metadata import metadata_for
@@ -45,9 +44,7 @@ def shielded_policy(agent: DQN, config: ObservationConfig, distance: float, half
     surge, first_beam = config.features.index("u"), config.features.index("sonar_0")
 
     def act(obs: np.ndarray) -> np.ndarray:
-        batch = torch.from_numpy(np.asarray(obs, dtype=np.float32))
-        with torch.inference_mode():
-            q = agent.policy_net(batch).numpy().copy()
+        q = mean_q_values([agent], obs)
         newest = np.asarray(obs)[:, 0]  # row 0: the newest frame
         sonar = newest[:, first_beam : first_beam + config.n_beams]
         stern_close = sonar[:, stern].min(axis=1) < threshold
@@ -88,9 +85,8 @@ def main() -> None:
     print(f"{args.scenarios}, disturbance gain {args.disturbance:g}, stern sector ±{args.sector} "
           f"beams{' and bow' if args.bow else ''}, "
           f"{'any surge' if args.any_surge else 'going astern'}: success / collisions")  # fmt: skip
-    alone = shielded_policy(agent, config, 0.0, 0, False, True)
-    print("  no shield: {:.3f} / {:.3f}".format(*rates(alone, metadata, scenarios,
-                                                         args.disturbance)))  # fmt: skip
+    success, collision = rates(ensemble_policy([agent]), metadata, scenarios, args.disturbance)
+    print(f"  no shield: {success:.3f} / {collision:.3f}")
     for distance in args.distance:
         act = shielded_policy(agent, config, distance, args.sector, args.bow, args.any_surge)
         success, collision = rates(act, metadata, scenarios, args.disturbance)
