@@ -7,8 +7,9 @@ ceiling on the same held-out certified random scenarios, calm and with the paper
   actions) and the planner + tracker (privileged: it plans on the true map and tracks the true
   pose; the ceiling), each in the env with the same episode rules, on the same scenarios.
 
-Run: `python benchmarks/bench_generalisation.py` (trains the runs if results/generalisation/runs
-lacks them; `--baseline-episodes` bounds the slow model-predictive controller's share).
+Run: `python benchmarks/bench_generalisation.py [--preset generalise-long-sonar]` on the runs
+committed under results/generalisation/PRESET/seed*; the controllers fly the preset's sensors and
+actuators (`--baseline-episodes` bounds the slow model-predictive controller's share).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from report import update_section  # noqa: E402
 import cdrloa  # noqa: E402
 from cdrloa.config import preset  # noqa: E402
 from cdrloa.evaluation import run_episode  # noqa: E402
+from cdrloa.observation import ObservationConfig  # noqa: E402
 from cdrloa.validate.metrics import wilson_interval  # noqa: E402
 from cdrloa.validate.scenarios import parse_scenarios  # noqa: E402
 
@@ -143,8 +145,13 @@ def table(rows: list[dict]) -> list[str]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", type=Path, default=OUT / "generalise" / "seed0",
-                        help="the run whose kept policy is exported and validated")  # fmt: skip
+    parser.add_argument("--preset", default="generalise",
+                        choices=("generalise", "generalise-long-sonar"),
+                        help="the preset whose runs (results/generalisation/PRESET/seed*) and "
+                             "sensors are measured")  # fmt: skip
+    parser.add_argument("--run", type=Path,
+                        help="the run whose kept policy is exported and validated (default: "
+                             "the preset's lowest seed)")  # fmt: skip
     parser.add_argument("--scenarios", default="certified:1000")
     parser.add_argument("--baseline-episodes", type=int, default=1000)
     parser.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md")
@@ -153,17 +160,24 @@ def main() -> None:
     from cdrloa.export import export
     from cdrloa.tracker import PathTrackerController
 
-    exported = export(args.run, OUT / "generalise" / "export", c_code=False, fmu_versions=())
+    runs_dir = OUT / args.preset
+    runs = sorted(runs_dir.glob("seed*"), key=lambda run: int(run.name[4:]))
+    if args.run is None and not runs:
+        raise SystemExit(f"{runs_dir} holds no seed* run; train one with `cdrloa train "
+                         f"--preset {args.preset} --seed 0 --out {runs_dir}/seed0`")  # fmt: skip
+    run = args.run or runs[0]
+    exported = export(run, runs_dir / "export", c_code=False, fmu_versions=())
     policy = exported.onnx_path
     scenarios = parse_scenarios(args.scenarios)
-    env = dict(preset("generalise").env)
+    env = dict(preset(args.preset).env)
+    sonar = ObservationConfig(**{k: env[k] for k in ("sonar_range", "n_beams") if k in env})
     sections, data = [], {}
     for label, gain in CONDITIONS:
         kwargs = {**env, "disturbance": gain}
         few = scenarios[: args.baseline_episodes]
         started = time.perf_counter()
         rows = [
-            dqn_row(policy, args.scenarios, gain, OUT / "generalise" / f"validation-gain{gain:g}",
+            dqn_row(policy, args.scenarios, gain, runs_dir / f"validation-gain{gain:g}",
                     "`cdrloa validate`, onnxruntime + vessel FMU"),
             controller_row("model-predictive (sonar + model)", ModelPredictiveController, few,
                            kwargs, "same sensors and actions"),
@@ -175,28 +189,33 @@ def main() -> None:
         data[label] = rows
         sections += ["", f"### {label} ({time.perf_counter() - started:.0f} s)", "",
                      *table(rows)]  # fmt: skip
+    default = args.preset == "generalise"
+    command = "python benchmarks/bench_generalisation.py" + (
+        "" if default else f" --preset {args.preset}"
+    )
     lines = [
-        "## Generalisation: layouts never seen (`python benchmarks/bench_generalisation.py`)",
+        f"## Generalisation: layouts never seen (`{command}`)",
         "",
         f"`{args.scenarios}`: held-out random layouts (a stream training and policy selection",
         "never draw from), each certified solvable by the planner. Success = enters the goal",
         "disc before any collision (the mission ends there); Wilson 95 % intervals.",
+        f"Sensors: {sonar.n_beams} sonar beams reaching {sonar.sonar_range:g} m (the paper's "
+        "r_d is 3 m).",
         "",
-        run_line(args.run),
+        run_line(run),
         *sections,
     ]
-    runs = sorted((OUT / "generalise").glob("seed*"))
     if runs:
-        lines += ["", "Learning curve: " + learning_curve(runs, OUT / "generalise" / "curve.png"),
+        lines += ["", "Learning curve: " + learning_curve(runs, runs_dir / "curve.png"),
                   "", f"### every seed's kept policy on `{args.scenarios}`", "",
                   *seed_table(runs, args.scenarios)]  # fmt: skip
     report = "\n".join(lines)
     print(report)
-    OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "generalisation.md").write_text(report + "\n")
-    (OUT / "generalisation.json").write_text(json.dumps(data, indent=2) + "\n")
+    name = "generalisation" if default else args.preset
+    (OUT / f"{name}.md").write_text(report + "\n")
+    (OUT / f"{name}.json").write_text(json.dumps(data, indent=2) + "\n")
     if not args.no_write:
-        update_section("bench_generalisation", report)
+        update_section("bench_generalisation" if default else f"bench_{args.preset}", report)
 
 
 if __name__ == "__main__":

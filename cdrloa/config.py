@@ -266,6 +266,53 @@ def _unguided(name: str, episodes: int, env: dict[str, Any]) -> TrainConfig:
                    **_paper_robustness())  # fmt: skip
 
 
+# Not the paper: a policy for layouts it has never seen (README "Training"). The mission
+# ends at the goal or at a collision; the reward is the `goal` one, a collision costing 40
+# instead of 10; exploration is ez-greedy, no guide; layouts grow by a curriculum; the kept
+# policy is the best on 100 validation layouts (seeds far above any training seed; the
+# held-out test sets of `cdrloa validate` come from another stream altogether).
+def _generalise(name: str, **sonar: Any) -> TrainConfig:
+    """The `generalise` preset; ``sonar`` overrides its sonar (``sonar_range``, ``n_beams``)."""
+    return _preset(
+        name,
+        30000,
+        env={
+            "scenario": "random",
+            "obs_mode": "relative",
+            "reward": "goal",
+            "reward_weights": {"obstacles": -40.0},
+            "terminate_on_goal": True,
+            "terminate_on_collision": True,
+            # not the paper's 30 N: capped, the policy keeps a speed at which an obstacle
+            # between two beams is seen in time (README "Results", "Layouts never seen")
+            "thrust_range": [-10.0, 15.0],
+            **sonar,
+        },
+        agent={
+            **AGENT_DEFAULTS,
+            "reward_scale": 1.0,
+            "gamma": 0.97,
+            "lr": 5e-4,
+            "buffer_size": 300_000,
+            "batch_size": 128,
+            "train_freq": 2,
+            "eps_decay": 50_000,
+            "eps_end": 0.02,
+            "explore_repeat": "zeta",
+            "guide_fraction": 0.0,
+            "tau": 0.01,
+        },
+        guide="none",
+        curriculum_episodes=2000,
+        eval_every=250,
+        eval_seeds=list(range(VALIDATION_SEED, VALIDATION_SEED + 100)),
+        selection_seeds=list(range(VALIDATION_SEED, VALIDATION_SEED + 100)),
+        success_threshold=0.9,
+        reliable_window=3,
+        checkpoint_every=250,
+    )  # fmt: skip
+
+
 PRESETS = {
     "paper": lambda: _preset("paper", 300, env={"reward": "basic"}, **_paper_robustness()),
     "paper-unguided": lambda: _unguided("paper-unguided", 300, {"reward": "basic"}),
@@ -299,48 +346,12 @@ PRESETS = {
         success_threshold=0.8,
         reliable_window=3,
     ),  # fmt: skip
-    # Not the paper: a policy for layouts it has never seen (README "Training"). The mission
-    # ends at the goal or at a collision; the reward is the `goal` one, a collision costing 40
-    # instead of 10; exploration is ez-greedy, no guide; layouts grow by a curriculum; the kept
-    # policy is the best on 100 validation layouts (seeds far above any training seed; the
-    # held-out test sets of `cdrloa validate` come from another stream altogether).
-    "generalise": lambda: _preset(
-        "generalise",
-        30000,
-        env={
-            "scenario": "random",
-            "obs_mode": "relative",
-            "reward": "goal",
-            "reward_weights": {"obstacles": -40.0},
-            "terminate_on_goal": True,
-            "terminate_on_collision": True,
-            # not the paper's 30 N: capped, the policy keeps a speed at which an obstacle
-            # between two beams is seen in time (README "Results", "Layouts never seen")
-            "thrust_range": [-10.0, 15.0],
-        },
-        agent={
-            **AGENT_DEFAULTS,
-            "reward_scale": 1.0,
-            "gamma": 0.97,
-            "lr": 5e-4,
-            "buffer_size": 300_000,
-            "batch_size": 128,
-            "train_freq": 2,
-            "eps_decay": 50_000,
-            "eps_end": 0.02,
-            "explore_repeat": "zeta",
-            "guide_fraction": 0.0,
-            "tau": 0.01,
-        },
-        guide="none",
-        curriculum_episodes=2000,
-        eval_every=250,
-        eval_seeds=list(range(VALIDATION_SEED, VALIDATION_SEED + 100)),
-        selection_seeds=list(range(VALIDATION_SEED, VALIDATION_SEED + 100)),
-        success_threshold=0.9,
-        reliable_window=3,
-        checkpoint_every=250,
-    ),  # fmt: skip
+    "generalise": lambda: _generalise("generalise"),
+    # Not the paper's sensor either: the sonar reaches 5 m instead of r_d = 3 m, on 32 beams
+    # so that an obstacle is on a beam anywhere within that reach (README "Layouts never seen")
+    "generalise-long-sonar": lambda: _generalise(
+        "generalise-long-sonar", sonar_range=5.0, n_beams=32
+    ),
     "smoke": lambda: _preset(
         "smoke",
         6,

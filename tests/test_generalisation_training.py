@@ -17,6 +17,7 @@ from cdrloa.agent.dqn import DQNConfig
 from cdrloa.config import ConfigError, preset, to_toml
 from cdrloa.controllers import RuleBasedController
 from cdrloa.reward import make_reward, proximity
+from cdrloa.scenario import Scenario
 from cdrloa.train import resolved, train
 from cdrloa.validate.metrics import episode_metrics
 from cdrloa.validate.trace import EpisodeTrace
@@ -114,6 +115,36 @@ def test_ez_greedy_holds_exploratory_actions():
         DQNConfig(explore_repeat="sometimes")
     with pytest.raises(ValueError, match="repeat_exponent"):
         DQNConfig(repeat_exponent=1.0)
+
+
+def sonar_readings(env_settings: dict, scenario: Scenario) -> np.ndarray:
+    """The normalised beam ranges of the first observation, beam 0 dead astern."""
+    env = gym.make(cdrloa.ENV_ID, **{**env_settings, "scenario": scenario})
+    obs, _ = env.reset(seed=0)
+    features = env.unwrapped.observation_config.features
+    env.close()
+    return np.array([obs[0, j] for j, name in enumerate(features) if name.startswith("sonar_")])
+
+
+def test_the_long_sonar_preset_is_generalise_with_a_longer_finer_sonar():
+    """Only the sonar differs: 32 beams reaching 5 m, where the paper's 3 m sees nothing; and
+    fine enough that a disc between two of the 16 beams is still on one."""
+    base, long = resolved(preset("generalise")), resolved(preset("generalise-long-sonar"))
+    assert {**long.env, "sonar_range": 3.0, "n_beams": 16} == base.env
+    assert long.replace(name="generalise", env=base.env) == base
+
+    def obstacle_at(distance, bearing):
+        return Scenario("one", start=(0.0, 0.0, 0.0), goal=(20.0, 0.0),
+                        obstacles=((distance * math.cos(bearing),
+                                    distance * math.sin(bearing), 0.8),))  # fmt: skip
+
+    ahead = obstacle_at(5.0, 0.0)  # its surface 4.2 m dead ahead
+    assert np.all(sonar_readings(base.env, ahead) == 1.0)
+    readings = sonar_readings(long.env, ahead)
+    assert len(readings) == 32 and readings[16] == pytest.approx(4.2 / 5.0)
+    between = obstacle_at(4.5, math.radians(11.25))  # halfway between the 16 beams' 0 and 22.5°
+    assert np.all(sonar_readings({**long.env, "n_beams": 16}, between) == 1.0)
+    assert sonar_readings(long.env, between)[17] == pytest.approx(3.7 / 5.0)
 
 
 SMALL = preset("generalise").replace(

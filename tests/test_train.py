@@ -189,3 +189,15 @@ def test_a_run_written_before_prioritised_replay_existed_is_the_same_run_without
     mirrored = config.replace(agent={**config.agent, "mirror_augment": True})
     with pytest.raises(ValueError, match=r"agent\.mirror_augment: '<not set>' there, True"):
         check_same_run(tmp_path, mirrored, "test")
+
+
+@pytest.mark.parametrize("name", ["generalise", "generalise-long-sonar"])
+def test_the_committed_generalisation_runs_are_their_preset_at_their_seed(name):
+    """`cdrloa train --preset NAME --seed S` trains what results/generalisation/NAME/seedS
+    holds: the command the README gives for each committed run."""
+    runs = sorted((REPO / "results" / "generalisation" / name).glob("seed*"))
+    assert len(runs) >= 2
+    for run in runs:
+        seed = int(run.name.removeprefix("seed"))
+        check_same_run(run, preset(name).replace(seed=seed), str(run))
+        assert json.loads((run / "summary.json").read_text())["name"] == name
