@@ -29,7 +29,7 @@ from report import update_section  # noqa: E402
 import cdrloa  # noqa: E402
 from cdrloa.config import preset  # noqa: E402
 from cdrloa.evaluation import run_episode  # noqa: E402
-from cdrloa.observation import ObservationConfig  # noqa: E402
+from cdrloa.train import resolved  # noqa: E402
 from cdrloa.validate.metrics import wilson_interval  # noqa: E402
 from cdrloa.validate.scenarios import parse_scenarios  # noqa: E402
 
@@ -169,8 +169,7 @@ def main() -> None:
     exported = export(run, runs_dir / "export", c_code=False, fmu_versions=())
     policy = exported.onnx_path
     scenarios = parse_scenarios(args.scenarios)
-    env = dict(preset(args.preset).env)
-    sonar = ObservationConfig(**{k: env[k] for k in ("sonar_range", "n_beams") if k in env})
+    env = resolved(preset(args.preset)).env  # every setting written out, the sonar's included
     sections, data = [], {}
     for label, gain in CONDITIONS:
         kwargs = {**env, "disturbance": gain}
@@ -199,7 +198,7 @@ def main() -> None:
         f"`{args.scenarios}`: held-out random layouts (a stream training and policy selection",
         "never draw from), each certified solvable by the planner. Success = enters the goal",
         "disc before any collision (the mission ends there); Wilson 95 % intervals.",
-        f"Sensors: {sonar.n_beams} sonar beams reaching {sonar.sonar_range:g} m (the paper's "
+        f"Sensors: {env['n_beams']} sonar beams reaching {env['sonar_range']:g} m (the paper's "
         "r_d is 3 m).",
         "",
         run_line(run),
