@@ -3,6 +3,8 @@ ceiling on the same held-out certified random scenarios, calm and with the paper
 
 - the DQN: the `generalise` preset's kept policy (unguided), exported to ONNX and run by
   `cdrloa validate` (onnxruntime in the loop with the vessel FMU; the mission ends at the goal);
+  and the Q-mean ensemble of every committed seed's kept policy, exported as one ONNX network
+  (`cdrloa export seed0 seed1 ...`) and validated the same way;
 - the model-predictive controller and the rule-based controller (the policy's own sensors and
   actions) and the planner + tracker (privileged: it plans on the true map and tracks the true
   pose; the ceiling), each in the env with the same episode rules, on the same scenarios.
@@ -58,7 +60,7 @@ def controller_row(name, make, scenarios, env_kwargs, note) -> dict:
     return row(name, success, collision, len(results), note)
 
 
-def dqn_row(policy: Path, spec: str, gain: float, report: Path, note: str) -> dict:
+def dqn_row(name: str, policy: Path, spec: str, gain: float, report: Path, note: str) -> dict:
     from cdrloa.validate.command import validate
 
     outcome = validate(policy=policy, scenarios=spec, disturbance=gain, report=report,
@@ -66,7 +68,7 @@ def dqn_row(policy: Path, spec: str, gain: float, report: Path, note: str) -> di
     nominal = outcome.results[0]
     success = sum(e.success for e in nominal.episodes)
     collision = sum(e.collision for e in nominal.episodes)
-    return row("DQN (learned, unguided)", success, collision, len(nominal.episodes), note)
+    return row(name, success, collision, len(nominal.episodes), note)
 
 
 def learning_curve(runs: list[Path], path: Path) -> str:
@@ -122,6 +124,10 @@ def seed_table(runs: list[Path], spec: str) -> list[str]:
     return lines
 
 
+def seed_of(run: Path) -> int:
+    return json.loads((run / "summary.json").read_text())["seed"]
+
+
 def run_line(run: Path) -> str:
     """What the DQN row's policy is: preset, seed, budget, the episode it was kept from."""
     summary = json.loads((run / "summary.json").read_text())
@@ -131,6 +137,14 @@ def run_line(run: Path) -> str:
         f"from episode {summary['selected_episode']} (success "
         f"{summary['selected_selection_success_rate']:.2f} on the 100 validation layouts)."
     )
+
+
+def ensemble_line(runs: list[Path]) -> list[str]:
+    if len(runs) < 2:
+        return []
+    command = "cdrloa export " + " ".join(str(r.relative_to(ROOT)) for r in runs) + " --out DIR"
+    return [f"Ensemble: one ONNX network whose Q-values are the mean of the {len(runs)} seeds' "
+            f"kept policies' (`{command}`); every committed seed, none picked."]  # fmt: skip
 
 
 def table(rows: list[dict]) -> list[str]:
@@ -166,8 +180,13 @@ def main() -> None:
         raise SystemExit(f"{runs_dir} holds no seed* run; train one with `cdrloa train "
                          f"--preset {args.preset} --seed 0 --out {runs_dir}/seed0`")  # fmt: skip
     run = args.run or runs[0]
-    exported = export(run, runs_dir / "export", c_code=False, fmu_versions=())
-    policy = exported.onnx_path
+    single = export(run, runs_dir / "export", c_code=False, fmu_versions=()).onnx_path
+    policies = [(f"DQN, seed {seed_of(run)} (learned, unguided)", "validation", single)]
+    if len(runs) > 1:  # every committed seed, not a choice among them: the test set picks nothing
+        ensemble = export(runs, runs_dir / "export-ensemble", c_code=False, fmu_versions=())
+        seeds = ", ".join(str(seed_of(r)) for r in runs)
+        name = f"DQN, Q-mean ensemble of seeds {seeds} (learned, unguided)"
+        policies.append((name, "validation-ensemble", ensemble.onnx_path))
     scenarios = parse_scenarios(args.scenarios)
     env = resolved(preset(args.preset)).env  # every setting written out, the sonar's included
     sections, data = [], {}
@@ -176,8 +195,9 @@ def main() -> None:
         few = scenarios[: args.baseline_episodes]
         started = time.perf_counter()
         rows = [
-            dqn_row(policy, args.scenarios, gain, runs_dir / f"validation-gain{gain:g}",
-                    "`cdrloa validate`, onnxruntime + vessel FMU"),
+            *(dqn_row(name, policy, args.scenarios, gain, runs_dir / f"{stem}-gain{gain:g}",
+                      "`cdrloa validate`, onnxruntime + vessel FMU")
+              for name, stem, policy in policies),
             controller_row("model-predictive (sonar + model)", ModelPredictiveController, few,
                            kwargs, "same sensors and actions"),
             controller_row("rule-based (sonar)", RuleBasedController, scenarios, kwargs,
@@ -202,6 +222,7 @@ def main() -> None:
         "r_d is 3 m).",
         "",
         run_line(run),
+        *ensemble_line(runs),
         *sections,
     ]
     if runs:

@@ -149,14 +149,20 @@ FMI_CHOICES = {"2": (2,), "3": (3,), "both": (2, 3), "none": ()}
 
 
 def _export(args: argparse.Namespace) -> int:
-    return _export_run(args.run_dir, args.out, not args.no_c, FMI_CHOICES[args.fmi])
+    runs = args.run_dir[0] if len(args.run_dir) == 1 else args.run_dir
+    return _export_run(runs, args.out, not args.no_c, FMI_CHOICES[args.fmi])
 
 
-def _export_run(run_dir: Path, out: Path, c_code: bool, fmu_versions: tuple[int, ...]) -> int:
-    """Exports a run and says what was written (the export command and the demo)."""
+def _export_run(
+    run_dir: Path | list[Path], out: Path, c_code: bool, fmu_versions: tuple[int, ...]
+) -> int:
+    """Exports a run (or several, as their ensemble) and says what was written (the export
+    command and the demo)."""
     from .export import export
 
     result = export(run_dir, out, c_code=c_code, fmu_versions=fmu_versions)
+    if len(result.members) > 1:
+        print(f"{result.metadata.run_name}: one network, the mean of the members' Q-values")
     print(f"policy.onnx: {result.onnx_path} (torch vs onnxruntime: max relative difference "
           f"{result.self_check_max_rel:.2g})")  # fmt: skip
     if result.c is not None:
@@ -241,7 +247,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "export", help="export a trained run: policy.onnx, generated C, Controller.fmu"
     )
-    p.add_argument("run_dir", type=Path, help="a finished run (config.toml + policy.pt)")
+    p.add_argument(
+        "run_dir", type=Path, nargs="+",
+        help="a finished run (config.toml + policy.pt); several: their Q-mean ensemble",
+    )  # fmt: skip
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument(
         "--fmi", choices=tuple(FMI_CHOICES), default="both",

@@ -1,10 +1,12 @@
 """``export(run_dir, out_dir)``: run directory -> policy.onnx -> c/ -> Controller.fmu, each
-generated from the one before, with a manifest of what was written and checked."""
+generated from the one before, with a manifest of what was written and checked. Several run
+directories export their Q-mean ensemble (``ensemble.py``) the same way."""
 
 from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,10 +16,11 @@ from ..atomic import write_text_atomic
 from ..onnx_policy import OnnxPolicy
 from ..policy_metadata import PolicyMetadata
 from .c_code import GeneratedC, generate_c
+from .ensemble import QMeanEnsemble, ensemble_metadata
 from .errors import ExportError
 from .metadata import metadata_for
 from .onnx_graph import export_onnx, torch_q_values
-from .run import load_run
+from .run import TrainedRun, load_run
 
 MANIFEST = "export.json"
 # |Q_torch - Q_ort| / max(1, max |Q| of the observation's row): float32 networks of this size
@@ -32,29 +35,35 @@ class ExportResult:
     out_dir: Path
     onnx_path: Path
     metadata: PolicyMetadata
+    members: tuple[TrainedRun, ...] = ()  # the runs the policy came from
     c: GeneratedC | None = None
     fmus: dict[int, Path] = field(default_factory=dict)  # FMI version -> Controller FMU
     self_check_max_rel: float = 0.0
 
 
 def export(
-    run_dir: str | Path,
+    run_dir: str | Path | Sequence[str | Path],
     out_dir: str | Path,
     *,
     c_code: bool = True,
     fmu_versions: tuple[int, ...] = (2, 3),
 ) -> ExportResult:
     """Writes ``out_dir/policy.onnx``, ``out_dir/c/`` and ``out_dir/Controller.fmu`` (FMI 2)
-    / ``Controller3.fmu`` (FMI 3) from a finished training run."""
-    run = load_run(run_dir)
+    / ``Controller3.fmu`` (FMI 3) from a finished training run, or from the Q-mean ensemble
+    of several (``run_dir`` a sequence of run directories)."""
+    runs = _load_runs(run_dir)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ExportError(f"--out {out} exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
-    metadata = metadata_for(run)
-    onnx_path = export_onnx(run.agent.policy_net, metadata, out / "policy.onnx")
-    result = ExportResult(out, onnx_path, metadata)
-    result.self_check_max_rel = _self_check(run.agent.policy_net, onnx_path, metadata)
+    if len(runs) == 1:
+        net, metadata = runs[0].agent.policy_net, metadata_for(runs[0])
+    else:
+        net = QMeanEnsemble([run.agent.policy_net for run in runs])
+        metadata = ensemble_metadata(runs)
+    onnx_path = export_onnx(net, metadata, out / "policy.onnx")
+    result = ExportResult(out, onnx_path, metadata, members=tuple(runs))
+    result.self_check_max_rel = _self_check(net, onnx_path, metadata)
     if fmu_versions and not c_code:
         raise ExportError("the controller FMU is built from the generated C: keep c_code on")
     if c_code:
@@ -70,6 +79,14 @@ def export(
         result.fmus[version] = build_controller_fmu(result.c, metadata, out / name, version)
     _write_manifest(result)
     return result
+
+
+def _load_runs(run_dir: str | Path | Sequence[str | Path]) -> list[TrainedRun]:
+    if isinstance(run_dir, (str, Path)):
+        return [load_run(run_dir)]
+    if not run_dir:
+        raise ExportError("no run directory given")
+    return [load_run(path) for path in run_dir]
 
 
 def _self_check(net, onnx_path: Path, metadata: PolicyMetadata) -> float:
@@ -100,6 +117,14 @@ def _write_manifest(result: ExportResult) -> None:
     manifest = {
         "format": "cdrloa.export/1",
         "metadata": json.loads(json.dumps(result.metadata.__dict__, default=list)),
+        "members": [
+            {
+                "run": str(run.path),
+                "config_sha256": run.config_sha256,
+                "policy_sha256": _sha256(run.path / "policy.pt"),
+            }
+            for run in result.members
+        ],
         "torch_vs_onnxruntime_max_rel_random_inputs": result.self_check_max_rel,
         "c": None
         if result.c is None

@@ -1,0 +1,141 @@
+"""`cdrloa export RUN RUN ...`: the Q-mean ensemble of several runs as one policy.onnx, its C
+and its controller FMU, held to the mean of the members' own torch Q-values on observations
+recorded in closed loop; members that observe or act differently are refused."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import onnx
+import pytest
+
+from cdrloa import ENV_ID  # importing cdrloa registers the environment
+from cdrloa.cli import main as cli_main
+from cdrloa.export import ExportError, export
+from cdrloa.export.c_policy import CPolicy
+from cdrloa.export.metadata import metadata_for
+from cdrloa.export.onnx_graph import torch_q_values
+from cdrloa.export.recording import record_episodes
+from cdrloa.export.run import load_run
+from cdrloa.onnx_policy import OnnxPolicy
+from cdrloa.policy_metadata import PolicyMetadata
+
+REPO = Path(__file__).resolve().parent.parent
+LONG_SONAR = REPO / "results" / "generalisation" / "generalise-long-sonar"
+MEMBERS = [LONG_SONAR / "seed0", LONG_SONAR / "seed1"]
+PAPER_RUN = REPO / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0"
+GENERALISE_RUN = REPO / "results" / "generalisation" / "seed0"  # 16 beams reaching 3 m
+# relative to max(1, |Q|), as in test_export.py: float32 sums in other orders
+Q_TOLERANCE = 1e-5
+
+
+@pytest.fixture(scope="module")
+def ensemble(tmp_path_factory):
+    return export(MEMBERS, tmp_path_factory.mktemp("ensemble"), fmu_versions=(2,))
+
+
+@pytest.fixture(scope="module")
+def observations(ensemble, vessel_fmu) -> np.ndarray:
+    """Closed-loop observations of the ensemble itself on random layouts, calm and disturbed."""
+    config = load_run(MEMBERS[0]).config
+    parts = []
+    for disturbance in (False, True):
+        env = gym.make(ENV_ID, **{**config.env, "disturbance": disturbance},
+                       fmu_path=str(vessel_fmu))  # fmt: skip
+        parts.append(record_episodes(env, OnnxPolicy(ensemble.onnx_path), range(20))
+                     .all_observations())  # fmt: skip
+        env.close()
+    return np.concatenate(parts)
+
+
+def _members_mean(obs: np.ndarray) -> np.ndarray:
+    nets = [load_run(run).agent.policy_net for run in MEMBERS]
+    return np.mean([torch_q_values(net, obs) for net in nets], axis=0)
+
+
+def _worst(q: np.ndarray, reference: np.ndarray) -> float:
+    return float(np.max(np.abs(q - reference) / np.maximum(1.0, np.abs(reference))))
+
+
+def test_onnxruntime_gives_the_mean_of_the_members_q_values(ensemble, observations):
+    assert len(observations) >= 500
+    reference = _members_mean(observations)
+    q = OnnxPolicy(ensemble.onnx_path).q_values(observations)
+    assert _worst(q, reference) <= Q_TOLERANCE
+    # and the mean is a policy of its own: it overrules a member somewhere
+    alone = torch_q_values(load_run(MEMBERS[0]).agent.policy_net, observations)
+    assert np.any(alone.argmax(axis=1) != q.argmax(axis=1))
+
+
+def test_generated_c_gives_what_onnxruntime_gives(ensemble, observations, tmp_path):
+    c = CPolicy.build(ensemble.c.directory, ensemble.metadata, ensemble.c.sources, tmp_path)
+    q = OnnxPolicy(ensemble.onnx_path).q_values(observations)
+    c_q = np.empty_like(q)
+    for i, o in enumerate(observations):
+        c.evaluate(o)
+        c_q[i] = c.q_values
+    assert ensemble.c.verify_ok
+    assert _worst(c_q, q) <= Q_TOLERANCE
+
+
+def test_the_ensemble_carries_the_members_contract_and_names_them(ensemble):
+    props = {p.key: p.value for p in onnx.load(ensemble.onnx_path).metadata_props}
+    read = PolicyMetadata.from_props(props)
+    member = metadata_for(load_run(MEMBERS[0]))
+    assert read == ensemble.metadata
+    assert read.run_name == ("Q-mean ensemble of 2: generalise-long-sonar seed 0, "
+                             "generalise-long-sonar seed 1")  # fmt: skip
+    hashes = "\n".join(load_run(run).config_sha256 for run in MEMBERS)
+    assert read.config_sha256 == hashlib.sha256(hashes.encode()).hexdigest()
+    assert read.n_beams == 32 and read.sonar_range == 5.0
+    assert (read.features, read.sensors, read.actions) == (
+        member.features, member.sensors, member.actions)  # fmt: skip
+    manifest = json.loads((ensemble.out_dir / "export.json").read_text())
+    assert [m["run"] for m in manifest["members"]] == [str(run) for run in MEMBERS]
+    for entry, run in zip(manifest["members"], MEMBERS, strict=True):
+        policy = (run / "policy.pt").read_bytes()
+        assert entry["policy_sha256"] == hashlib.sha256(policy).hexdigest()
+    assert manifest["fmus"] == {"2": "Controller.fmu"}
+
+
+def test_the_controller_fmu_of_the_ensemble_flies_as_its_onnx_does(ensemble, vessel_fmu):
+    """Controller.fmu co-simulated (with Sensors.fmu) and policy.onnx in our master, on the same
+    disturbed layouts: the same actions and states."""
+    from cdrloa.validate.command import validate
+
+    common = dict(fmu=vessel_fmu, scenarios="certified:5", disturbance="on")
+    onnx_run = validate(policy=ensemble.onnx_path, **common).results
+    fmu_run = validate(controller_fmu=ensemble.fmus[2], **common).results
+    for got, want in zip(fmu_run, onnx_run, strict=True):
+        for a, b in zip(got.traces, want.traces, strict=True):
+            assert np.array_equal(a.actions, b.actions)
+            assert np.max(np.abs(a.states - b.states)) <= 1e-9
+        assert got.summary == want.summary
+
+
+def test_members_that_observe_differently_are_refused_with_each_difference(tmp_path):
+    with pytest.raises(ExportError, match=r"cannot join an ensemble.*n_beams: 32 in .*16 in"):
+        export([MEMBERS[0], GENERALISE_RUN], tmp_path / "a", c_code=False, fmu_versions=())
+    with pytest.raises(ExportError, match=r"obs_mode: 'relative' in .*'paper' in"):
+        export([MEMBERS[0], PAPER_RUN], tmp_path / "b", c_code=False, fmu_versions=())
+    assert not (tmp_path / "a" / "policy.onnx").exists()
+
+
+def test_a_run_listed_twice_or_no_run_is_refused(tmp_path):
+    with pytest.raises(ExportError, match="listed twice"):
+        export([MEMBERS[0], MEMBERS[0]], tmp_path / "o", c_code=False, fmu_versions=())
+    with pytest.raises(ExportError, match="no run directory given"):
+        export([], tmp_path / "o", c_code=False, fmu_versions=())
+
+
+def test_cli_exports_an_ensemble_of_several_runs(tmp_path, capsys):
+    argv = ["export", *map(str, MEMBERS), "--out", str(tmp_path / "o"), "--no-c"]
+    assert cli_main(argv) == 0
+    assert "Q-mean ensemble of 2" in capsys.readouterr().out
+    argv = ["export", str(MEMBERS[0]), str(PAPER_RUN), "--out", str(tmp_path / "p"), "--no-c"]
+    assert cli_main(argv) == 2
+    assert "cannot join an ensemble" in capsys.readouterr().err
