@@ -22,10 +22,22 @@ from .scenario import GOAL_TOLERANCE, OBSTACLE_RADIUS
 
 
 class RuleBasedController:
-    def __init__(self, env, cruise_thrust: float = 15.0, avoid_angle: float = -math.pi / 3):
+    def __init__(
+        self,
+        env,
+        cruise_thrust: float = 15.0,
+        avoid_angle: float = -math.pi / 3,
+        react_range: float = 3.0,
+    ):
         self.env: VesselAvoidEnv = env.unwrapped
         self.cruise_thrust = cruise_thrust
         self.avoid_angle = avoid_angle  # heading offset from the goal while sigma = 1 (paper mode)
+        if not (math.isfinite(react_range) and react_range > 0):
+            raise ValueError(f"react_range = {react_range!r} must be a positive distance [m]")
+        # relative mode: an echo ahead nearer than react_range [m] (the paper's r_d) is one to
+        # turn from; a longer sonar does not make the rule turn from farther away (at 5 m it
+        # turned from whatever it saw ahead and timed out in ~90 % of the layouts)
+        self._react = min(1.0, react_range / self.env.sonar_range)  # in normalised range
         features = self.env.features
         self._index = {name: i for i, name in enumerate(features)}
         beams = [i for i, name in enumerate(features) if name.startswith("sonar_")]
@@ -58,7 +70,7 @@ class RuleBasedController:
                 bearing += self.avoid_angle
             return wrap_angle(bearing) > 0
         ranges = frame[self._beams]
-        if np.any(ranges[self._ahead] < 1.0):
+        if np.any(ranges[self._ahead] < self._react):
             # obstacle in front: turn toward the side whose nearest echo is farther away
             left = ranges[self._left].min(initial=np.inf)
             return left >= ranges[self._right].min(initial=np.inf)

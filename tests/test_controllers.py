@@ -80,6 +80,25 @@ def test_rule_based_controller_with_four_beams_turns_away_from_the_nearer_abeam_
     env.close()
 
 
+def test_rule_based_controller_reacts_at_three_metres_on_a_longer_sonar():
+    """On a 5 m sonar an echo ahead at 4 m is not yet one to turn from (the rule keeps its
+    3 m reaction distance, the paper's r_d); at 2.5 m it is."""
+    env = relative_env(n_beams=32, sonar_range=5.0)
+    controller = RuleBasedController(env)
+    obs, beam = _blank_obs(env)
+    obs[0, beam(0.0)] = 4.0 / 5.0
+    assert controller.predict(obs) == STARBOARD  # toward the goal
+    obs[0, beam(0.0)] = 2.5 / 5.0
+    assert controller.predict(obs) == PORT  # away from the echo
+    assert RuleBasedController(env, react_range=5.0).predict(obs) == PORT
+    obs[0, beam(0.0)] = 4.0 / 5.0
+    assert RuleBasedController(env, react_range=5.0).predict(obs) == PORT  # reaches 5 m
+    for bad in (0.0, -1.0, math.nan):
+        with pytest.raises(ValueError, match="react_range"):
+            RuleBasedController(env, react_range=bad)
+    env.close()
+
+
 @pytest.mark.parametrize("n_beams", [16, 8, 6])
 def test_rule_based_controller_decides_as_before_with_side_beams_ahead(n_beams):
     """Where each side has a beam ahead of abeam (16 beams, the default, and 8 or 6), the rule
