@@ -3,8 +3,9 @@ ceiling on the same held-out certified random scenarios, calm and with the paper
 
 - the DQN: the `generalise` preset's kept policy (unguided), exported to ONNX and run by
   `cdrloa validate` (onnxruntime in the loop with the vessel FMU; the mission ends at the goal);
-  and the Q-mean ensemble of every committed seed's kept policy, exported as one ONNX network
-  (`cdrloa export seed0 seed1 ...`) and validated the same way;
+  and the Q-mean ensemble of every committed seed's kept and last policies, exported as one
+  ONNX network (`cdrloa export seed0 ... seed0/last_policy.pt ...`) and validated the same way
+  (the rule chosen on a tuning stream of layouts, `results/generalisation/levers.md`);
 - the model-predictive controller and the rule-based controller (the policy's own sensors and
   actions) and the planner + tracker (privileged: it plans on the true map and tracks the true
   pose; the ceiling), each in the env with the same episode rules, on the same scenarios.
@@ -139,12 +140,21 @@ def run_line(run: Path) -> str:
     )
 
 
+def ensemble_members(runs: list[Path]) -> list[Path]:
+    """Every run's kept policy (the run directory), then every run's last policy."""
+    missing = [r for r in runs if not (r / "last_policy.pt").is_file()]
+    if missing:
+        raise SystemExit(f"{missing[0]} has no last_policy.pt: the ensemble takes every seed's")
+    return [*runs, *(r / "last_policy.pt" for r in runs)]
+
+
 def ensemble_line(runs: list[Path]) -> list[str]:
     if len(runs) < 2:
         return []
-    command = "cdrloa export " + " ".join(str(r.relative_to(ROOT)) for r in runs) + " --out DIR"
-    return [f"Ensemble: one ONNX network whose Q-values are the mean of the {len(runs)} seeds' "
-            f"kept policies' (`{command}`); every committed seed, none picked."]  # fmt: skip
+    members = " ".join(str(m.relative_to(ROOT)) for m in ensemble_members(runs))
+    return [f"Ensemble: one ONNX network whose Q-values are the mean of {2 * len(runs)} "
+            f"policies', each seed's kept and last (`cdrloa export {members} --out DIR`); "
+            "every committed seed, none picked."]  # fmt: skip
 
 
 def table(rows: list[dict]) -> list[str]:
@@ -183,9 +193,10 @@ def main() -> None:
     single = export(run, runs_dir / "export", c_code=False, fmu_versions=()).onnx_path
     policies = [(f"DQN, seed {seed_of(run)} (learned, unguided)", "validation", single)]
     if len(runs) > 1:  # every committed seed, not a choice among them: the test set picks nothing
-        ensemble = export(runs, runs_dir / "export-ensemble", c_code=False, fmu_versions=())
+        members = ensemble_members(runs)
+        ensemble = export(members, runs_dir / "export-ensemble", c_code=False, fmu_versions=())
         seeds = ", ".join(str(seed_of(r)) for r in runs)
-        name = f"DQN, Q-mean ensemble of seeds {seeds} (learned, unguided)"
+        name = f"DQN, Q-mean ensemble of seeds {seeds}, kept + last (learned, unguided)"
         policies.append((name, "validation-ensemble", ensemble.onnx_path))
     scenarios = parse_scenarios(args.scenarios)
     env = resolved(preset(args.preset)).env  # every setting written out, the sonar's included

@@ -1,10 +1,12 @@
 """Q-value ensembles of trained policies, flown in the validator's closed loop: the greedy action
 of the mean of the members' Q-values, against each member alone, on the same scenarios.
 
-A lever measured in ``results/generalisation/levers.md`` (it did not help): ``python
+A lever measured in ``results/generalisation/levers.md`` (on the paper's sonar weaker members
+pulled it down; on the long sonar it beat every member): ``python
 benchmarks/policy_ensemble.py RUN_DIR MEMBER.pt [MEMBER.pt ...] [--scenarios S] [--disturbance
 G]``. RUN_DIR gives the observation and plant settings (its policy metadata); every member must
-observe and act alike.
+observe and act alike. Any policy.pt can be a member (a run's last policy too); the exported
+form of an ensemble of runs' kept policies is ``cdrloa export RUN RUN ...``.
 The default scenarios are a held-out stream of their own (seed 7), not the test set.
 """
 

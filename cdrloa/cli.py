@@ -249,7 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "run_dir", type=Path, nargs="+",
-        help="a finished run (config.toml + policy.pt); several: their Q-mean ensemble",
+        help="a finished run (config.toml + policy.pt), or a .pt policy file in one "
+             "(e.g. RUN/last_policy.pt); several: their Q-mean ensemble",
     )  # fmt: skip
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument(

@@ -26,7 +26,9 @@ from cdrloa.policy_metadata import PolicyMetadata
 
 REPO = Path(__file__).resolve().parent.parent
 LONG_SONAR = REPO / "results" / "generalisation" / "generalise-long-sonar"
-MEMBERS = [LONG_SONAR / "seed0", LONG_SONAR / "seed1"]
+# two runs' kept policies and one run's last policy
+MEMBERS = [LONG_SONAR / "seed0", LONG_SONAR / "seed1", LONG_SONAR / "seed0" / "last_policy.pt"]
+POLICY_FILES = [LONG_SONAR / "seed0" / "policy.pt", LONG_SONAR / "seed1" / "policy.pt", MEMBERS[2]]
 PAPER_RUN = REPO / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0"
 GENERALISE_RUN = REPO / "results" / "generalisation" / "seed0"  # 16 beams reaching 3 m
 # relative to max(1, |Q|), as in test_export.py: float32 sums in other orders
@@ -87,18 +89,19 @@ def test_the_ensemble_carries_the_members_contract_and_names_them(ensemble):
     read = PolicyMetadata.from_props(props)
     member = metadata_for(load_run(MEMBERS[0]))
     assert read == ensemble.metadata
-    assert read.run_name == ("Q-mean ensemble of 2: generalise-long-sonar seed 0, "
-                             "generalise-long-sonar seed 1")  # fmt: skip
+    assert read.run_name == ("Q-mean ensemble of 3: generalise-long-sonar seed 0, "
+                             "generalise-long-sonar seed 1, "
+                             "generalise-long-sonar seed 0 (last_policy.pt)")  # fmt: skip
     hashes = "\n".join(load_run(run).config_sha256 for run in MEMBERS)
     assert read.config_sha256 == hashlib.sha256(hashes.encode()).hexdigest()
     assert read.n_beams == 32 and read.sonar_range == 5.0
     assert (read.features, read.sensors, read.actions) == (
         member.features, member.sensors, member.actions)  # fmt: skip
     manifest = json.loads((ensemble.out_dir / "export.json").read_text())
-    assert [m["run"] for m in manifest["members"]] == [str(run) for run in MEMBERS]
-    for entry, run in zip(manifest["members"], MEMBERS, strict=True):
-        policy = (run / "policy.pt").read_bytes()
-        assert entry["policy_sha256"] == hashlib.sha256(policy).hexdigest()
+    assert [(m["run"], m["policy"]) for m in manifest["members"]] == [
+        (str(f.parent), f.name) for f in POLICY_FILES]  # fmt: skip
+    for entry, policy in zip(manifest["members"], POLICY_FILES, strict=True):
+        assert entry["policy_sha256"] == hashlib.sha256(policy.read_bytes()).hexdigest()
     assert manifest["fmus"] == {"2": "Controller.fmu"}
 
 
@@ -125,9 +128,11 @@ def test_members_that_observe_differently_are_refused_with_each_difference(tmp_p
     assert not (tmp_path / "a" / "policy.onnx").exists()
 
 
-def test_a_run_listed_twice_or_no_run_is_refused(tmp_path):
-    with pytest.raises(ExportError, match="listed twice"):
-        export([MEMBERS[0], MEMBERS[0]], tmp_path / "o", c_code=False, fmu_versions=())
+def test_a_policy_listed_twice_a_missing_one_or_no_run_is_refused(tmp_path):
+    with pytest.raises(ExportError, match="policy.pt is listed twice"):  # the run's kept policy
+        export([MEMBERS[0], POLICY_FILES[0]], tmp_path / "o", c_code=False, fmu_versions=())
+    with pytest.raises(ExportError, match="best_policy.pt: no such policy file"):
+        export([MEMBERS[0], LONG_SONAR / "seed1" / "best_policy.pt"], tmp_path / "o")
     with pytest.raises(ExportError, match="no run directory given"):
         export([], tmp_path / "o", c_code=False, fmu_versions=())
 
@@ -135,7 +140,19 @@ def test_a_run_listed_twice_or_no_run_is_refused(tmp_path):
 def test_cli_exports_an_ensemble_of_several_runs(tmp_path, capsys):
     argv = ["export", *map(str, MEMBERS), "--out", str(tmp_path / "o"), "--no-c"]
     assert cli_main(argv) == 0
-    assert "Q-mean ensemble of 2" in capsys.readouterr().out
+    assert "Q-mean ensemble of 3" in capsys.readouterr().out
     argv = ["export", str(MEMBERS[0]), str(PAPER_RUN), "--out", str(tmp_path / "p"), "--no-c"]
     assert cli_main(argv) == 2
     assert "cannot join an ensemble" in capsys.readouterr().err
+
+
+def test_validate_takes_a_runs_policy_file_as_its_torch_policy(tmp_path, vessel_fmu):
+    """`--run RUN/last_policy.pt`: that policy with the run's config, not the kept one."""
+    from cdrloa.validate.command import validate
+
+    common = dict(fmu=vessel_fmu, scenarios="certified:5", figures=False)
+    last = validate(run=MEMBERS[2], report=tmp_path / "last", **common).results[0]
+    kept = validate(run=MEMBERS[0], **common).results[0]
+    assert "last_policy.pt" in (tmp_path / "last" / "report.md").read_text()
+    assert any(not np.array_equal(a.actions, b.actions)
+               for a, b in zip(last.traces, kept.traces, strict=True))  # fmt: skip

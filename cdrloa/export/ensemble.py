@@ -44,13 +44,13 @@ def ensemble_metadata(runs: Sequence[TrainedRun]) -> PolicyMetadata:
     """The members' common contract; provenance names every member and hashes their configs.
 
     Raises ``ExportError`` naming each field in which a member observes or acts differently
-    from the first, and a run listed twice."""
-    seen = {}
+    from the first, and a policy listed twice."""
+    seen = set()
     for run in runs:
-        key = run.path.resolve()
+        key = run.policy_path.resolve()
         if key in seen:
-            raise ExportError(f"{run.path} is listed twice in the ensemble")
-        seen[key] = run
+            raise ExportError(f"{run.policy_path} is listed twice in the ensemble")
+        seen.add(key)
     metadata = [metadata_for(run) for run in runs]
     first = metadata[0]
     for run, other in zip(runs[1:], metadata[1:], strict=True):
@@ -65,7 +65,7 @@ def ensemble_metadata(runs: Sequence[TrainedRun]) -> PolicyMetadata:
                 f"{run.path} cannot join an ensemble with {runs[0].path}: they observe or act "
                 "differently (" + "; ".join(diffs) + ")"
             )
-    names = ", ".join(f"{run.config.name} seed {run.config.seed}" for run in runs)
+    names = ", ".join(run.label for run in runs)
     hashes = "\n".join(run.config_sha256 for run in runs)
     return dataclasses.replace(
         first,

@@ -120,8 +120,9 @@ def _write_manifest(result: ExportResult) -> None:
         "members": [
             {
                 "run": str(run.path),
+                "policy": run.policy_path.name,
                 "config_sha256": run.config_sha256,
-                "policy_sha256": _sha256(run.path / "policy.pt"),
+                "policy_sha256": _sha256(run.policy_path),
             }
             for run in result.members
         ],

@@ -1,4 +1,5 @@
-"""Reads a training run directory: its resolved config, the hash of that config, the policy."""
+"""Reads a training run directory: its resolved config, the hash of that config, the policy
+(the kept ``policy.pt``, or another policy file of the run such as ``last_policy.pt``)."""
 
 from __future__ import annotations
 
@@ -18,13 +19,29 @@ class TrainedRun:
     config: TrainConfig  # resolved: every default written out
     config_sha256: str  # of the resolved config's TOML text
     agent: DQN
+    policy_path: Path  # the file the agent came from
+
+    @property
+    def label(self) -> str:
+        """``NAME seed S``, with the policy file when it is not the kept ``policy.pt``."""
+        policy = "" if self.policy_path.name == KEPT_POLICY else f" ({self.policy_path.name})"
+        return f"{self.config.name} seed {self.config.seed}{policy}"
+
+
+KEPT_POLICY = "policy.pt"
 
 
 def load_run(run_dir: str | Path) -> TrainedRun:
+    """``run_dir``: a run directory (its kept policy) or a ``.pt`` policy file inside one."""
     path = Path(run_dir)
+    policy_name = KEPT_POLICY
+    if path.suffix == ".pt":
+        if not path.is_file():
+            raise ExportError(f"{path}: no such policy file")
+        path, policy_name = path.parent, path.name
     if not path.is_dir():
         raise ExportError(f"{path}: no such run directory")
-    config_path, policy_path = path / "config.toml", path / "policy.pt"
+    config_path, policy_path = path / "config.toml", path / policy_name
     for needed in (config_path, policy_path):
         if not needed.is_file():
             raise ExportError(
@@ -42,4 +59,4 @@ def load_run(run_dir: str | Path) -> TrainedRun:
             f"{policy_path}: not a readable policy ({type(exc).__name__}: {exc})"
         ) from None
     digest = hashlib.sha256(to_toml(config).encode()).hexdigest()
-    return TrainedRun(path, config, digest, agent)
+    return TrainedRun(path, config, digest, agent, policy_path)

@@ -18,7 +18,10 @@ def add_validate_parser(sub) -> None:
     controller = p.add_mutually_exclusive_group(required=True)
     controller.add_argument("--policy", type=Path, help="policy.onnx (onnxruntime in the loop)")
     controller.add_argument("--controller-fmu", type=Path, help="Controller.fmu (co-simulation)")
-    controller.add_argument("--run", type=Path, help="a training run (its torch policy)")
+    controller.add_argument(
+        "--run", type=Path,
+        help="a training run (its kept torch policy), or a .pt policy file in one",
+    )  # fmt: skip
     p.add_argument("--fmu", type=Path, help="vessel FMU (default: the built Vessel.fmu)")
     p.add_argument("--scenarios", default="random:200",
                    help="paper | random:N[:SEED] | certified:N[:SEED] | FILE | DIR, each "
