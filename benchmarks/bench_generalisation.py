@@ -178,6 +178,10 @@ def main() -> None:
                              "the preset's lowest seed)")  # fmt: skip
     parser.add_argument("--scenarios", default="certified:1000")
     parser.add_argument("--baseline-episodes", type=int, default=1000)
+    parser.add_argument("--label",
+                        help="a measurement of its own (e.g. `confirmation` on a fresh "
+                             "--scenarios stream): NAME-LABEL.md/json, reports under "
+                             "PRESET/LABEL/")  # fmt: skip
     parser.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md")
     args = parser.parse_args()
     from cdrloa.controllers import ModelPredictiveController, RuleBasedController
@@ -185,6 +189,7 @@ def main() -> None:
     from cdrloa.tracker import PathTrackerController
 
     runs_dir = OUT / args.preset
+    reports_dir = runs_dir / args.label if args.label else runs_dir
     runs = sorted(runs_dir.glob("seed*"), key=lambda run: int(run.name[4:]))
     if args.run is None and not runs:
         raise SystemExit(f"{runs_dir} holds no seed* run; train one with `cdrloa train "
@@ -206,7 +211,7 @@ def main() -> None:
         few = scenarios[: args.baseline_episodes]
         started = time.perf_counter()
         rows = [
-            *(dqn_row(name, policy, args.scenarios, gain, runs_dir / f"{stem}-gain{gain:g}",
+            *(dqn_row(name, policy, args.scenarios, gain, reports_dir / f"{stem}-gain{gain:g}",
                       "`cdrloa validate`, onnxruntime + vessel FMU")
               for name, stem, policy in policies),
             controller_row("model-predictive (sonar + model)", ModelPredictiveController, few,
@@ -220,8 +225,10 @@ def main() -> None:
         sections += ["", f"### {label} ({time.perf_counter() - started:.0f} s)", "",
                      *table(rows)]  # fmt: skip
     default = args.preset == "generalise"
-    command = "python benchmarks/bench_generalisation.py" + (
-        "" if default else f" --preset {args.preset}"
+    command = (
+        "python benchmarks/bench_generalisation.py"
+        + ("" if default else f" --preset {args.preset}")
+        + (f" --scenarios {args.scenarios} --label {args.label}" if args.label else "")
     )
     lines = [
         f"## Generalisation: layouts never seen (`{command}`)",
@@ -237,16 +244,17 @@ def main() -> None:
         *sections,
     ]
     if runs:
-        lines += ["", "Learning curve: " + learning_curve(runs, runs_dir / "curve.png"),
+        lines += ["", "Learning curve: " + learning_curve(runs, reports_dir / "curve.png"),
                   "", f"### every seed's kept policy on `{args.scenarios}`", "",
                   *seed_table(runs, args.scenarios)]  # fmt: skip
     report = "\n".join(lines)
     print(report)
-    name = "generalisation" if default else args.preset
+    name = ("generalisation" if default else args.preset) + (f"-{args.label}" if args.label else "")
     (OUT / f"{name}.md").write_text(report + "\n")
     (OUT / f"{name}.json").write_text(json.dumps(data, indent=2) + "\n")
     if not args.no_write:
-        update_section("bench_generalisation" if default else f"bench_{args.preset}", report)
+        update_section("bench_generalisation" if name == "generalisation" else f"bench_{name}",
+                       report)  # fmt: skip
 
 
 if __name__ == "__main__":

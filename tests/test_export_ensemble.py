@@ -4,6 +4,7 @@ recorded in closed loop; members that observe or act differently are refused."""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -156,3 +157,11 @@ def test_validate_takes_a_runs_policy_file_as_its_torch_policy(tmp_path, vessel_
     assert "last_policy.pt" in (tmp_path / "last" / "report.md").read_text()
     assert any(not np.array_equal(a.actions, b.actions)
                for a, b in zip(last.traces, kept.traces, strict=True))  # fmt: skip
+
+
+def test_a_single_policy_file_exports_alone_and_says_which(tmp_path):
+    result = export(MEMBERS[2], tmp_path / "o", c_code=False, fmu_versions=())
+    assert result.metadata.run_name == "generalise-long-sonar (last_policy.pt)"
+    assert result.metadata.config_sha256 == load_run(MEMBERS[0]).config_sha256
+    kept = metadata_for(load_run(MEMBERS[0]))
+    assert result.metadata == dataclasses.replace(kept, run_name=result.metadata.run_name)

@@ -2,6 +2,7 @@
 from it with a runtime (``c/``), and a controller FMU (``Controller.fmu``) built from that C.
 
 ``cdrloa export RUN_DIR --out DIR`` on the command line; ``export(run_dir, out_dir)`` here.
+Several run directories (or ``RUN/last_policy.pt`` files) export as one Q-mean ensemble.
 """
 
 from .errors import ExportError
