@@ -148,12 +148,12 @@ def ensemble_members(runs: list[Path]) -> list[Path]:
     return [*runs, *(r / "last_policy.pt" for r in runs)]
 
 
-def ensemble_line(runs: list[Path]) -> list[str]:
-    if len(runs) < 2:
+def ensemble_line(members: list[Path]) -> list[str]:
+    if not members:
         return []
-    members = " ".join(str(m.relative_to(ROOT)) for m in ensemble_members(runs))
-    return [f"Ensemble: one ONNX network whose Q-values are the mean of {2 * len(runs)} "
-            f"policies', each seed's kept and last (`cdrloa export {members} --out DIR`); "
+    listed = " ".join(str(m.relative_to(ROOT)) for m in members)
+    return [f"Ensemble: one ONNX network whose Q-values are the mean of {len(members)} "
+            f"policies', each seed's kept and last (`cdrloa export {listed} --out DIR`); "
             "every committed seed, none picked."]  # fmt: skip
 
 
@@ -197,8 +197,8 @@ def main() -> None:
     run = args.run or runs[0]
     single = export(run, runs_dir / "export", c_code=False, fmu_versions=()).onnx_path
     policies = [(f"DQN, seed {seed_of(run)} (learned, unguided)", "validation", single)]
-    if len(runs) > 1:  # every committed seed, not a choice among them: the test set picks nothing
-        members = ensemble_members(runs)
+    members = ensemble_members(runs) if len(runs) > 1 else []
+    if members:  # every committed seed, not a choice among them: the test set picks nothing
         ensemble = export(members, runs_dir / "export-ensemble", c_code=False, fmu_versions=())
         seeds = ", ".join(str(seed_of(r)) for r in runs)
         name = f"DQN, Q-mean ensemble of seeds {seeds}, kept + last (learned, unguided)"
@@ -240,7 +240,7 @@ def main() -> None:
         "r_d is 3 m).",
         "",
         run_line(run),
-        *ensemble_line(runs),
+        *ensemble_line(members),
         *sections,
     ]
     if runs:

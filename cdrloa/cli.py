@@ -149,8 +149,7 @@ FMI_CHOICES = {"2": (2,), "3": (3,), "both": (2, 3), "none": ()}
 
 
 def _export(args: argparse.Namespace) -> int:
-    runs = args.run_dir[0] if len(args.run_dir) == 1 else args.run_dir
-    return _export_run(runs, args.out, not args.no_c, FMI_CHOICES[args.fmi])
+    return _export_run(args.run_dir, args.out, not args.no_c, FMI_CHOICES[args.fmi])
 
 
 def _export_run(

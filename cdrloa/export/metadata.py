@@ -10,7 +10,7 @@ import torch
 from ..observation import ACTIONS, ObservationConfig
 from ..policy_metadata import PolicyMetadata
 from .errors import ExportError
-from .run import KEPT_POLICY, TrainedRun
+from .run import TrainedRun
 
 EXPORTER = "torch.onnx.export (TorchScript exporter, dynamo=False), opset 17"
 
@@ -55,10 +55,7 @@ def metadata_for(run: TrainedRun) -> PolicyMetadata:
         control_interval=float(env["control_interval"]),
         reward=str(env["reward"]),
         config_sha256=run.config_sha256,
-        # a policy file other than the kept one says so: the config alone does not tell them apart
-        run_name=run.config.name
-        if run.policy_path.name == KEPT_POLICY
-        else f"{run.config.name} ({run.policy_path.name})",
+        run_name=run.config.name + run.policy_note,
         versions={
             "cdrloa": importlib.metadata.version("cdrloa"),
             "torch": torch.__version__,

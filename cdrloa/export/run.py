@@ -22,10 +22,15 @@ class TrainedRun:
     policy_path: Path  # the file the agent came from
 
     @property
+    def policy_note(self) -> str:
+        """`` (FILE)`` for a policy file other than the kept ``policy.pt``, else empty: the
+        config alone does not tell a run's policies apart."""
+        return "" if self.policy_path.name == KEPT_POLICY else f" ({self.policy_path.name})"
+
+    @property
     def label(self) -> str:
-        """``NAME seed S``, with the policy file when it is not the kept ``policy.pt``."""
-        policy = "" if self.policy_path.name == KEPT_POLICY else f" ({self.policy_path.name})"
-        return f"{self.config.name} seed {self.config.seed}{policy}"
+        """``NAME seed S``, with the policy file when it is not the kept one."""
+        return f"{self.config.name} seed {self.config.seed}{self.policy_note}"
 
 
 KEPT_POLICY = "policy.pt"
