@@ -4,9 +4,9 @@ of the mean of the members' Q-values, against each member alone, on the same sce
 A lever measured in ``results/generalisation/levers.md`` (on the paper's sonar weaker members
 pulled it down; on the long sonar it beat every member): ``python
 benchmarks/policy_ensemble.py RUN_DIR MEMBER.pt [MEMBER.pt ...] [--scenarios S] [--disturbance
-G]``. RUN_DIR gives the observation and plant settings (its policy metadata); every member must
-observe and act alike. Any policy.pt can be a member (a run's last policy too); the exported
-form of an ensemble of runs' kept policies is ``cdrloa export RUN RUN ...``.
+G] [--pessimism K]``. RUN_DIR gives the observation and plant settings (its policy
+metadata); every member must observe and act alike. Any policy.pt can be a member (a run's
+last policy too); the exported form of an ensemble is ``cdrloa export RUN RUN/last_policy.pt ...``.
 The default scenarios are a held-out stream of their own (seed 7), not the test set.
 """
 
@@ -27,19 +27,29 @@ from cdrloa.validate.runner import measure_episodes
 from cdrloa.validate.scenarios import parse_scenarios
 
 
-def mean_q_values(agents: list[DQN], obs: np.ndarray) -> np.ndarray:
-    """(B, frames, features) -> (B, actions): the members' mean Q-values, a writable array."""
+def member_q_values(agents: list[DQN], obs: np.ndarray) -> torch.Tensor:
+    """(B, frames, features) -> (members, B, actions)."""
     batch = torch.from_numpy(np.asarray(obs, dtype=np.float32))
     with torch.inference_mode():
-        return torch.stack([a.policy_net(batch) for a in agents]).mean(dim=0).numpy()
+        return torch.stack([a.policy_net(batch) for a in agents])
 
 
-def ensemble_policy(agents: list[DQN]):
-    """(B, frames, features) -> (B,) actions: argmax of the members' mean Q-values."""
+def mean_q_values(agents: list[DQN], obs: np.ndarray) -> np.ndarray:
+    """(B, frames, features) -> (B, actions): the members' mean Q-values, a writable array."""
+    return member_q_values(agents, obs).mean(dim=0).numpy()
+
+
+def ensemble_policy(agents: list[DQN], pessimism: float = 0.0):
+    """(B, frames, features) -> (B,) actions: argmax of the members' mean Q-values, less
+    ``pessimism`` times their standard deviation across the members (0: the plain mean)."""
     start = agents[0]._action_start
 
     def act(obs: np.ndarray) -> np.ndarray:
-        return mean_q_values(agents, obs).argmax(axis=1).astype(np.int64) + start
+        q = member_q_values(agents, obs)
+        scores = q.mean(dim=0)
+        if pessimism:
+            scores = scores - pessimism * q.std(dim=0, unbiased=False)
+        return scores.numpy().argmax(axis=1).astype(np.int64) + start
 
     return act
 
@@ -62,6 +72,9 @@ def main() -> None:
     parser.add_argument("members", type=Path, nargs="+", help="policy.pt files to average")
     parser.add_argument("--scenarios", default="certified:1000:7")
     parser.add_argument("--disturbance", type=float, default=0.0, help="gain")
+    parser.add_argument("--pessimism", type=float, default=0.0,
+                        help="K: the ensemble acts on the Q-values' mean - K * their standard "
+                             "deviation across the members")  # fmt: skip
     args = parser.parse_args()
     metadata = metadata_for(load_run(args.run))
     agents = [DQN.load(path) for path in args.members]
@@ -76,8 +89,10 @@ def main() -> None:
         success, collision = rates(ensemble_policy([agent]), metadata, scenarios, args.disturbance)
         print(f"  {path}: {success:.3f} / {collision:.3f}")
     if len(agents) > 1:
-        success, collision = rates(ensemble_policy(agents), metadata, scenarios, args.disturbance)
-        print(f"  ensemble of {len(agents)}: {success:.3f} / {collision:.3f}")
+        act = ensemble_policy(agents, args.pessimism)
+        success, collision = rates(act, metadata, scenarios, args.disturbance)
+        print(f"  ensemble of {len(agents)}, pessimism {args.pessimism:g}: "
+              f"{success:.3f} / {collision:.3f}")  # fmt: skip
 
 
 if __name__ == "__main__":
