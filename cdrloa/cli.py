@@ -113,15 +113,16 @@ def _train(args: argparse.Namespace) -> int:
 
 def _reproduce(args: argparse.Namespace) -> int:
     from .config import ConfigError
-    from .reproduce import reproduce
+    from .reproduce import LEARNERS, reproduce
 
-    for flag, value in (("--seeds", args.seeds), ("--workers", args.workers)):
+    flags = (("--seeds", args.seeds), ("--workers", args.workers), ("--learners", args.learners))
+    for flag, value in flags:
         if value is not None and value < 1:
             raise ConfigError(f"{flag} = {value} must be at least 1")
     seeds = list(range(args.seeds))
     workers = args.workers or (2 if args.backend == "local" else None)
     reproduce(args.out, seeds, args.calm_episodes, args.disturbed_episodes, workers,
-              args.backend, unguided=args.unguided)  # fmt: skip
+              args.backend, unguided=args.unguided, learners=args.learners or LEARNERS)  # fmt: skip
     print(f"results: {args.out / 'results.md'}, figures in {args.out / 'figures'}")
     return 0
 
@@ -227,6 +228,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="local process pool, or Ray tasks (RAY_ADDRESS: a cluster)")  # fmt: skip
     p.add_argument("--unguided", action="store_true",
                    help="explore without the rule-based guide (paper-unguided preset)")  # fmt: skip
+    p.add_argument("--learners", type=int,
+                   help="learners per seed at most: a fresh one while none has kept a verified "
+                        "policy (default 3; 1: no restarts)")  # fmt: skip
     p.set_defaults(func=_reproduce)
 
     p = sub.add_parser("sweep", help="grid or random search over config keys x seeds")

@@ -67,6 +67,11 @@ class TrainConfig:
     # Start perturbation of the selection episodes on a fixed scenario: uniform within
     # +-[0] m in x and y and +-[1] rad in psi (a random scenario is new per seed anyway).
     selection_start_noise: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    # Perturbed starts (a stream of their own) on which a policy is verified before it can be
+    # kept: flown only when its evaluation succeeds and its selection episodes score as well as
+    # the kept policy's, whose rate is then over selection + verification starts together. A
+    # rate from 20 starts overrates the best of many policies; over 100 it overrates less. 0: none.
+    verification_starts: int = 0
     # Start perturbation of the training episodes on a fixed scenario, likewise (drawn from
     # the episode's reset seed, so a resumed run draws the same starts). The evaluation and
     # the selection start as they say.
@@ -74,9 +79,10 @@ class TrainConfig:
     # Episodes over which random layouts grow from easy to full (cdrloa.curriculum); 0: none.
     curriculum_episodes: int = 0
     # Training past the budget until the kept policy is robust: while, after `episodes`, the
-    # kept policy's selection success is below `selection_target` (or its evaluation success
-    # below `success_threshold`), training goes on, up to `extra_episodes` more, stopping at
-    # the first evaluation after which it is not. 0: the run ends at `episodes`.
+    # kept policy's selection success (with verification_starts: over both sets of starts) is
+    # below `selection_target` (or its evaluation success below `success_threshold`), training
+    # goes on, up to `extra_episodes` more, stopping at the first evaluation after which it is
+    # not. 0: the run ends at `episodes`.
     selection_target: float = 0.0
     extra_episodes: int = 0
 
@@ -169,6 +175,14 @@ class TrainConfig:
                 raise ConfigError(
                     f"{key} = {noise!r} must be [position m, heading rad], both finite and >= 0"
                 )
+        v = self.verification_starts
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise ConfigError(f"verification_starts = {v!r} must be an integer >= 0")
+        if v and not (self.selection_seeds and any(self.selection_start_noise)):
+            raise ConfigError(
+                f"verification_starts = {v} verifies the selection on more perturbed starts: "
+                "it needs selection_seeds and a selection_start_noise on a fixed scenario"
+            )
         if not (
             isinstance(self.success_threshold, int | float) and 0 < self.success_threshold <= 1
         ):
@@ -413,6 +427,7 @@ LATER_DEFAULTS: dict[str, Any] = {
     "start_noise": [0.0, 0.0],
     "selection_target": 0.0,
     "extra_episodes": 0,
+    "verification_starts": 0,
 }
 
 

@@ -22,9 +22,25 @@ from .config import ConfigError, TrainConfig, preset
 from .controllers import RuleBasedController
 from .evaluation import EpisodeResult, run_episode
 from .render import plot_controls, plot_episode
-from .train import check_same_run, read_evaluations, reliable_episode, train_or_reuse
+from .train import (
+    check_same_run,
+    read_evaluations,
+    read_summary,
+    reliable_episode,
+    train_or_reuse,
+)
 
 REWARDS = ("basic", "end_enhancement", "comprehensive")
+
+
+# Each run keeps a policy verified robust: one whose selection episodes (20 perturbed starts)
+# score as well as the kept policy's flies 80 more, and the run trains on (up to its budget
+# again) until the kept policy succeeds from VERIFIED_TARGET of its 100.
+VERIFICATION_STARTS, VERIFIED_TARGET = 80, 0.95
+# A seed whose run ends without such a policy (its learner settled on a policy that grazes an
+# obstacle on its way to the goal: the paper's rewards barely punish it) starts a fresh learner,
+# up to LEARNERS in all; learner k > 0 of seed s trains with seed s + k * LEARNER_SEED_STRIDE.
+LEARNERS, LEARNER_SEED_STRIDE = 3, 1_000_000
 
 
 @dataclass(frozen=True)
@@ -42,10 +58,17 @@ class Experiment:
     def env(self) -> dict:
         return {"reward": self.reward, "disturbance": self.disturbance}
 
-    def config(self, seed: int) -> TrainConfig:
+    def config(self, seed: int, learner: int = 0) -> TrainConfig:
         return preset(self.base).replace(
-            name=self.name, episodes=self.episodes, seed=seed, env=self.env
-        )
+            name=self.name, episodes=self.episodes, seed=seed + learner * LEARNER_SEED_STRIDE,
+            env=self.env, verification_starts=VERIFICATION_STARTS,
+            selection_target=VERIFIED_TARGET, extra_episodes=self.episodes,
+        )  # fmt: skip
+
+    def run_dir(self, out: Path, seed: int, learner: int = 0) -> Path:
+        """Learner 0's run is ``seed<s>``, a fresh learner k's ``seed<s>-restart<k>``."""
+        restart = f"-restart{learner}" if learner else ""
+        return out / "runs" / self.name / f"seed{seed}{restart}"
 
 
 def experiments(
@@ -65,21 +88,36 @@ def run_all(
     seeds: list[int],
     workers: int | None = 2,
     backend: str = "local",
+    learners: int = LEARNERS,
 ) -> None:
     """Train (or reuse, or continue) every run on ``backend`` (``cdrloa.backend``: ``local``
-    worker processes or ``ray`` tasks), ``workers`` at once."""
+    worker processes or ``ray`` tasks), ``workers`` at once; then, up to ``learners`` per seed
+    in all, a fresh learner for each seed none of whose runs kept a policy meeting its
+    targets."""
+    if isinstance(learners, bool) or not isinstance(learners, int) or learners < 1:
+        raise ConfigError(f"learners = {learners!r} must be an integer >= 1")
+    pending = [(e, s) for e in exps for s in seeds]
+    for learner in range(learners):
+        jobs = [(e.config(s, learner), e.run_dir(out, s, learner)) for e, s in pending]
+        _train_all(jobs, workers, backend, f"restart {learner}" if learner else "training")
+        met = [read_summary(d / "summary.json").get("selected_meets_targets") for _, d in jobs]
+        pending = [job for job, ok in zip(pending, met, strict=True) if not ok]
+        if not pending:
+            break
+
+
+def _train_all(jobs: list[tuple[TrainConfig, Path]], workers, backend: str, label: str) -> None:
     from .backend import using_backend
 
-    jobs = [(e.config(s), out / "runs" / e.name / f"seed{s}") for e in exps for s in seeds]
     # longest first so the two workers finish together
-    jobs.sort(key=lambda j: -j[0].episodes)
+    jobs = sorted(jobs, key=lambda j: -j[0].episodes)
     for config, run_dir in jobs:  # before any training: never reuse runs with other settings
         check_same_run(
             run_dir, config, "reproduce", hint="Use another --out, or delete that run directory"
         )
     from tqdm import tqdm
 
-    bar = tqdm(total=len(jobs), unit="run", desc="training")
+    bar = tqdm(total=len(jobs), unit="run", desc=label)
     try:
         with using_backend(backend, workers) as runner:
             runner.map(train_or_reuse, [c for c, _ in jobs], [d.resolve() for _, d in jobs],
@@ -88,11 +126,35 @@ def run_all(
         bar.close()
 
 
+def learner_runs(out: Path, exp: Experiment, seed: int, learners: int = LEARNERS) -> list[Path]:
+    """The seed's runs in the order they were trained: its first learner's, then each
+    further learner's that exists, up to the first whose kept policy meets its targets (and
+    ``learners`` in all)."""
+    runs = []
+    while not runs or (
+        len(runs) < learners and (exp.run_dir(out, seed, len(runs)) / "summary.json").exists()
+    ):
+        runs.append(exp.run_dir(out, seed, len(runs)))
+        if read_summary(runs[-1] / "summary.json").get("selected_meets_targets"):
+            break
+    return runs
+
+
+def kept_run(runs: list[Path]) -> Path:
+    """The run whose policy the seed delivers: the last of ``learner_runs`` if it meets its
+    targets, else the one with the best verified success (the earliest on a tie)."""
+    summaries = [read_summary(r / "summary.json") for r in runs]
+    if summaries[-1].get("selected_meets_targets"):
+        return runs[-1]
+    rates = [s.get("selected_robust_success_rate") or 0.0 for s in summaries]
+    return runs[rates.index(max(rates))]
+
+
 def evaluations(out: Path, exp: Experiment, seed: int) -> list[dict[str, float]]:
     """The evaluation rows of one finished run: exactly those its budget implies (one every
     ``eval_every`` episodes), or ``RunDirectoryError`` naming the file -- an empty, damaged or
     short evaluations.csv would make a report from a partial history."""
-    return read_evaluations(out / "runs" / exp.name / f"seed{seed}", exp.config(seed))
+    return read_evaluations(exp.run_dir(out, seed), exp.config(seed))
 
 
 # The check of each final policy: 20 perturbed starts from a stream of their own (the runs
@@ -154,15 +216,22 @@ def iqm(values) -> float:
     return float(v[lo:hi].mean()) if hi > lo else float(v.mean())
 
 
-def summarise(out: Path, exp: Experiment, seeds: list[int]) -> dict:
+def summarise(out: Path, exp: Experiment, seeds: list[int], learners: int = LEARNERS) -> dict:
     if not seeds:
         raise ConfigError("seeds: at least one seed is needed")
-    runs = [out / "runs" / exp.name / f"seed{s}" for s in seeds]
     config = exp.config(seeds[0])  # the success rule the runs were trained and judged with
     threshold, window = config.success_threshold, config.reliable_window
     firsts, reliables, finals, greedy, perturbed = [], [], [], [], []
-    for seed, run in zip(seeds, runs, strict=True):
-        evals = evaluations(out, exp, seed)
+    trained, tried, verified = [], [], []
+    for seed in seeds:
+        evals = evaluations(out, exp, seed)  # the learning speed is the first learner's
+        runs = learner_runs(out, exp, seed, learners)
+        summaries = [read_summary(r / "summary.json") for r in runs]
+        trained.append(sum(s.get("episodes_trained", s["episodes"]) for s in summaries))
+        tried.append(len(runs))
+        run = kept_run(runs)
+        rate = read_summary(run / "summary.json").get("selected_robust_success_rate")
+        verified.append(None if rate is None else round(rate, 2))
         ok = [e for e in evals if e["success_rate"] >= threshold]
         firsts.append(int(ok[0]["episode"]) if ok else None)
         reliables.append(reliable_episode(evals, threshold, window))
@@ -181,6 +250,9 @@ def summarise(out: Path, exp: Experiment, seeds: list[int]) -> dict:
         "reliable_success_iqm": iqm(censored),
         "reliable_per_seed": reliables,
         "final_success_rate": float(np.mean(finals)),
+        "trained_per_seed": trained,
+        "learners_per_seed": tried,
+        "verified_per_seed": verified,
         "policy_success": float(np.mean([g.success for g in greedy])),
         "perturbed_per_seed": [round(p, 2) for p in perturbed],
         "policies_passing": f"{sum(passing)}/{len(passing)}",
@@ -262,6 +334,13 @@ TABLE_COLUMNS = (
     ("reliable_success_iqm", "reliable (IQM)", "{:.0f}"),
     ("reliable_per_seed", "reliable per seed", "{}"),
     ("final_success_rate", "last evaluation success", "{:.2f}"),
+    ("trained_per_seed", "episodes trained per seed", "{}"),
+    ("learners_per_seed", "learners per seed", "{}"),
+    (
+        "verified_per_seed",
+        "kept policy: success from its 100 selection + verification starts, per seed",
+        "{}",
+    ),
     ("policy_success", "kept policy: success", "{:.2f}"),
     ("perturbed_per_seed", "kept policy: success from 20 perturbed starts, per seed", "{}"),
     ("policies_passing", "kept policies passing", "{}"),
@@ -313,7 +392,11 @@ def claims(summaries: dict[str, dict]) -> list[str]:
     return lines
 
 
-def report(out: Path, exps: list[Experiment], seeds: list[int]) -> dict[str, dict]:
+def report(
+    out: Path, exps: list[Experiment], seeds: list[int], learners: int = LEARNERS
+) -> dict[str, dict]:
+    """results.md, results.csv and the figures of the finished runs; ``learners`` as given to
+    ``run_all`` (the report states it)."""
     for exp in exps:  # every history checked before any figure or table is written
         for seed in seeds:
             evaluations(out, exp, seed)
@@ -323,7 +406,7 @@ def report(out: Path, exps: list[Experiment], seeds: list[int]) -> dict[str, dic
         remove_stale_temp_files(folder)
     summaries = {}
     for exp in exps:
-        s = summarise(out, exp, seeds)
+        s = summarise(out, exp, seeds, learners)
         summaries[exp.name] = s
         episode_figures(figures, exp, s["_greedy"][0], s["_baseline"], seeds[0])
     for disturbed in (False, True):
@@ -351,7 +434,17 @@ def report(out: Path, exps: list[Experiment], seeds: list[int]) -> dict[str, dic
         f" Training episodes start within ±{noise[0]:g} m, ±{noise[1]:g} rad of the paper's"
         " start (`start_noise`; evaluations start at it). Each run keeps its best-evaluated"
         " policy (nominal success, then success from 20 perturbed starts, then return;"
-        " `policy.pt`, the last weights are `last_policy.pt`)."
+        " `policy.pt`, the last weights are `last_policy.pt`); a policy whose 20 starts score"
+        " as well as the kept one's is verified on"
+        f" {first.verification_starts} more (`verification_starts`) and judged on all"
+        f" {len(first.selection_seeds) + first.verification_starts}, and a run whose kept"
+        f" policy succeeds from fewer than {first.selection_target:.0%} of them at the budget's"
+        " end trains on, up to the budget again, until it does (`selection_target`,"
+        " `extra_episodes`). A seed whose run ends without such a policy starts a fresh learner"
+        f" (seed s + k × {LEARNER_SEED_STRIDE:,}, `runs/<experiment>/seed<s>-restart<k>`), up to"
+        f" {learners} in all, and delivers the first that has one (else the one with the best"
+        " verified success). The learning-speed columns and curves are each seed's first"
+        " learner's, over its budget."
         " The kept policy is checked on the paper scenario and on 20 other perturbed starts"
         " (±0.3 m, ±0.2 rad, a stream the selection never saw); it *passes* when it succeeds"
         f" on the first and on ≥ {CHECK_PASS:.0%} of the second. Path length, final distance,"
@@ -382,11 +475,12 @@ def reproduce(
     workers: int | None = 2,
     backend: str = "local",
     unguided: bool = False,
+    learners: int = LEARNERS,
 ) -> dict[str, dict]:
     """``unguided``: every run on the ``paper-unguided`` preset's exploration (no guide)."""
     out = Path(out)
     if not seeds:
         raise ConfigError("seeds: at least one seed is needed")
     exps = experiments(calm_episodes, disturbed_episodes, unguided)
-    run_all(out, exps, seeds, workers, backend)
-    return report(out, exps, seeds)
+    run_all(out, exps, seeds, workers, backend, learners)
+    return report(out, exps, seeds, learners)

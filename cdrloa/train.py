@@ -66,13 +66,22 @@ METRIC_FIELDS = (
     "epsilon", "mean_loss", *(f"term_{t}" for t in PAPER_TERMS),
 )  # fmt: skip
 SELECTION_FIELDS = ("selection_success_rate", "selection_mean_return")
-# Separates the selection episodes' start perturbations from every other random stream.
+# With verification_starts: the perturbed starts an evaluation's policy was judged on
+# (selection alone, or selection + verification) and its success and return over them.
+ROBUST_FIELDS = ("robust_starts", "robust_success_rate", "robust_mean_return")
+# Separate the selection and verification episodes' start perturbations from every other
+# random stream (and from each other).
 SELECTION_TAG = 0x5E1EC7
+VERIFICATION_TAG = 0x7E21F1
 
 
 def eval_fields(config: TrainConfig) -> tuple[str, ...]:
-    """``EVAL_FIELDS``, and the selection columns when the run selects its policy."""
-    return (*EVAL_FIELDS, *SELECTION_FIELDS) if config.selection_seeds else EVAL_FIELDS
+    """``EVAL_FIELDS``, and the selection (and verification) columns when the run selects its
+    policy."""
+    if not config.selection_seeds:
+        return EVAL_FIELDS
+    robust = ROBUST_FIELDS if config.verification_starts else ()
+    return (*EVAL_FIELDS, *SELECTION_FIELDS, *robust)
 
 
 def metric_fields(config: TrainConfig) -> tuple[str, ...]:
@@ -567,8 +576,14 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
         "env_steps_per_second": round((agent.num_timesteps - steps_before) / max(elapsed, 1e-9), 1),
     }  # fmt: skip
     if selector is not None:
-        summary.update(selected_episode=selector.best_episode,
-                       selected_selection_success_rate=selector.best_score[1])  # fmt: skip
+        kept = selector.best_row
+        summary["selected_episode"] = selector.best_episode
+        summary["selected_selection_success_rate"] = kept.get("selection_success_rate")
+        # what training on past the budget waits for: success_threshold and selection_target
+        summary["selected_meets_targets"] = selector.robust()
+        if config.verification_starts and kept:
+            summary["selected_robust_starts"] = int(kept["robust_starts"])
+            summary["selected_robust_success_rate"] = kept["robust_success_rate"]
     write_text_atomic(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     return TrainResult(run_dir, agent, first, reliable, final)
 
@@ -576,16 +591,22 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
 class PolicySelector:
     """Keeps the best policy seen at the evaluations: the evaluation's success rate first, the
     selection episodes' success rate second and their mean return third, the earlier evaluation
-    on a tie. ``best_policy.pt`` is rewritten whenever it improves, and every checkpoint carries
+    on a tie. With ``verification_starts``, the second and third are over the selection and
+    verification starts together for a policy that was verified (its evaluation succeeded and
+    its selection episodes scored as well as the kept policy's), else over the selection
+    starts. ``best_policy.pt`` is rewritten whenever it improves, and every checkpoint carries
     a copy (``attachments``), so a resumed run restores the best policy of the evaluations the
     checkpoint covers, which it recomputes from evaluations.csv."""
 
     def __init__(self, config: TrainConfig, run_dir: Path, evaluations: list[dict]):
         self.config, self.best_path = config, run_dir / "best_policy.pt"
-        self.best_score, self.best_episode = (-math.inf,) * 3, None
+        self.best_score, self.best_episode, self.best_row = (-math.inf,) * 3, None, {}
         for row in evaluations:
             self._consider(row)
-        self._scenarios = self._perturbed_starts()
+        self._scenarios = self._perturbed_starts(config.selection_seeds, SELECTION_TAG, "start")
+        self._verification = self._perturbed_starts(
+            range(config.verification_starts), VERIFICATION_TAG, "verify"
+        )
 
     def attachments(self) -> dict[str, bytes]:
         return {"best_policy": self.best_path.read_bytes()} if self.best_path.exists() else {}
@@ -607,25 +628,29 @@ class PolicySelector:
         c = self.config
         return success >= c.success_threshold and selection >= c.selection_target
 
+    def _score(self, row: dict) -> tuple[float, float, float]:
+        judged = "robust" if self.config.verification_starts else "selection"
+        return (row["success_rate"], row[f"{judged}_success_rate"], row[f"{judged}_mean_return"])
+
     def _consider(self, row: dict) -> bool:
-        score = (row["success_rate"], row["selection_success_rate"], row["selection_mean_return"])
+        score = self._score(row)
         if score > self.best_score:
-            self.best_score, self.best_episode = score, int(row["episode"])
+            self.best_score, self.best_episode, self.best_row = score, int(row["episode"]), row
             return True
         return False
 
-    def _perturbed_starts(self) -> list | None:
-        """One start-perturbed copy of the run's fixed scenario per seed; None when the
-        episodes start as the scenario says."""
+    def _perturbed_starts(self, seeds, tag: int, label: str) -> list | None:
+        """One start-perturbed copy of the run's fixed scenario per seed, drawn from the
+        stream ``tag``; None when the episodes start as the scenario says."""
         position, heading = self.config.selection_start_noise
         if position == 0 and heading == 0:
             return None
         from .scenario import perturbed_start
 
         base = fixed_scenario(self.config, "selection_start_noise")
-        return [perturbed_start(base, np.random.default_rng([seed, SELECTION_TAG]), position,
-                                heading, f"{base.name}-start-{seed}")
-                for seed in self.config.selection_seeds]  # fmt: skip
+        return [perturbed_start(base, np.random.default_rng([seed, tag]), position, heading,
+                                f"{base.name}-{label}-{seed}")
+                for seed in seeds]  # fmt: skip
 
     def evaluate(self, agent: DQN, env: gym.Env, ev: dict, results) -> dict[str, float]:
         """The selection columns of evaluation row ``ev`` (whose episodes are ``results``);
@@ -642,6 +667,14 @@ class PolicySelector:
             "selection_success_rate": float(np.mean([r.success for r in chosen])),
             "selection_mean_return": float(np.mean([r.episode_return for r in chosen])),
         }
+        if self.config.verification_starts:
+            screen = (ev["success_rate"], row["selection_success_rate"])
+            if screen[0] >= self.config.success_threshold and screen >= self.best_score[:2]:
+                chosen = chosen + [run_episode(env, agent.predict, seed, scenario=sc)
+                                   for seed, sc in enumerate(self._verification)]  # fmt: skip
+            row["robust_starts"] = len(chosen)
+            row["robust_success_rate"] = float(np.mean([r.success for r in chosen]))
+            row["robust_mean_return"] = float(np.mean([r.episode_return for r in chosen]))
         if self._consider({**ev, **row}):
             agent.save(self.best_path)
         return row

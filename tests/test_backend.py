@@ -316,13 +316,14 @@ def test_a_reproduction_on_ray_equals_the_local_pool_file_for_file(ray_started, 
     from cdrloa.reproduce import experiments, run_all
 
     exps = [e for e in experiments(calm_episodes=10) if not e.disturbance][:2]
-    run_all(tmp_path / "local", exps, [0, 1], workers=2)
-    run_all(tmp_path / "ray", exps, [0, 1], workers=2, backend="ray")
+    run_all(tmp_path / "local", exps, [0, 1], workers=2, learners=1)
+    run_all(tmp_path / "ray", exps, [0, 1], workers=2, backend="ray", learners=1)
     for e in exps:
         for seed in (0, 1):
             run = Path("runs") / e.name / f"seed{seed}"
             local_files = _run_files(tmp_path / "local" / run)
-            assert local_files["evaluations.csv"].count(b"\n") == 2  # header + episode 10
+            # header + episodes 10 and 20 (trained on: no policy is verified in 10 episodes)
+            assert local_files["evaluations.csv"].count(b"\n") == 3
             assert _run_files(tmp_path / "ray" / run) == local_files, run
 
 

@@ -77,12 +77,12 @@ def test_cli_default_out_cannot_escape_runs(tmp_path, capsys, monkeypatch):
     assert not any(tmp_path.parent.parent.glob("escaped*"))
 
 
-@pytest.mark.parametrize("seeds", ["0", "-2"])
-def test_reproduce_refuses_fewer_than_one_seed(tmp_path, capsys, seeds):
+@pytest.mark.parametrize("flag, value", [("--seeds", "0"), ("--seeds", "-2"), ("--learners", "0")])
+def test_reproduce_refuses_fewer_than_one_seed_or_learner(tmp_path, capsys, flag, value):
     out = tmp_path / "repro"
-    assert main(["reproduce", "--seeds", seeds, "--out", str(out)]) == 2
+    assert main(["reproduce", flag, value, "--out", str(out)]) == 2
     err = capsys.readouterr().err
-    assert f"--seeds = {seeds} must be at least 1" in err and "Traceback" not in err
+    assert f"{flag} = {value} must be at least 1" in err and "Traceback" not in err
     assert not out.exists()
 
 

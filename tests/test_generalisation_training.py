@@ -268,6 +268,75 @@ def test_a_robust_kept_policy_ends_the_run_at_the_budget(tmp_path, monkeypatch):
     assert len(read(run / "metrics.csv")) == 4
 
 
+VERIFIED = preset("smoke").replace(selection_seeds=[0, 1, 2], selection_start_noise=[0.3, 0.2],
+                                   verification_starts=2)  # fmt: skip
+
+
+class IdlePolicy:
+    """Always the first action, in the agent's place: a policy whose episodes fail, so the
+    selection scores it 0 and only the evaluation row decides whether it is verified."""
+
+    saved = 0
+
+    def predict(self, obs):
+        return 0
+
+    def save(self, path):
+        self.saved += 1
+        path.write_bytes(b"kept")
+
+
+@pytest.mark.parametrize(
+    "kept, success, verified",
+    [
+        ([], 1.0, True),  # succeeds, and scores as well as the (no) kept policy
+        ([], 0.0, False),  # its evaluation failed
+        # succeeds, but its 0 of 3 selection starts score below the kept policy's 1 of 2
+        (
+            [
+                {
+                    "episode": 2,
+                    "success_rate": 1.0,
+                    "robust_success_rate": 0.5,
+                    "robust_mean_return": 0.0,
+                }
+            ],
+            1.0,
+            False,
+        ),  # fmt: skip
+    ],
+)
+def test_a_policy_is_verified_when_it_could_be_kept(tmp_path, kept, success, verified):
+    from cdrloa.train import PolicySelector
+
+    selector = PolicySelector(VERIFIED, tmp_path, kept)
+    selection = {sc.start for sc in selector._scenarios}
+    assert len(selection | {sc.start for sc in selector._verification}) == 5  # streams apart
+    env, policy = gym.make(cdrloa.ENV_ID), IdlePolicy()
+    row = selector.evaluate(policy, env, {"episode": 4, "success_rate": success}, [])
+    env.close()
+    assert row["selection_success_rate"] == 0.0
+    assert row["robust_starts"] == (5 if verified else 3)
+    assert row["robust_success_rate"] == 0.0
+    # kept when it beats the kept policy on (evaluation, robust success, robust return)
+    assert (selector.best_episode == 4) is (not kept) and policy.saved == (not kept)
+
+
+def test_verified_selection_resumes_to_the_same_run(tmp_path):
+    config = VERIFIED.replace(episodes=4, eval_every=2, checkpoint_every=2)
+    run = train(config, tmp_path / "a", progress=False).run_dir
+    rows = read(run / "evaluations.csv")
+    assert [int(r["robust_starts"]) for r in rows] == [3, 3]  # the smoke runs never succeed
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["selected_robust_starts"] == 3 and summary["selected_robust_success_rate"] == 0
+    half = tmp_path / "b"
+    train(config.replace(episodes=2), half, progress=False)
+    train(config, half, resume=True, progress=False)
+    assert read(half / "evaluations.csv") == rows
+    assert json.loads((half / "summary.json").read_text())["selected_robust_starts"] == 3
+    assert "verification_starts" not in to_toml(preset("smoke"))  # off: configs read as they did
+
+
 @pytest.mark.parametrize(
     "changes, match",
     [
@@ -276,6 +345,10 @@ def test_a_robust_kept_policy_ends_the_run_at_the_budget(tmp_path, monkeypatch):
         ({"extra_episodes": -1}, "extra_episodes"),
         ({"selection_target": 1.5}, "selection_target"),
         ({"selection_target": True}, "selection_target"),
+        ({"verification_starts": -1}, "verification_starts = -1 must be"),
+        ({"verification_starts": True}, "verification_starts = True must be"),
+        ({"verification_starts": 3}, "needs selection_seeds"),  # smoke selects on none
+        ({"verification_starts": 3, "selection_seeds": [0]}, "selection_start_noise"),
     ],
 )
 def test_extension_config_errors(changes, match):

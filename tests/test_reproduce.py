@@ -8,7 +8,16 @@ import json
 import pytest
 
 from cdrloa.config import ConfigError
-from cdrloa.reproduce import experiments, iqm, report, reproduce, run_all
+from cdrloa.reproduce import (
+    LEARNER_SEED_STRIDE,
+    experiments,
+    iqm,
+    kept_run,
+    learner_runs,
+    report,
+    reproduce,
+    run_all,
+)
 from cdrloa.train import RunDirectoryError
 
 
@@ -30,9 +39,59 @@ def test_tiny_reproduction(tmp_path):
     assert [r["experiment"] for r in rows] == ["basic", "end_enhancement", "comprehensive"]
     # one evaluation cannot make 4 consecutive successes: censored at budget + 1
     assert all(float(r["reliable_success_median"]) == 11.0 for r in rows)
+    # no kept policy is robust after 10 episodes: every run trains on to twice its budget and
+    # each seed tries all 3 learners; the learning-speed columns above read learner 0's first
+    # 10 episodes
+    assert all(r["trained_per_seed"] == "[60, 60]" for r in rows)
+    assert all(r["learners_per_seed"] == "[3, 3]" for r in rows)
+    runs = tmp_path / "runs" / "basic"
+    assert sorted(p.name for p in runs.iterdir()) == [
+        "seed0", "seed0-restart1", "seed0-restart2", "seed1", "seed1-restart1", "seed1-restart2"
+    ]  # fmt: skip
+    restart = json.loads((runs / "seed1-restart2" / "summary.json").read_text())
+    assert restart["seed"] == 1 + 2 * LEARNER_SEED_STRIDE
+    assert "episodes trained per seed" in text and "verified on 80 more" in text
+    assert "a fresh learner" in text
     figures = {p.name for p in (tmp_path / "figures").iterdir()}
     assert {"trajectory_basic.png", "controls_basic.png", "learning_curves.png"} <= figures
     assert all((tmp_path / "figures" / f).stat().st_size > 1000 for f in figures)
+
+
+def test_every_run_keeps_a_verified_policy_and_trains_on_until_it_has_one():
+    for exp in experiments(unguided=False) + experiments(unguided=True):
+        config = exp.config(0)
+        assert (config.verification_starts, config.selection_target) == (80, 0.95)
+        assert config.extra_episodes == config.episodes == exp.episodes
+        assert len(config.selection_seeds) == 20 and config.selection_start_noise == [0.3, 0.2]
+
+
+def _finished_run(run, meets: bool, rate: float | None) -> None:
+    run.mkdir(parents=True)
+    summary = {"episodes": 300, "selected_meets_targets": meets}
+    (run / "summary.json").write_text(json.dumps(summary | {"selected_robust_success_rate": rate}))
+
+
+@pytest.mark.parametrize(
+    "learners, kept, tried",
+    [
+        ([(True, 0.96)], 0, 1),
+        ([(False, 0.79), (True, 0.95), (False, 0.99)], 1, 2),  # a stale third is not counted
+        ([(False, 0.79), (False, 0.92), (False, None)], 1, 3),  # none met: the best verified
+        ([(False, None), (False, None)], 0, 2),  # none verified: the first
+    ],
+)
+def test_a_seed_delivers_its_first_learner_that_met_the_targets(tmp_path, learners, kept, tried):
+    exp = experiments()[0]
+    for k, (meets, rate) in enumerate(learners):
+        _finished_run(exp.run_dir(tmp_path, 3, k), meets, rate)
+    runs = learner_runs(tmp_path, exp, 3)
+    assert len(runs) == tried and kept_run(runs) == exp.run_dir(tmp_path, 3, kept)
+    assert learner_runs(tmp_path, exp, 3, learners=1) == [exp.run_dir(tmp_path, 3)]
+
+
+def test_learners_must_be_a_positive_integer(tmp_path):
+    with pytest.raises(ConfigError, match="learners = 0 must be an integer >= 1"):
+        run_all(tmp_path, experiments()[:1], [0], learners=0)
 
 
 def test_an_unguided_reproduction_explores_without_the_guide(tmp_path):
@@ -113,7 +172,8 @@ def test_report_refuses_a_damaged_evaluation_history_naming_the_file(tmp_path, d
     run_all(tmp_path, exps, [0], workers=1)
     path = tmp_path / "runs" / "basic" / "seed0" / "evaluations.csv"
     lines = path.read_bytes().splitlines(keepends=True)
-    assert len(lines) == 2  # the header and the evaluation at episode 10
+    # the header, the evaluation at episode 10 and one at 20 (trained on: none was verified)
+    assert len(lines) == 3
     if damage is None:
         path.unlink()
     elif damage == "keep header":
