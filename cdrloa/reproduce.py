@@ -100,7 +100,7 @@ def run_all(
     for learner in range(learners):
         jobs = [(e.config(s, learner), e.run_dir(out, s, learner)) for e, s in pending]
         _train_all(jobs, workers, backend, f"restart {learner}" if learner else "training")
-        met = [read_summary(d / "summary.json").get("selected_meets_targets") for _, d in jobs]
+        met = [meets_targets(read_summary(d / "summary.json")) for _, d in jobs]
         pending = [job for job, ok in zip(pending, met, strict=True) if not ok]
         if not pending:
             break
@@ -126,27 +126,34 @@ def _train_all(jobs: list[tuple[TrainConfig, Path]], workers, backend: str, labe
         bar.close()
 
 
-def learner_runs(out: Path, exp: Experiment, seed: int, learners: int = LEARNERS) -> list[Path]:
-    """The seed's runs in the order they were trained: its first learner's, then each
-    further learner's that exists, up to the first whose kept policy meets its targets (and
-    ``learners`` in all)."""
+def meets_targets(summary: dict) -> bool:
+    """The run's kept policy met its targets (what training on past the budget waits for)."""
+    return bool(summary.get("selected_meets_targets"))
+
+
+def learner_runs(
+    out: Path, exp: Experiment, seed: int, learners: int = LEARNERS
+) -> list[tuple[Path, dict]]:
+    """The seed's runs and their summaries in the order they were trained: its first
+    learner's, then each further learner's that exists, up to the first whose kept policy
+    meets its targets (and ``learners`` in all)."""
     runs = []
     while not runs or (
         len(runs) < learners and (exp.run_dir(out, seed, len(runs)) / "summary.json").exists()
     ):
-        runs.append(exp.run_dir(out, seed, len(runs)))
-        if read_summary(runs[-1] / "summary.json").get("selected_meets_targets"):
+        run = exp.run_dir(out, seed, len(runs))
+        runs.append((run, read_summary(run / "summary.json")))
+        if meets_targets(runs[-1][1]):
             break
     return runs
 
 
-def kept_run(runs: list[Path]) -> Path:
+def kept_run(runs: list[tuple[Path, dict]]) -> tuple[Path, dict]:
     """The run whose policy the seed delivers: the last of ``learner_runs`` if it meets its
     targets, else the one with the best verified success (the earliest on a tie)."""
-    summaries = [read_summary(r / "summary.json") for r in runs]
-    if summaries[-1].get("selected_meets_targets"):
+    if meets_targets(runs[-1][1]):
         return runs[-1]
-    rates = [s.get("selected_robust_success_rate") or 0.0 for s in summaries]
+    rates = [summary.get("selected_robust_success_rate") or 0.0 for _, summary in runs]
     return runs[rates.index(max(rates))]
 
 
@@ -226,11 +233,10 @@ def summarise(out: Path, exp: Experiment, seeds: list[int], learners: int = LEAR
     for seed in seeds:
         evals = evaluations(out, exp, seed)  # the learning speed is the first learner's
         runs = learner_runs(out, exp, seed, learners)
-        summaries = [read_summary(r / "summary.json") for r in runs]
-        trained.append(sum(s.get("episodes_trained", s["episodes"]) for s in summaries))
+        trained.append(sum(s.get("episodes_trained", s["episodes"]) for _, s in runs))
         tried.append(len(runs))
-        run = kept_run(runs)
-        rate = read_summary(run / "summary.json").get("selected_robust_success_rate")
+        run, kept = kept_run(runs)
+        rate = kept.get("selected_robust_success_rate")
         verified.append(None if rate is None else round(rate, 2))
         ok = [e for e in evals if e["success_rate"] >= threshold]
         firsts.append(int(ok[0]["episode"]) if ok else None)

@@ -85,8 +85,8 @@ def test_a_seed_delivers_its_first_learner_that_met_the_targets(tmp_path, learne
     for k, (meets, rate) in enumerate(learners):
         _finished_run(exp.run_dir(tmp_path, 3, k), meets, rate)
     runs = learner_runs(tmp_path, exp, 3)
-    assert len(runs) == tried and kept_run(runs) == exp.run_dir(tmp_path, 3, kept)
-    assert learner_runs(tmp_path, exp, 3, learners=1) == [exp.run_dir(tmp_path, 3)]
+    assert len(runs) == tried and kept_run(runs)[0] == exp.run_dir(tmp_path, 3, kept)
+    assert [r for r, _ in learner_runs(tmp_path, exp, 3, learners=1)] == [exp.run_dir(tmp_path, 3)]
 
 
 def test_learners_must_be_a_positive_integer(tmp_path):
