@@ -2,8 +2,8 @@
 
 Everything else about the package is in pyproject.toml. The folders stay where they are in the
 repository (fmu_build/, export/runtime/, modelica/); building copies each into the package as
-``cdrloa/_data/<name>`` (the table is ``cdrloa.resources.RESOURCES``), where
-``cdrloa.resources.resource_dir`` finds them when cdrloa runs without a checkout. An editable
+``cdrloa/_data/<name>`` (the table is ``cdrloa.util.resources.RESOURCES``), where
+``cdrloa.util.resources.resource_dir`` finds them when cdrloa runs without a checkout. An editable
 install runs from the checkout and so copies nothing. MANIFEST.in puts the same folders into an
 sdist, so a wheel built from the sdist has them too.
 """
@@ -23,8 +23,9 @@ IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc", "*.o", "*.so", "*.dylib"
 
 
 def _resources():
-    """cdrloa/resources.py loaded by path: importing the package would need its dependencies."""
-    spec = importlib.util.spec_from_file_location("_cdrloa_resources", HERE / "cdrloa/resources.py")
+    """cdrloa/util/resources.py loaded by path: importing the package needs its dependencies."""
+    path = HERE / "cdrloa" / "util" / "resources.py"
+    spec = importlib.util.spec_from_file_location("_cdrloa_resources", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

@@ -67,7 +67,7 @@ def main() -> None:
 
 Wall time of a fresh process, as a shell runs it (the venv's `cdrloa` console script, from a
 folder outside the checkout), {args.runs} runs after one untimed warm-up. Target: `cdrloa --help`
-< {TARGET_S} s: the CLI, `cdrloa.config` and `import cdrloa` import neither torch nor (for
+< {TARGET_S} s: the CLI, `cdrloa.training.config` and `import cdrloa` import neither torch nor (for
 `import cdrloa`) gymnasium and numpy.
 
 | command | median s | min s | max s |

@@ -17,8 +17,8 @@ import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from cdrloa.config import AGENT_DEFAULTS, preset
-from cdrloa.train import train
+from cdrloa.training.config import AGENT_DEFAULTS, preset
+from cdrloa.training.train import train
 
 sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402

@@ -129,7 +129,7 @@ def trial_files(out: Path) -> dict:
 
 
 def sweep_once(spec: Path, out: Path, backend: str, workers: int) -> tuple[float, dict]:
-    from cdrloa.sweep import load_sweep, run_sweep
+    from cdrloa.experiments.sweep import load_sweep, run_sweep
 
     t0 = time.perf_counter()
     outcome = run_sweep(load_sweep(spec), out, backend=backend, workers=workers, progress=False)
@@ -151,7 +151,7 @@ def validate_once(onnx: Path, fmu: Path, episodes: int, **backend) -> tuple[floa
 
 def drawing_seconds(episodes: int) -> float:
     """Drawing the validation's scenarios in one process."""
-    from cdrloa.validate.scenarios import parse_scenarios
+    from cdrloa.world.sets import parse_scenarios
 
     t0 = time.perf_counter()
     parse_scenarios(SCENARIOS.format(n=episodes))
@@ -166,7 +166,7 @@ def _stepper(conn, onnx: str, fmu: str, episodes: int, rounds: int) -> None:
     scenarios once untimed (plants up, caches warm), then on "go" ``rounds`` times, timed."""
     from cdrloa.validate.closed_loop import Conditions, PolicyLoop
     from cdrloa.validate.policies import onnx_policy
-    from cdrloa.validate.scenarios import random_set
+    from cdrloa.world.sets import random_set
 
     loaded = onnx_policy(onnx)
     loop = PolicyLoop(loaded.act, loaded.metadata, fmu, batch_size=128)
@@ -257,7 +257,7 @@ def main() -> None:
     args = parser.parse_args()
     from cdrloa.backend import TRAINING_PRELOAD
     from cdrloa.export import export
-    from cdrloa.fmu_builder import ensure_fmu
+    from cdrloa.fmi.builder import ensure_fmu
     from cdrloa.validate.command import WORKER_PRELOAD
 
     preload = {"sweep": TRAINING_PRELOAD, "validation": WORKER_PRELOAD}

@@ -21,7 +21,7 @@ import gymnasium as gym
 import numpy as np
 
 import cdrloa  # noqa: F401  (registers the environment)
-from cdrloa.plant import Plant
+from cdrloa.plant.vessel import Plant
 
 sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402

@@ -30,11 +30,11 @@ sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402
 
 import cdrloa  # noqa: E402
-from cdrloa.config import preset  # noqa: E402
-from cdrloa.evaluation import run_episode  # noqa: E402
-from cdrloa.train import resolved  # noqa: E402
+from cdrloa.training.config import preset  # noqa: E402
+from cdrloa.training.evaluation import run_episode  # noqa: E402
+from cdrloa.training.train import resolved  # noqa: E402
 from cdrloa.validate.metrics import wilson_interval  # noqa: E402
-from cdrloa.validate.scenarios import parse_scenarios  # noqa: E402
+from cdrloa.world.sets import parse_scenarios  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "results" / "generalisation"
@@ -184,9 +184,9 @@ def main() -> None:
                              "PRESET/LABEL/")  # fmt: skip
     parser.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md")
     args = parser.parse_args()
-    from cdrloa.controllers import ModelPredictiveController, RuleBasedController
+    from cdrloa.control.rule_based import ModelPredictiveController, RuleBasedController
+    from cdrloa.control.tracker import PathTrackerController
     from cdrloa.export import export
-    from cdrloa.tracker import PathTrackerController
 
     runs_dir = OUT / args.preset
     reports_dir = runs_dir / args.label if args.label else runs_dir

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cdrloa.reproduce import Experiment, run_all, summarise
+from cdrloa.experiments.reproduce import Experiment, run_all, summarise
 
 sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402

@@ -1,9 +1,9 @@
 """Certified scenarios and the privileged planner + tracker ceiling, with the real vessel FMU:
 
-1. certification: how many ``random_scenario`` draws ``cdrloa.planner`` rejects and why (no
+1. certification: how many ``random_scenario`` draws ``cdrloa.world.planner`` rejects and why (no
    path / too long), on the held-out stream that ``certified:N`` filters, at three margins and
    for a crowded generator variant; and the planner's time per certification;
-2. the tracker (``cdrloa.tracker.PathTrackerController``) closed loop on ``certified:1000``
+2. the tracker (``cdrloa.control.tracker.PathTrackerController``) closed loop on ``certified:1000``
    (``parse_scenarios``, the validator's set), calm and with the disturbance (gain 1), in both
    obs modes, judged over the whole 50 steps and up to the first goal entry, with Wilson 95 %
    intervals; the rule-based floor beside it;
@@ -30,13 +30,13 @@ import gymnasium as gym
 import numpy as np
 
 import cdrloa
-from cdrloa.controllers import RuleBasedController
-from cdrloa.evaluation import run_episode
-from cdrloa.planner import DEFAULT_MARGIN, DEFAULT_MAX_PATH_LENGTH, plan_path
-from cdrloa.scenario import Obstacle, Scenario, certification_stats, random_scenario
-from cdrloa.tracker import TUNING_TAG, PathTrackerController, tuning_scenarios
+from cdrloa.control.rule_based import RuleBasedController
+from cdrloa.control.tracker import TUNING_TAG, PathTrackerController, tuning_scenarios
+from cdrloa.training.evaluation import run_episode
 from cdrloa.validate.metrics import wilson_interval
-from cdrloa.validate.scenarios import DEFAULT_RANDOM_SEED, HELD_OUT_TAG, parse_scenarios
+from cdrloa.world.planner import DEFAULT_MARGIN, DEFAULT_MAX_PATH_LENGTH, plan_path
+from cdrloa.world.scenario import Obstacle, Scenario, certification_stats, random_scenario
+from cdrloa.world.sets import DEFAULT_RANDOM_SEED, HELD_OUT_TAG, parse_scenarios
 
 ROOT = Path(__file__).resolve().parent.parent
 SECTIONS = ("stats", "tracker", "horizon", "gaps", "tune")
@@ -46,7 +46,7 @@ CROWDED = {"n_obstacles": (8, 12), "lateral": 6.0, "min_gap": -0.8, "max_tries":
 
 @dataclass(frozen=True)
 class Outcome:
-    """One episode, judged as ``cdrloa.evaluation`` does (the start state is not judged)."""
+    """One episode, judged as ``cdrloa.training.evaluation`` does (the start is not judged)."""
 
     first_reach: int | None  # step of the first entry into the goal disc
     first_collision: int | None  # step of the first entry into a collision disc
@@ -63,7 +63,7 @@ class Outcome:
 
 
 def fly(env, policy, scenario: Scenario, seed: int) -> Outcome:
-    """``cdrloa.evaluation.run_episode`` on ``scenario``: every step until the env ends it."""
+    """``cdrloa.training.evaluation.run_episode`` on ``scenario``: every step to the end."""
     result = run_episode(env, policy, seed, scenario=scenario)
     return Outcome(result.first_reach_step, result.first_collision_step)
 
@@ -131,7 +131,8 @@ def tracker_section(n: int) -> list[str]:
     lines = [
         f"## Closed loop on `{spec}` (the validator's set, built in {built:.1f} s)",
         "",
-        "Success = entered the goal disc and never a collision disc (`cdrloa.evaluation`), over",
+        "Success = entered the goal disc and never a collision disc "
+        "(`cdrloa.training.evaluation`), over",
         "all 50 steps, and judged up to the first goal entry (a mission that ends at the goal).",
         "Rates with Wilson 95 % intervals.",
         "",

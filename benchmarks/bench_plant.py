@@ -1,7 +1,7 @@
 """Plant step cost, measured side by side in one run (target: hot path <= 3x the pure-C loop).
 
 1. fmpy's convenience API: FMU2Slave.setReal / doStep / getReal (new ctypes arrays per call);
-2. cdrloa.plant.Plant.step: the same FMI calls over preallocated arrays;
+2. cdrloa.plant.vessel.Plant.step: the same FMI calls over preallocated arrays;
 3. a pure-C loop over the same model code (vessel.c via the model interface, no FMI, no Python).
 
 Also reports reset() against re-instantiating the FMU. Run: `python benchmarks/bench_plant.py`.
@@ -19,8 +19,8 @@ from pathlib import Path
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
 
-from cdrloa.fmu_builder import BASE_FLAGS, DEFAULT_SOURCE_DIR, build_fmu, find_compiler
-from cdrloa.plant import INPUTS, OUTPUTS, Plant
+from cdrloa.fmi.builder import BASE_FLAGS, DEFAULT_SOURCE_DIR, build_fmu, find_compiler
+from cdrloa.plant.vessel import INPUTS, OUTPUTS, Plant
 
 sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402
@@ -125,9 +125,9 @@ def main() -> None:
         "## Plant step (`python benchmarks/bench_plant.py`)",
         "",
         "µs per communication step, vessel FMU (FMI 2.0, disturbance on, RK4 sub-step 0.01 s),",
-        "best of repeated runs. Target: `cdrloa.plant` hot path ≤ 3× the pure-C loop.",
+        "best of repeated runs. Target: `cdrloa.plant.vessel` hot path ≤ 3× the pure-C loop.",
         "",
-        "| step h | fmpy convenience API | cdrloa.plant hot path | pure-C loop | hot / C "
+        "| step h | fmpy convenience API | cdrloa.plant.vessel hot path | pure-C loop | hot / C "
         "| fmpy / hot |",
         "|---|---|---|---|---|---|",
     ]  # fmt: skip

@@ -1,10 +1,10 @@
 """Exported-policy cost, measured side by side in one run, for a committed policy:
 
 1. torch eager (the training code's network, one thread, inference mode);
-2. onnxruntime on the exported ``policy.onnx`` (``cdrloa.onnx_policy.OnnxPolicy``: tuned
+2. onnxruntime on the exported ``policy.onnx`` (``cdrloa.policy.onnx_policy.OnnxPolicy``: tuned
    session, IOBinding at batch 1);
 3. the generated C on the host, timed in C (``benchmarks/c/bench_policy.c``);
-4. a ``Controller.fmu`` control step through ``cdrloa.fmu`` (set sensors, doStep, get commands).
+4. a ``Controller.fmu`` control step through ``cdrloa.fmi.fmu`` (set sensors, doStep, get commands).
 
 Single-observation latency p50/p99 (Q-values + greedy action) and batch-1000 throughput, over
 observations recorded from closed-loop rollouts. Targets: onnxruntime >= 5x faster than torch
@@ -30,9 +30,9 @@ from cdrloa.agent.runtime import configure_torch_threads
 from cdrloa.export import export
 from cdrloa.export.recording import record_episodes
 from cdrloa.export.run import load_run
-from cdrloa.fmu import FMU
-from cdrloa.fmu_builder import find_compiler
-from cdrloa.onnx_policy import OnnxPolicy
+from cdrloa.fmi.builder import find_compiler
+from cdrloa.fmi.fmu import FMU
+from cdrloa.policy.onnx_policy import OnnxPolicy
 
 sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402
@@ -197,7 +197,7 @@ def main() -> None:
         "|---|---|---|---|---|",
         *ratios,
         "",
-        "The FMU row is timed from Python through `cdrloa.fmu` ports (ctypes calls included), "
+        "The FMU row is timed from Python through `cdrloa.fmi.fmu` ports (ctypes calls included), "
         "the C rows inside C.",
     ])  # fmt: skip
     print(body)

@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from cdrloa.backend import make_backend
-from cdrloa.config import TrainConfig, preset
-from cdrloa.reproduce import band_figure
-from cdrloa.train import check_same_run, read_evaluations, reliable_episode, train_or_reuse
+from cdrloa.experiments.reproduce import band_figure
+from cdrloa.training.config import TrainConfig, preset
+from cdrloa.training.train import check_same_run, read_evaluations, reliable_episode, train_or_reuse
 
 sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402

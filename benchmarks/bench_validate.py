@@ -27,15 +27,15 @@ from pathlib import Path
 import numpy as np
 
 from cdrloa.backend import make_backend
+from cdrloa.cosim.master import ClosedLoopSystem
+from cdrloa.cosim.sensors_fmu import build_sensors_fmu
 from cdrloa.export import export
-from cdrloa.fmu_builder import ensure_fmu
-from cdrloa.plant import Plant
-from cdrloa.sensors_fmu import build_sensors_fmu
+from cdrloa.fmi.builder import ensure_fmu
+from cdrloa.plant.vessel import Plant
 from cdrloa.validate.closed_loop import Conditions, PolicyLoop
 from cdrloa.validate.command import validate
-from cdrloa.validate.cosim import ClosedLoopSystem
 from cdrloa.validate.policies import onnx_policy
-from cdrloa.validate.scenarios import random_set
+from cdrloa.world.sets import random_set
 
 sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402

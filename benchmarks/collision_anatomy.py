@@ -23,10 +23,10 @@ import gymnasium as gym
 import numpy as np
 
 import cdrloa
-from cdrloa.config import load_config
-from cdrloa.geometry import sonar_ranges, wrap_angle
-from cdrloa.onnx_policy import OnnxPolicy
-from cdrloa.validate.scenarios import parse_scenarios
+from cdrloa.policy.onnx_policy import OnnxPolicy
+from cdrloa.training.config import load_config
+from cdrloa.world.geometry import sonar_ranges, wrap_angle
+from cdrloa.world.sets import parse_scenarios
 
 
 def collision_step(env, policy, scenario) -> tuple[float, float, float, float]:

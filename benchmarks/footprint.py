@@ -36,10 +36,10 @@ from pathlib import Path
 import gymnasium as gym
 
 import cdrloa
-from cdrloa.config import load_config
 from cdrloa.export import export
 from cdrloa.export.recording import episode_header, record_episodes
-from cdrloa.onnx_policy import OnnxPolicy
+from cdrloa.policy.onnx_policy import OnnxPolicy
+from cdrloa.training.config import load_config
 
 sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402

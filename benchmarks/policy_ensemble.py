@@ -18,13 +18,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cdrloa import fmu_builder
 from cdrloa.agent.dqn import DQN
 from cdrloa.export.metadata import metadata_for
 from cdrloa.export.run import load_run
+from cdrloa.fmi import builder as fmu_builder
 from cdrloa.validate.closed_loop import Conditions, PolicyLoop
 from cdrloa.validate.runner import measure_episodes
-from cdrloa.validate.scenarios import parse_scenarios
+from cdrloa.world.sets import parse_scenarios
 
 
 def member_q_values(agents: list[DQN], obs: np.ndarray) -> torch.Tensor:

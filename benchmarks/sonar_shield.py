@@ -22,10 +22,10 @@ import numpy as np
 from policy_ensemble import ensemble_policy, mean_q_values, rates
 
 from cdrloa.agent.dqn import DQN
+from cdrloa.env.observation import ACTIONS, ObservationConfig
 from cdrloa.export.metadata import metadata_for
 from cdrloa.export.run import load_run
-from cdrloa.observation import ACTIONS, ObservationConfig
-from cdrloa.validate.scenarios import parse_scenarios
+from cdrloa.world.sets import parse_scenarios
 
 LOWERS_THRUST = np.array([thrust < 0 for thrust, _ in ACTIONS])
 

@@ -4,11 +4,11 @@ RuleBasedController.
 The tuning set is ``random_scenario(rng)`` drawn in turn from
 ``rng = np.random.default_rng([seed, TUNING_TAG])``: a stream that neither training (the env's
 ``np_random`` seeded with episode seeds 0, 1, ...) nor validation
-(``cdrloa.validate.scenarios``: ``[SEED, HELD_OUT_TAG]``) draws from. Every candidate flies the
+(``cdrloa.world.sets``: ``[SEED, HELD_OUT_TAG]``) draws from. Every candidate flies the
 same scenarios calm and with the disturbance (env kwarg ``disturbance=True``), from rest, 50
 steps of 0.5 s, in ``obs_mode="relative"``. It is picked by the mean of the two success rates,
-success as ``cdrloa.evaluation`` defines it: the goal disc entered at some step and no collision
-in the whole episode. The tables also give success judged only up to the first goal entry.
+success as ``cdrloa.training.evaluation`` defines it: the goal disc entered at some step and no
+collision in the whole episode. The tables also give success judged only up to the first goal entry.
 
 Search: one pass of coordinate descent over ``GRID`` in its order, from the hand-picked
 ``START`` (the values found while designing the controller on a scratch stream
@@ -73,10 +73,10 @@ import gymnasium as gym
 import numpy as np
 
 import cdrloa
-from cdrloa.controllers import ModelPredictiveController, RuleBasedController
-from cdrloa.evaluation import run_episode
-from cdrloa.scenario import random_scenario
-from cdrloa.validate.scenarios import HELD_OUT_TAG, parse_scenarios
+from cdrloa.control.rule_based import ModelPredictiveController, RuleBasedController
+from cdrloa.training.evaluation import run_episode
+from cdrloa.world.scenario import random_scenario
+from cdrloa.world.sets import HELD_OUT_TAG, parse_scenarios
 
 TUNING_TAG = 0xBA5E1  # the tuning stream's tag: not HELD_OUT_TAG, not a training seed stream
 assert TUNING_TAG != HELD_OUT_TAG
@@ -126,8 +126,8 @@ class Outcome:
 
 
 def fly(env, policy, scenario) -> tuple[bool, bool, bool]:
-    """One episode of ``cdrloa.evaluation.run_episode`` on ``scenario``: (reached, collided,
-    collided before the first goal entry, or at its step)."""
+    """One episode of ``cdrloa.training.evaluation.run_episode`` on ``scenario``: (reached,
+    collided, collided before the first goal entry, or at its step)."""
     r = run_episode(env, policy, None, scenario=scenario)
     first_collision, first_reach = r.first_collision_step, r.first_reach_step
     before = first_collision is not None and (first_reach is None or first_collision <= first_reach)

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from cdrloa.fmu_builder import BuildOptions, build_fmu
+from cdrloa.fmi.builder import BuildOptions, build_fmu
 
 # Tests over ~4 s (``pytest --durations=30``) in files that do not mark themselves ``slow``:
 # node id (or a file: all its tests, when the cost is a module fixture they share) -> the cost.
@@ -81,17 +81,17 @@ def library_fmu(vessel_fmu, monkeypatch) -> Path:
     """The session's FMI 2.0 ``vessel_fmu`` standing in for the library's own build: ``Plant()``
     and so ``gym.make(ENV_ID)`` without an ``fmu_path`` get it instead of calling ``ensure_fmu``
     (other models and FMI versions still go to ``ensure_fmu``)."""
-    import cdrloa.fmu_builder
+    import cdrloa.fmi.builder
 
-    ensure_fmu = cdrloa.fmu_builder.ensure_fmu
+    ensure_fmu = cdrloa.fmi.builder.ensure_fmu
 
-    def session_fmu(fmi_version: int = 2, model=cdrloa.fmu_builder.VESSEL) -> Path:
-        if fmi_version == 2 and model == cdrloa.fmu_builder.VESSEL:
+    def session_fmu(fmi_version: int = 2, model=cdrloa.fmi.builder.VESSEL) -> Path:
+        if fmi_version == 2 and model == cdrloa.fmi.builder.VESSEL:
             return vessel_fmu
         return ensure_fmu(fmi_version, model)
 
     # everything in-process asks fmu_builder.ensure_fmu (by attribute), so one patch serves all
-    monkeypatch.setattr(cdrloa.fmu_builder, "ensure_fmu", session_fmu)
+    monkeypatch.setattr(cdrloa.fmi.builder, "ensure_fmu", session_fmu)
     return vessel_fmu
 
 

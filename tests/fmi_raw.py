@@ -11,7 +11,7 @@ from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
 from fmpy.fmi3 import FMU3Slave, fmi3IntermediateUpdateCallback, fmi3LogMessageCallback
 
-from cdrloa import fmi2_logging
+from cdrloa.fmi import fmi2_log as fmi2_logging
 
 OK, WARNING, DISCARD, ERROR = 0, 1, 2, 3
 

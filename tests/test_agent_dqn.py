@@ -11,7 +11,7 @@ import torch
 
 import cdrloa.agent.runtime as runtime
 from cdrloa.agent import DQN, DQNConfig, EpisodeStats, configure_torch_threads
-from cdrloa.mirror import ObservationMirror
+from cdrloa.env.mirror import ObservationMirror
 
 
 @pytest.fixture(autouse=True, scope="module")

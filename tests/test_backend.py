@@ -123,7 +123,7 @@ def test_unpicklable_work_and_bad_backends_are_refused():
         make_backend("dask")
     with pytest.raises(BackendError, match="positive integer"):
         make_backend("local", 0)
-    for bad in ("cdrloa.train", ["cdrloa..train"], [3]):
+    for bad in ("cdrloa.training.train", ["cdrloa..train"], [3]):
         with pytest.raises(BackendError, match=r"preload = .* must be a sequence of module names"):
             make_backend("local", 1, preload=bad)
 
@@ -131,7 +131,7 @@ def test_unpicklable_work_and_bad_backends_are_refused():
 PRELOAD_PROBE = """
 import json, sys
 from cdrloa.backend import make_backend, worker_info
-asked, other = "cdrloa.validate.closed_loop", "cdrloa.train"
+asked, other = "cdrloa.validate.closed_loop", "cdrloa.training.train"
 with make_backend(sys.argv[1], 1, preload=("cdrloa.backend.local", asked)) as backend:
     print(json.dumps(backend.map(worker_info, [False], [(asked, other)])[0]["loaded"]))
 """
@@ -178,7 +178,7 @@ def test_ray_gives_the_local_results_with_the_same_thread_hygiene(ray_started, l
 def test_ray_workers_import_the_preload_before_the_backend_returns(ray_started):
     from cdrloa.backend.ray_backend import RayBackend
 
-    with RayBackend(2, preload=("colorsys", "cdrloa.validate.scenarios")) as backend:
+    with RayBackend(2, preload=("colorsys", "cdrloa.world.sets")) as backend:
         assert backend.warmed and os.getpid() not in backend.warmed
         assert backend.map(_slow_square, [3]) == [9]
     with pytest.raises(ModuleNotFoundError, match="no_such_module"):
@@ -213,7 +213,7 @@ def started(pid):  # seconds since boot at which process pid started
 
 def trial(i):
     keys = ("OMP_NUM_THREADS", "CDRLOA_TORCH_THREADS", "PL_DISABLE_FORK")
-    return {"loaded": all(m in sys.modules for m in ("torch", "cdrloa.train", "ray.tune")),
+    return {"loaded": all(m in sys.modules for m in ("torch", "cdrloa.training.train", "ray.tune")),
             "env": [os.environ.get(k) for k in keys], "started": started(os.getpid())}
 
 if __name__ == "__main__":
@@ -313,7 +313,7 @@ def _run_files(run: Path) -> dict[str, object]:
 @pytest.mark.slow
 def test_a_reproduction_on_ray_equals_the_local_pool_file_for_file(ray_started, tmp_path):
     """A reproduction subset (two experiments, two seeds, a tiny budget) by ``run_all``."""
-    from cdrloa.reproduce import experiments, run_all
+    from cdrloa.experiments.reproduce import experiments, run_all
 
     exps = [e for e in experiments(calm_episodes=10) if not e.disturbance][:2]
     run_all(tmp_path / "local", exps, [0, 1], workers=2, learners=1)
@@ -345,7 +345,7 @@ def test_chunks_are_whole_batches():
 
 
 def test_packed_traces_come_back_field_for_field():
-    from cdrloa.validate.trace import EpisodeTrace
+    from cdrloa.cosim.trace import EpisodeTrace
 
     rng = np.random.default_rng(0)
 
@@ -388,7 +388,7 @@ def test_local_workers_close_their_plants_and_leave_no_extraction_behind(relativ
 
 def test_the_workers_draw_the_scenarios_of_their_chunks(relative_onnx, vessel_fmu):
     from cdrloa.validate.runner import HELD_OUT_RANDOM
-    from cdrloa.validate.scenarios import drawn_scenario, random_set
+    from cdrloa.world.sets import drawn_scenario, random_set
 
     drawn_scenario.cache_clear()
     with LocalBackend(2) as backend:
@@ -403,7 +403,7 @@ def test_the_workers_draw_the_scenarios_of_their_chunks(relative_onnx, vessel_fm
 
 
 def test_bad_scenarios_and_families_are_refused_before_a_worker_starts(relative_onnx, vessel_fmu):
-    from cdrloa.scenario import ScenarioError
+    from cdrloa.world.scenario import ScenarioError
 
     common = dict(policy=relative_onnx, fmu=vessel_fmu, figures=False)
     with LocalBackend(2) as backend:

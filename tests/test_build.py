@@ -8,7 +8,7 @@ import pytest
 from fmpy import read_model_description
 
 from cdrloa.cli import main
-from cdrloa.fmu_builder import DEFAULT_SOURCE_DIR, BuildError, BuildOptions, build_fmu
+from cdrloa.fmi.builder import DEFAULT_SOURCE_DIR, BuildError, BuildOptions, build_fmu
 
 
 def test_cli_builds_fmi3(tmp_path, capsys):

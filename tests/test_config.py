@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from cdrloa.cli import main
-from cdrloa.config import ConfigError, TrainConfig, load_config
+from cdrloa.training.config import ConfigError, TrainConfig, load_config
 
 
 def write(tmp_path, text: str):

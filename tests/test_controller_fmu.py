@@ -13,12 +13,12 @@ from fmpy.validation import validate_fmu
 from fmu_rebuild import rebuild_from_sources
 
 import cdrloa  # noqa: F401  (registers the environment)
+from cdrloa.env.observation import measure
 from cdrloa.export import export
 from cdrloa.export.recording import record_episodes
-from cdrloa.fmu import FMU, FMUError, FMUInputError
-from cdrloa.observation import measure
-from cdrloa.onnx_policy import OnnxPolicy
+from cdrloa.fmi.fmu import FMU, FMUError, FMUInputError
 from cdrloa.plant import Plant
+from cdrloa.policy.onnx_policy import OnnxPolicy
 
 REPO = Path(__file__).resolve().parent.parent
 RUNS = {

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 import cdrloa
-from cdrloa.controllers import ModelPredictiveController, RuleBasedController
-from cdrloa.evaluation import evaluate, success_rate
-from cdrloa.scenario import Scenario, paper_scenario
+from cdrloa.control.rule_based import ModelPredictiveController, RuleBasedController
+from cdrloa.training.evaluation import evaluate, success_rate
+from cdrloa.world.scenario import Scenario, paper_scenario
 
 # the environments here run on the session's FMU, not build/Vessel.fmu in the checkout
 pytestmark = pytest.mark.usefixtures("library_fmu")

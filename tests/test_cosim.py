@@ -14,14 +14,9 @@ import numpy as np
 import pytest
 
 import cdrloa  # noqa: F401  (registers the environment)
-from cdrloa.export import export
-from cdrloa.fmu import FMU
-from cdrloa.observation import apply_action
-from cdrloa.onnx_policy import OnnxPolicy
-from cdrloa.scenario import Obstacle, Scenario, paper_scenario, random_scenario
-from cdrloa.sensors_fmu import build_sensors_fmu
-from cdrloa.validate.cosim import ClosedLoopSystem, CosimError
-from cdrloa.validate.ssp import (
+from cdrloa.cosim.master import ClosedLoopSystem, CosimError
+from cdrloa.cosim.sensors_fmu import build_sensors_fmu
+from cdrloa.cosim.ssp import (
     SSD_NAME,
     SSPError,
     read_ssd,
@@ -30,7 +25,12 @@ from cdrloa.validate.ssp import (
     validate_ssd,
     write_ssp,
 )
-from cdrloa.validate.trace import EpisodeTrace
+from cdrloa.cosim.trace import EpisodeTrace
+from cdrloa.env.observation import apply_action
+from cdrloa.export import export
+from cdrloa.fmi.fmu import FMU
+from cdrloa.policy.onnx_policy import OnnxPolicy
+from cdrloa.world.scenario import Obstacle, Scenario, paper_scenario, random_scenario
 
 REPO = Path(__file__).resolve().parent.parent
 RUNS = {

@@ -25,7 +25,6 @@ import numpy as np
 import pytest
 
 import cdrloa
-from cdrloa.config import load_config
 from cdrloa.export import export
 from cdrloa.export.recording import (
     Recording,
@@ -33,7 +32,8 @@ from cdrloa.export.recording import (
     record_episodes,
     write_episodes_text,
 )
-from cdrloa.onnx_policy import OnnxPolicy
+from cdrloa.policy.onnx_policy import OnnxPolicy
+from cdrloa.training.config import load_config
 
 REPO = Path(__file__).resolve().parents[1]
 KIT = REPO / "export"

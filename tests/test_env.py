@@ -13,15 +13,15 @@ from gymnasium.utils.env_checker import check_env
 
 import cdrloa
 from cdrloa.env import ACTIONS, PAPER_FEATURES, VesselAvoidEnv
-from cdrloa.geometry import wrap_angle
-from cdrloa.observation import ObservationConfig
-from cdrloa.scenario import Obstacle, Scenario
+from cdrloa.env.observation import ObservationConfig
+from cdrloa.world.geometry import wrap_angle
+from cdrloa.world.scenario import Obstacle, Scenario
 
 ENV = cdrloa.ENV_ID
 # every gym.make / VesselAvoidEnv here runs on the session's FMU, not build/Vessel.fmu
 pytestmark = pytest.mark.usefixtures("library_fmu")
 
-# around the right of the paper scenario's obstacle block, see cdrloa.scenario.paper_scenario
+# around the right of the paper scenario's obstacle block, see cdrloa.world.scenario.paper_scenario
 PAPER_WAYPOINTS = [(5.0, -1.5), (11.5, 3.0), (10.0, 8.0)]
 
 

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from fmi_raw import DISCARD, ERROR, OK, RawFmu
 
-from cdrloa.fmu import FMU, FMUInputError
-from cdrloa.fmu_builder import DEFAULT_SOURCE_DIR, find_compiler
+from cdrloa.fmi.builder import DEFAULT_SOURCE_DIR, find_compiler
+from cdrloa.fmi.fmu import FMU, FMUInputError
 from cdrloa.plant import Plant, PlantDiverged, PlantError, PlantInputError
 
 # negative cubic damping and full thrust: the surge speed grows without bound

@@ -24,8 +24,8 @@ from cdrloa.export.metadata import metadata_for
 from cdrloa.export.onnx_graph import torch_q_values
 from cdrloa.export.recording import Recording, record_episodes
 from cdrloa.export.run import load_run
-from cdrloa.onnx_policy import OnnxPolicy, PolicyFileError, PolicyInputError
-from cdrloa.policy_metadata import PolicyMetadata, PolicyMetadataError
+from cdrloa.policy.metadata import PolicyMetadata, PolicyMetadataError
+from cdrloa.policy.onnx_policy import OnnxPolicy, PolicyFileError, PolicyInputError
 
 REPO = Path(__file__).resolve().parent.parent
 RUNS = {

@@ -22,8 +22,8 @@ from cdrloa.export.metadata import metadata_for
 from cdrloa.export.onnx_graph import torch_q_values
 from cdrloa.export.recording import record_episodes
 from cdrloa.export.run import load_run
-from cdrloa.onnx_policy import OnnxPolicy
-from cdrloa.policy_metadata import PolicyMetadata
+from cdrloa.policy.metadata import PolicyMetadata
+from cdrloa.policy.onnx_policy import OnnxPolicy
 
 REPO = Path(__file__).resolve().parent.parent
 LONG_SONAR = REPO / "results" / "generalisation" / "generalise-long-sonar"

@@ -15,7 +15,7 @@ from fmpy import read_model_description, simulate_fmu
 from fmpy.validation import validate_fmu
 from fmu_rebuild import rebuild_from_sources
 
-from cdrloa.fmu_builder import fmi_header_dir
+from cdrloa.fmi.builder import fmi_header_dir
 
 OUTPUT_UNITS = {"x": "m", "y": "m", "psi": "rad", "u": "m/s", "v": "m/s", "r": "rad/s"}
 SET_B = {

@@ -1,4 +1,4 @@
-"""cdrloa.fmu, the generic co-simulation wrapper, on the real vessel FMUs through fmpy: ports
+"""cdrloa.fmi.fmu, the generic co-simulation wrapper, on the real vessel FMUs through fmpy: ports
 reproduce the plant, bad files and bad values raise named errors, divergence and use after
 close are exceptions (not crashes), instances keep their log messages apart, and stale
 extraction directories of dead processes are cleaned up."""
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdrloa.fmu import (
+from cdrloa.fmi.fmu import (
     FMU,
     FMUDiverged,
     FMUError,

@@ -14,13 +14,13 @@ import pytest
 import cdrloa
 from cdrloa.agent import DQN
 from cdrloa.agent.dqn import DQNConfig
-from cdrloa.config import ConfigError, preset, to_toml
-from cdrloa.controllers import RuleBasedController
-from cdrloa.reward import make_reward, proximity
-from cdrloa.scenario import Scenario
-from cdrloa.train import resolved, train
+from cdrloa.control.rule_based import RuleBasedController
+from cdrloa.cosim.trace import EpisodeTrace
+from cdrloa.env.reward import make_reward, proximity
+from cdrloa.training.config import ConfigError, preset, to_toml
+from cdrloa.training.train import resolved, train
 from cdrloa.validate.metrics import episode_metrics
-from cdrloa.validate.trace import EpisodeTrace
+from cdrloa.world.scenario import Scenario
 
 pytestmark = pytest.mark.usefixtures("library_fmu")
 
@@ -205,8 +205,8 @@ def test_selection_on_perturbed_starts_of_the_paper_scenario(tmp_path):
 
 
 def test_training_starts_are_perturbed_by_the_episode_seed_and_nothing_else_is(tmp_path):
-    from cdrloa.scenario import paper_scenario
-    from cdrloa.start_noise import StartNoise
+    from cdrloa.training.wrappers import StartNoise
+    from cdrloa.world.scenario import paper_scenario
 
     paper = paper_scenario()
     env = StartNoise(gym.make(cdrloa.ENV_ID), paper, 0.5, 0.3)
@@ -237,7 +237,7 @@ def test_a_run_whose_kept_policy_is_not_robust_trains_on_until_the_limit(tmp_pat
     trains its extra episodes; continued with the extension from a run that ended at the
     budget, it is that same run (the training before the budget's end does not depend on it);
     a reused run with another extension is continued, not reused."""
-    from cdrloa.train import train_or_reuse
+    from cdrloa.training.train import train_or_reuse
 
     extended = SMALL.replace(episodes=4, selection_target=1.0, extra_episodes=4)
     run = train(extended, tmp_path / "a", progress=False).run_dir
@@ -258,7 +258,7 @@ def test_a_run_whose_kept_policy_is_not_robust_trains_on_until_the_limit(tmp_pat
 
 
 def test_a_robust_kept_policy_ends_the_run_at_the_budget(tmp_path, monkeypatch):
-    from cdrloa.train import PolicySelector
+    from cdrloa.training.train import PolicySelector
 
     monkeypatch.setattr(PolicySelector, "robust", lambda self: True)
     config = SMALL.replace(episodes=4, selection_target=1.0, extra_episodes=4)
@@ -307,7 +307,7 @@ class IdlePolicy:
     ],
 )
 def test_a_policy_is_verified_when_it_could_be_kept(tmp_path, kept, success, verified):
-    from cdrloa.train import PolicySelector
+    from cdrloa.training.train import PolicySelector
 
     selector = PolicySelector(VERIFIED, tmp_path, kept)
     selection = {sc.start for sc in selector._scenarios}

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from cdrloa.env import VesselAvoidEnv
-from cdrloa.mirror import ObservationMirror
-from cdrloa.observation import ACTIONS, ObservationConfig, frame_from_sensors, measure
-from cdrloa.scenario import Scenario, random_scenario
+from cdrloa.env.mirror import ObservationMirror
+from cdrloa.env.observation import ACTIONS, ObservationConfig, frame_from_sensors, measure
+from cdrloa.world.scenario import Scenario, random_scenario
 
 
 @pytest.mark.parametrize("n_beams", [16, 5])

@@ -196,7 +196,7 @@ def test_c_fmu_interface_matches_modelica(request, fmu_fixture):
 @pytest.mark.parametrize("fmu_fixture", FMU_FIXTURES)
 @pytest.mark.parametrize("tau_u, tau_r, gain, initial", CASES)
 def test_c_fmu_matches_modelica(request, fmu_fixture, tau_u, tau_r, gain, initial):
-    from cdrloa.plant import Plant
+    from cdrloa.plant.vessel import Plant
 
     fmu = request.getfixturevalue(fmu_fixture)
     with Plant(fmu, step_size=STEP, parameters={"disturbance_gain": gain}) as plant:
@@ -210,7 +210,7 @@ def test_c_fmu_matches_modelica(request, fmu_fixture, tau_u, tau_r, gain, initia
 
 @pytest.mark.parametrize("fmu_fixture", FMU_FIXTURES)
 def test_c_fmu_with_set_a_matches_modelica_vessel_set_a(request, fmu_fixture):
-    from cdrloa.plant import SET_A, Plant
+    from cdrloa.plant.vessel import SET_A, Plant
 
     assert SET_A == SET_A_DAMPING  # the Python preset is the Modelica one
     fmu = request.getfixturevalue(fmu_fixture)

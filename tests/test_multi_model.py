@@ -21,7 +21,7 @@ from fmpy.build import build_platform_binary
 from fmpy.validation import validate_fmu
 from lxml import etree
 
-from cdrloa.fmu_builder import BuildError, BuildOptions, ModelSpec, build_fmu
+from cdrloa.fmi.builder import BuildError, BuildOptions, ModelSpec, build_fmu
 
 GAIN_DIR = Path(__file__).parent / "data" / "fmu_models" / "gain"
 LAW_C = '#include "gain.h"\n\ndouble gain_law(double k, double u) { return k * u; }\n'

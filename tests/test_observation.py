@@ -1,4 +1,4 @@
-"""cdrloa.observation: sensors on hand-computed layouts, frame layout, stacking, thrust
+"""cdrloa.env.observation: sensors on hand-computed layouts, frame layout, stacking, thrust
 integration, clear errors, and that it alone reproduces the env's observations bit for bit."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pytest
 
 import cdrloa
 from cdrloa import env as env_module
-from cdrloa.observation import (
+from cdrloa.env.observation import (
     ACTIONS,
     PAPER_FEATURES,
     PAPER_SENSORS,
@@ -307,13 +307,15 @@ def test_pipeline_over_an_own_plant_reproduces_the_env_bit_for_bit(kwargs):
 
 def test_the_module_needs_no_plant_no_gymnasium_env_and_no_torch():
     code = (
-        "import sys, cdrloa.observation; "
+        "import sys, cdrloa.env.observation; "
         "print(sorted(m for m in sys.modules if m.startswith(('cdrloa', 'fmpy', 'torch'))))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == [
         "['cdrloa',",
-        "'cdrloa.geometry',",
-        "'cdrloa.mirror',",
-        "'cdrloa.observation']",
+        "'cdrloa.env',",
+        "'cdrloa.env.mirror',",
+        "'cdrloa.env.observation',",
+        "'cdrloa.world',",
+        "'cdrloa.world.geometry']",
     ]

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from cdrloa import fmu_builder
-from cdrloa.fmu_builder import VESSEL, BuildOptions, default_fmu_path, ensure_fmu
+from cdrloa.fmi import builder as fmu_builder
+from cdrloa.fmi.builder import VESSEL, BuildOptions, default_fmu_path, ensure_fmu
 
 REPO = Path(__file__).resolve().parents[1]
 # what building the wheel reads from the checkout (the package, its metadata, the data folders)
@@ -123,11 +123,11 @@ def test_an_installed_wheel_builds_its_fmu_once_into_the_user_cache(site, tmp_pa
     assert (Path(facts["runtime"]) / "cdrloa_policy.c").is_file()
     assert Path(facts["runtime"]).is_relative_to(site)
     assert (Path(facts["modelica"]) / "CDRLOA" / "package.mo").is_file()
-    built = [line for line in first if line.startswith("LOG cdrloa.fmu_builder building")]
+    built = [line for line in first if line.startswith("LOG cdrloa.fmi.builder building")]
     assert len(built) == 1 and facts["fmu"] in built[0]
     again = _installed_python(site, tmp_path, INSTALLED_ENV).stdout.splitlines()
     assert json.loads(again[-1])["fmu"] == facts["fmu"]  # the cached build, not a new one
-    assert not [line for line in again if line.startswith("LOG cdrloa.fmu_builder building")]
+    assert not [line for line in again if line.startswith("LOG cdrloa.fmi.builder building")]
 
 
 # --- the FMU cache outside a checkout ------------------------------------------------------------
@@ -136,7 +136,7 @@ def test_an_installed_wheel_builds_its_fmu_once_into_the_user_cache(site, tmp_pa
 @pytest.fixture
 def installed(monkeypatch, tmp_path) -> Path:
     """fmu_builder as it behaves outside a checkout, its sources a copy of fmu_build/."""
-    from cdrloa import resources
+    from cdrloa.util import resources
 
     sources = tmp_path / "data" / "fmu_build"
     shutil.copytree(REPO / "fmu_build", sources, ignore=IGNORE)
@@ -174,7 +174,7 @@ def test_ensure_fmu_without_sources_names_the_folder(installed, monkeypatch, tmp
 
 
 def test_the_checkout_uses_its_own_folders():
-    from cdrloa import resources
+    from cdrloa.util import resources
 
     assert resources.in_checkout()
     assert resources.resource_dir("fmu_build") == REPO / "fmu_build"
@@ -214,7 +214,7 @@ def _modules_after(code: str) -> set[str]:
     "code",
     [
         "import cdrloa.cli; cdrloa.cli.build_parser()",
-        "import cdrloa.config; cdrloa.config.preset('paper').dqn_config()",
+        "import cdrloa.training.config; cdrloa.training.config.preset('paper').dqn_config()",
         "import cdrloa.agent; cdrloa.agent.DQNConfig()",
     ],
 )

@@ -1,4 +1,4 @@
-"""cdrloa.planner: exact shortest paths among inflated discs to the goal disc, and its verdicts."""
+"""cdrloa.world.planner: exact shortest paths among inflated discs to the goal disc; verdicts."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from cdrloa.planner import (
+from cdrloa.world.planner import (
     DEFAULT_MARGIN,
     DEFAULT_MAX_PATH_LENGTH,
     NO_PATH,
@@ -17,7 +17,7 @@ from cdrloa.planner import (
     TOO_LONG,
     plan_path,
 )
-from cdrloa.scenario import Obstacle, Scenario, ScenarioError, paper_scenario, random_scenario
+from cdrloa.world.scenario import Obstacle, Scenario, ScenarioError, paper_scenario, random_scenario
 
 TOL = 1.6  # goal_tolerance
 CD = 1.6  # collision distance of a radius-0.8 obstacle

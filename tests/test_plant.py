@@ -11,7 +11,7 @@ import pytest
 from fmi_raw import RawFmu
 from fmpy import simulate_fmu
 
-from cdrloa.fmu import FMU, FMUDiverged, FMUError, FMUInputError
+from cdrloa.fmi.fmu import FMU, FMUDiverged, FMUError, FMUInputError
 from cdrloa.plant import OUTPUTS, Plant, PlantDiverged, PlantError, PlantInputError
 
 rng = np.random.default_rng(7)

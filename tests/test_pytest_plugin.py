@@ -1,4 +1,4 @@
-"""The pytest plugin (``cdrloa.pytest_plugin``): generated test suites run by ``pytester``
+"""The pytest plugin (``cdrloa.testing.pytest_plugin``): generated test suites run by ``pytester``
 against a real exported policy and a real vessel FMU.
 
 Most runs are in-process (``runpytest_inprocess``); the one that checks what the plugin costs a
@@ -21,17 +21,19 @@ import pytest
 
 import cdrloa.validate.command as command
 from cdrloa.export import export
-from cdrloa.pytest_plugin import ClosedLoop, assert_success, format_outcome
+from cdrloa.testing.pytest_plugin import ClosedLoop, assert_success, format_outcome
 
 pytest_plugins = ["pytester"]
 
 REPO = Path(__file__).resolve().parent.parent
 PAPER_RUN = REPO / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0"
 EXAMPLE = REPO / "docs" / "examples" / "test_policy_in_the_loop.py"
-ENTRY_POINT = any(ep.value == "cdrloa.pytest_plugin" for ep in entry_points(group="pytest11"))
+ENTRY_POINT = any(
+    ep.value == "cdrloa.testing.pytest_plugin" for ep in entry_points(group="pytest11")
+)
 AUTOLOAD = ENTRY_POINT and not os.environ.get("PYTEST_DISABLE_PLUGIN_AUTOLOAD")
 # -p with the module name on top of the autoloaded entry point would register it twice
-PLUGIN = () if AUTOLOAD else ("-p", "cdrloa.pytest_plugin")
+PLUGIN = () if AUTOLOAD else ("-p", "cdrloa.testing.pytest_plugin")
 NO_POLICY = "no cdrloa policy configured: pass --cdrloa-policy PATH*"
 
 
@@ -58,7 +60,7 @@ def configured(run, policy, vessel_fmu):
 
 PAPER_TESTS = """
 import pytest
-from cdrloa.pytest_plugin import assert_success
+from cdrloa.testing.pytest_plugin import assert_success
 
 def test_fixture(cdrloa_closed_loop, cdrloa_policy, cdrloa_fmu):
     assert cdrloa_closed_loop.policy == cdrloa_policy and cdrloa_closed_loop.fmu == cdrloa_fmu
@@ -79,7 +81,7 @@ def test_marker_outcome(cdrloa_outcome):
 
 RANDOM_TESTS = """
 import pytest
-from cdrloa.pytest_plugin import assert_success
+from cdrloa.testing.pytest_plugin import assert_success
 
 def test_fixture(cdrloa_closed_loop):
     assert_success(cdrloa_closed_loop("random:20"), at_least=0.99)

@@ -1,5 +1,5 @@
-"""cdrloa.render: frames show the paper's symbols where the geometry says, the vessel points along
-psi, the cached renderer leaves no trace between frames, and bad input is named."""
+"""cdrloa.env.render: frames show the paper's symbols where the geometry says, the vessel points
+along psi, the cached renderer leaves no trace between frames, and bad input is named."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from matplotlib.collections import PolyCollection
 from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 
-from cdrloa.render import (
+from cdrloa.env.render import (
     COLORS,
     VESSEL_LENGTH,
     VESSEL_WIDTH,

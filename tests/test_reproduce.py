@@ -7,8 +7,7 @@ import json
 
 import pytest
 
-from cdrloa.config import ConfigError
-from cdrloa.reproduce import (
+from cdrloa.experiments.reproduce import (
     LEARNER_SEED_STRIDE,
     experiments,
     iqm,
@@ -18,7 +17,8 @@ from cdrloa.reproduce import (
     reproduce,
     run_all,
 )
-from cdrloa.train import RunDirectoryError
+from cdrloa.training.config import ConfigError
+from cdrloa.training.train import RunDirectoryError
 
 
 def test_iqm():
@@ -95,7 +95,7 @@ def test_learners_must_be_a_positive_integer(tmp_path):
 
 
 def test_an_unguided_reproduction_explores_without_the_guide(tmp_path):
-    from cdrloa.config import preset
+    from cdrloa.training.config import preset
 
     guided, unguided = experiments(), experiments(unguided=True)
     assert [e.name for e in unguided] == [e.name for e in guided]

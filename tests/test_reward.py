@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from cdrloa.reward import PRESETS, make_reward
+from cdrloa.env.reward import PRESETS, make_reward
 
 
 def test_presets_have_the_papers_weights():

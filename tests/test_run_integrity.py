@@ -24,11 +24,17 @@ import pytest
 import torch
 
 from cdrloa.agent.dqn import DQN, CheckpointError
-from cdrloa.atomic import atomic_open, remove_stale_temp_files, write_text_atomic
 from cdrloa.cli import main
-from cdrloa.config import preset
-from cdrloa.fmu_builder import default_fmu_path
-from cdrloa.train import RunDirectoryError, RunLockedError, lock_run_dir, train, train_or_reuse
+from cdrloa.fmi.builder import default_fmu_path
+from cdrloa.training.config import preset
+from cdrloa.training.train import (
+    RunDirectoryError,
+    RunLockedError,
+    lock_run_dir,
+    train,
+    train_or_reuse,
+)
+from cdrloa.util.atomic import atomic_open, remove_stale_temp_files, write_text_atomic
 
 SMOKE = preset("smoke").replace(episodes=6, eval_every=2, checkpoint_every=2)
 REPO = Path(__file__).resolve().parent.parent
@@ -222,7 +228,7 @@ def test_the_lock_names_its_holder_and_is_released(tmp_path):
 
 def test_the_lock_of_a_killed_trainer_is_free(tmp_path):
     code = (
-        "import sys, time\nfrom cdrloa.train import lock_run_dir\n"
+        "import sys, time\nfrom cdrloa.training.train import lock_run_dir\n"
         f"with lock_run_dir({str(tmp_path)!r}):\n    print('locked', flush=True)\n"
         "    time.sleep(60)\n"
     )

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 from test_multi_model import GAIN, LAW_C
 
-from cdrloa.fmu_builder import DEFAULT_SOURCE_DIR, BuildOptions, build_fmu, find_compiler
+from cdrloa.fmi.builder import DEFAULT_SOURCE_DIR, BuildOptions, build_fmu, find_compiler
 
 TESTS = Path(__file__).parent
 REPORT_MARKERS = ("ERROR: AddressSanitizer", "runtime error:", "ERROR: LeakSanitizer")

@@ -1,4 +1,4 @@
-"""cdrloa.scenario: paper layout geometry, random generator guarantees, files and their errors."""
+"""cdrloa.world.scenario: paper layout geometry, random generator guarantees, files, errors."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdrloa.planner import plan_path
-from cdrloa.scenario import (
+from cdrloa.world.planner import plan_path
+from cdrloa.world.scenario import (
     CLEARANCE_MARGIN,
     Obstacle,
     Scenario,
@@ -25,7 +25,7 @@ from cdrloa.scenario import (
     resolve_scenario,
     save_scenario,
 )
-from cdrloa.validate.scenarios import certified_set, parse_scenarios, random_set
+from cdrloa.world.sets import certified_set, parse_scenarios, random_set
 
 # The detour documented in paper_scenario's docstring.
 PAPER_CORRIDOR = [(0.0, 0.0), (5.0, -1.5), (11.5, 3.0), (10.0, 8.0)]

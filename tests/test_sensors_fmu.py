@@ -23,10 +23,7 @@ from fmpy import read_model_description, simulate_fmu
 from fmpy.validation import validate_fmu
 from fmu_rebuild import rebuild_from_sources
 
-from cdrloa.fmu import FMU, FMUError, FMUInputError
-from cdrloa.observation import ObservationConfig, measure
-from cdrloa.scenario import Scenario, paper_scenario, random_scenario
-from cdrloa.sensors_fmu import (
+from cdrloa.cosim.sensors_fmu import (
     INPUTS,
     SensorsFMUError,
     build_sensors_fmu,
@@ -34,6 +31,9 @@ from cdrloa.sensors_fmu import (
     outputs_of,
     sensor_parameters,
 )
+from cdrloa.env.observation import ObservationConfig, measure
+from cdrloa.fmi.fmu import FMU, FMUError, FMUInputError
+from cdrloa.world.scenario import Scenario, paper_scenario, random_scenario
 
 MAX = 16
 CONFIGS = {

@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 
 from cdrloa.cli import main as cli_main
-from cdrloa.config import ConfigError
-from cdrloa.sweep import load_sweep, parse_sweep, run_sweep
+from cdrloa.experiments.sweep import load_sweep, parse_sweep, run_sweep
+from cdrloa.training.config import ConfigError
 
 
 def test_grid_is_every_combination_times_the_seeds(tmp_path):

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 import cdrloa
-from cdrloa.evaluation import evaluate
-from cdrloa.scenario import Obstacle, Scenario, paper_scenario
-from cdrloa.tracker import TUNING_TAG, PathTrackerController, tuning_scenarios
-from cdrloa.validate.scenarios import HELD_OUT_TAG, certified_set
+from cdrloa.control.tracker import TUNING_TAG, PathTrackerController, tuning_scenarios
+from cdrloa.training.evaluation import evaluate
+from cdrloa.world.scenario import Obstacle, Scenario, paper_scenario
+from cdrloa.world.sets import HELD_OUT_TAG, certified_set
 
 # the environments here run on the session's FMU, not build/Vessel.fmu in the checkout
 pytestmark = pytest.mark.usefixtures("library_fmu")

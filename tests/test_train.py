@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from cdrloa.cli import main
-from cdrloa.config import PRESETS, ConfigError, TrainConfig, load_config, preset, to_toml
-from cdrloa.train import check_same_run, reliable_episode, resolved, train
+from cdrloa.training.config import PRESETS, ConfigError, TrainConfig, load_config, preset, to_toml
+from cdrloa.training.train import check_same_run, reliable_episode, resolved, train
 
 REPO = Path(__file__).resolve().parent.parent
 

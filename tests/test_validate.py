@@ -15,24 +15,24 @@ import pytest
 
 import cdrloa  # noqa: F401  (registers the environment)
 from cdrloa.cli import main as cli_main
-from cdrloa.evaluation import run_episode
+from cdrloa.env.observation import ObservationConfig, ObservationPipeline, measure
 from cdrloa.export import export
-from cdrloa.observation import ObservationConfig, ObservationPipeline, measure
-from cdrloa.onnx_policy import OnnxPolicy
-from cdrloa.scenario import (
-    Scenario,
-    ScenarioError,
-    paper_scenario,
-    random_scenario,
-    save_scenario,
-)
+from cdrloa.policy.onnx_policy import OnnxPolicy
+from cdrloa.training.evaluation import run_episode
 from cdrloa.validate.closed_loop import Conditions, PolicyLoop
 from cdrloa.validate.command import ValidationInputError, disturbance_gain, validate
 from cdrloa.validate.lanes import LaneBatch
 from cdrloa.validate.metrics import episode_metrics, wilson_interval
 from cdrloa.validate.policies import onnx_policy, torch_policy
 from cdrloa.validate.runner import Thresholds, plan
-from cdrloa.validate.scenarios import parse_scenarios, random_set
+from cdrloa.world.scenario import (
+    Scenario,
+    ScenarioError,
+    paper_scenario,
+    random_scenario,
+    save_scenario,
+)
+from cdrloa.world.sets import parse_scenarios, random_set
 
 REPO = Path(__file__).resolve().parent.parent
 # the library's own FMU is the session's, not build/Vessel.fmu in the checkout
@@ -147,7 +147,7 @@ def test_scenario_sets(tmp_path):
 def test_drawn_sets_are_seekable_and_pickle_as_numbers():
     import pickle
 
-    from cdrloa.validate.scenarios import DrawnSet, drawn_scenario
+    from cdrloa.world.sets import DrawnSet, drawn_scenario
 
     long, lazy = random_set(12, seed=4), parse_scenarios("random:12:4", lazy=True)
     assert isinstance(lazy, DrawnSet) and list(lazy) == long  # drawn when read
@@ -268,7 +268,7 @@ def test_policy_whose_actuators_do_not_fit_the_plant_is_refused(onnx_files, vess
 
 @pytest.mark.parametrize("obs_mode", ["paper", "relative"])
 def test_lane_batch_is_measure_and_pipeline_bit_for_bit(obs_mode):
-    """The batched observation equals cdrloa.observation lane by lane, over layouts with 0 to 5
+    """The batched observation equals cdrloa.env.observation lane by lane, over layouts with 0 to 5
     obstacles and poses anywhere (headings on many branches, inside discs too)."""
     config = ObservationConfig(obs_mode=obs_mode)
     rng = np.random.default_rng(7)
@@ -314,7 +314,7 @@ def test_torch_onnx_and_fmu_cosimulation_fly_identical_episodes(tmp_path, vessel
 
 
 def test_bad_fmus_and_files_exit_2(onnx_files, tmp_path, capsys):
-    from cdrloa.sensors_fmu import build_sensors_fmu
+    from cdrloa.cosim.sensors_fmu import build_sensors_fmu
 
     not_a_vessel = build_sensors_fmu(tmp_path / "Sensors.fmu", ObservationConfig())
     base = ["validate", "--policy", str(onnx_files["paper"]), "--scenarios", "paper", "--quiet"]

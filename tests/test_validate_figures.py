@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from cdrloa.observation import ObservationConfig, apply_action, measure
+from cdrloa.cosim.trace import EpisodeTrace
+from cdrloa.env.observation import ObservationConfig, apply_action, measure
 from cdrloa.plant import Plant
-from cdrloa.scenario import Obstacle, Scenario, paper_scenario, random_scenario
 from cdrloa.validate.closed_loop import Conditions
 from cdrloa.validate.figures import (
     FIGURES,
@@ -26,14 +26,14 @@ from cdrloa.validate.figures import (
 )
 from cdrloa.validate.metrics import EpisodeMetrics, aggregate, episode_metrics
 from cdrloa.validate.runner import RunResult
-from cdrloa.validate.trace import EpisodeTrace
+from cdrloa.world.scenario import Obstacle, Scenario, paper_scenario, random_scenario
 
 H = 0.5  # control interval [s]
 STEPS = 50  # T_c, as the validator runs
 CONFIG = ObservationConfig()
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
-# fixed action sequences (see cdrloa.observation.ACTIONS): 0 = thrust up + port rudder, 1 = up +
+# fixed action sequences (see cdrloa.env.observation.ACTIONS): 0 = thrust up + port rudder, 1 = up +
 # starboard, 2 = down + port, 3 = down + starboard
 PORT = [0] * STEPS  # full thrust, hard to port: circles on the spot
 CREEP = [2, 3] * (STEPS // 2)  # thrust down to reverse, rudder alternating: backs away slowly

@@ -1,6 +1,7 @@
 """``DQNConfig``, the DQN's hyperparameters, apart from the agent: importing it needs no torch,
-so the CLI, the run configuration (``cdrloa.config``) and the torch-free validator can read and
-check configs without the second it takes to import torch. ``cdrloa.agent.dqn`` re-exports it."""
+so the CLI, the run configuration (``cdrloa.training.config``) and the torch-free validator can
+read and check configs without the second it takes to import torch. ``cdrloa.agent.dqn``
+re-exports it."""
 
 from __future__ import annotations
 
@@ -71,7 +72,7 @@ class DQNConfig:
     # None: the online network itself (the default and the paper's)
     policy_average: float | None = None
     # train on each sampled transition or, with probability 1/2, on its port-starboard mirror
-    # image (cdrloa.mirror): twice the situations from the same experience. Needs the
+    # image (cdrloa.env.mirror): twice the situations from the same experience. Needs the
     # observation's mirror map (relative observations); False: the paper's plain replay
     mirror_augment: bool = False
     seed: int = 0

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..mirror import ObservationMirror
+from ..env.mirror import ObservationMirror
 from .adam import FlatAdam
 from .config import DQNConfig
 from .flat import FlatParameters

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import torch
 
-from ..atomic import atomic_open
+from ..util.atomic import atomic_open
 
 
 def configure_torch_threads(num_threads: int | None = None) -> int:
@@ -39,7 +39,7 @@ def configure_torch_threads(num_threads: int | None = None) -> int:
 
 
 def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
-    """``torch.save`` through ``cdrloa.atomic``: readers see the old or the complete new file
+    """``torch.save`` through ``cdrloa.util.atomic``: readers see the old or the complete new file
     (temp file named with the writer's pid, fsync, replace, folder fsync; see that module)."""
     with atomic_open(path, "wb") as f:
         torch.save(obj, f)

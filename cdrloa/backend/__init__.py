@@ -19,7 +19,7 @@ on another worker, up to ``max_retries`` times; an exception raised by ``fn`` is
 Thread hygiene: every worker runs with ``OMP_NUM_THREADS``, ``MKL_NUM_THREADS``,
 ``OPENBLAS_NUM_THREADS`` and ``CDRLOA_TORCH_THREADS`` set to 1 (``THREAD_ENV``) and one torch
 thread (``configure_torch_threads(1)`` once torch is loaded); onnxruntime sessions already run
-one thread without spinning (``cdrloa.onnx_policy.session_options``). N workers use N cores.
+one thread without spinning (``cdrloa.policy.onnx_policy.session_options``). N workers use N cores.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ THREAD_ENV = {
 
 
 # what the workers of the training commands (reproduce, sweep) import before their first task
-TRAINING_PRELOAD = ("cdrloa.backend.local", "cdrloa.train")
+TRAINING_PRELOAD = ("cdrloa.backend.local", "cdrloa.training.train")
 
 
 class BackendError(ValueError):

@@ -16,9 +16,9 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..atomic import write_text_atomic
-from ..policy_metadata import PolicyMetadata
-from ..resources import resource_dir
+from ..policy.metadata import PolicyMetadata
+from ..util.atomic import write_text_atomic
+from ..util.resources import resource_dir
 from .errors import ExportError
 
 RUNTIME_DIR = resource_dir("runtime")  # export/runtime/ in a checkout; installed: cdrloa/_data/

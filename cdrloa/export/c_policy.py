@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..fmu_builder import find_compiler
+from ..fmi.builder import find_compiler
 from .errors import ExportError
 
 C_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-O2", "-fPIC", "-shared")

@@ -10,8 +10,8 @@ import os
 import zipfile
 from pathlib import Path
 
-from ..fmu_builder import BuildError, BuildOptions, ModelSpec, build_fmu
-from ..policy_metadata import CONTROLLER_METADATA_RESOURCE, PolicyMetadata
+from ..fmi.builder import BuildError, BuildOptions, ModelSpec, build_fmu
+from ..policy.metadata import CONTROLLER_METADATA_RESOURCE, PolicyMetadata
 from .c_code import CONFIG_HEADER, RUNTIME_FILES, GeneratedC
 from .errors import ExportError
 

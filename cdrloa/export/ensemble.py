@@ -15,7 +15,7 @@ from collections.abc import Sequence
 
 import torch
 
-from ..policy_metadata import PolicyMetadata
+from ..policy.metadata import PolicyMetadata
 from .errors import ExportError
 from .metadata import metadata_for
 from .run import TrainedRun

@@ -7,8 +7,8 @@ import importlib.metadata
 import onnx
 import torch
 
-from ..observation import ACTIONS, ObservationConfig
-from ..policy_metadata import PolicyMetadata
+from ..env.observation import ACTIONS, ObservationConfig
+from ..policy.metadata import PolicyMetadata
 from .errors import ExportError
 from .run import TrainedRun
 

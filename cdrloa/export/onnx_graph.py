@@ -16,9 +16,9 @@ import numpy as np
 import onnx
 import torch
 
-from ..atomic import atomic_open
-from ..onnx_policy import INPUT_NAME, OUTPUT_NAME
-from ..policy_metadata import PolicyMetadata
+from ..policy.metadata import PolicyMetadata
+from ..policy.onnx_policy import INPUT_NAME, OUTPUT_NAME
+from ..util.atomic import atomic_open
 
 OPSET = 17
 

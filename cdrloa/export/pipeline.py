@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..atomic import write_text_atomic
-from ..onnx_policy import OnnxPolicy
-from ..policy_metadata import PolicyMetadata
+from ..policy.metadata import PolicyMetadata
+from ..policy.onnx_policy import OnnxPolicy
+from ..util.atomic import write_text_atomic
 from .c_code import GeneratedC, generate_c
 from .ensemble import QMeanEnsemble, ensemble_metadata
 from .errors import ExportError

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..atomic import write_text_atomic
+from ..util.atomic import write_text_atomic
 
 
 @dataclass

@@ -8,8 +8,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..agent import DQN
-from ..config import ConfigError, TrainConfig, load_config, to_toml
-from ..train import resolved
+from ..training.config import ConfigError, TrainConfig, load_config, to_toml
+from ..training.train import resolved
 from .errors import ExportError
 
 

@@ -1,13 +1,24 @@
-"""Closed-loop validation of an exported policy: the policy in the loop with the vessel FMU
-(onnxruntime or torch), the FMU-only co-simulation Vessel.fmu -> Sensors.fmu -> Controller.fmu
-(``cosim``: our own master, Gauss–Seidel or Jacobi) and the same loop as an SSP file run in
-libcosim (``ssp``). Every path yields ``EpisodeTrace``s."""
+"""Closed-loop validation of an exported controller against the vessel FMU over many scenarios
+(``cdrloa validate``): the policy in the loop with the plants (onnxruntime, or the torch policy
+of a run for parity: ``policies``, ``closed_loop``, ``lanes``), or the FMU closed loop through
+``cdrloa.cosim``; the robustness families and the verdict (``runner``), the metrics with Wilson
+intervals (``metrics``), the report and its figures (``report``, ``figures``) and the command
+itself (``command``). No torch at import time; ``validate`` loads on first use."""
 
-from .cosim import ORDERS, ClosedLoopSystem, Connection, CosimError
-from .ssp import SSPError, read_ssd, run_ssp_fmpy, run_ssp_libcosim, validate_ssd, write_ssp
-from .trace import EpisodeTrace
+from __future__ import annotations
 
-__all__ = [
-    "ORDERS", "ClosedLoopSystem", "Connection", "CosimError", "EpisodeTrace", "SSPError",
-    "read_ssd", "run_ssp_fmpy", "run_ssp_libcosim", "validate_ssd", "write_ssp",
-]  # fmt: skip
+_COMMAND = ("ValidationInputError", "ValidationOutcome", "validate")
+__all__ = list(_COMMAND)
+
+
+def __getattr__(name: str):
+    if name in _COMMAND:
+        from . import command as module
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = globals()[name] = getattr(module, name)
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

@@ -1,7 +1,7 @@
 """A policy in the loop with the vessel FMU: onnxruntime (or the torch policy of a run) picks
-the actions, ``cdrloa.observation`` measures and stacks exactly as the training environment
+the actions, ``cdrloa.env.observation`` measures and stacks exactly as the training environment
 does (Gauss–Seidel at every communication point: plant state -> sensors -> policy -> plant
-doStep), and ``cdrloa.plant.Plant`` integrates.
+doStep), and ``cdrloa.plant.vessel.Plant`` integrates.
 
 Episodes run in lockstep batches: every lane has its own plant instance (instantiated once,
 reset per episode), the observation of all lanes is computed at once (``lanes.LaneBatch``), and
@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..plant import Plant
-from ..policy_metadata import PolicyMetadata
-from ..scenario import Scenario, ScenarioError
+from ..cosim.trace import EpisodeTrace
+from ..plant.vessel import Plant
+from ..policy.metadata import PolicyMetadata
+from ..world.scenario import Scenario, ScenarioError
 from .lanes import LaneBatch
-from .trace import EpisodeTrace
 
 BatchPolicy = Callable[[np.ndarray], np.ndarray]  # (B, frames, features) float32 -> (B,) ints
 DEFAULT_STEPS = 50  # T_c: the paper's control sequence length

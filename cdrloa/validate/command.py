@@ -12,9 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import fmu_builder
 from ..backend import Backend, at_worker_exit, using_backend
-from ..policy_metadata import PolicyMetadata, PolicyMetadataError
+from ..cosim.trace import EpisodeTrace
+from ..fmi import builder as fmu_builder
+from ..policy.metadata import PolicyMetadata, PolicyMetadataError
+from ..world.sets import DrawnSet, parse_scenarios
 from .closed_loop import DEFAULT_STEPS, Conditions, PolicyLoop, perturbed_start
 from .policies import onnx_policy, torch_policy
 from .report import ValidationInfo, write_report
@@ -27,8 +29,6 @@ from .runner import (
     run_result,
     validate_runs,
 )
-from .scenarios import DrawnSet, parse_scenarios
-from .trace import EpisodeTrace
 
 ORDERS = ("gauss-seidel", "jacobi")
 # what a local worker process imports before its first task (the forkserver's preload, when
@@ -200,9 +200,9 @@ def open_fmu_loop(controller_fmu: Path, plant_fmu: Path):
     import shutil
     import tempfile
 
-    from ..policy_metadata import read_controller_metadata
-    from ..sensors_fmu import build_sensors_fmu
-    from .cosim import ClosedLoopSystem
+    from ..cosim.master import ClosedLoopSystem
+    from ..cosim.sensors_fmu import build_sensors_fmu
+    from ..policy.metadata import read_controller_metadata
 
     if not controller_fmu.is_file():
         raise ValidationInputError(f"--controller-fmu {controller_fmu}: no such FMU")
@@ -394,7 +394,7 @@ def _validate_on_backend(
     with using_backend(backend, workers, preload=WORKER_PRELOAD) as backend:
         started = time.perf_counter()
         if controller_fmu is not None:  # metadata and checks here; the loops in the workers
-            from ..policy_metadata import read_controller_metadata
+            from ..policy.metadata import read_controller_metadata
 
             source = Path(controller_fmu)
             if not source.is_file():

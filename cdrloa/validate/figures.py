@@ -1,4 +1,4 @@
-"""The validation report's figures, in the paper's visual language (``cdrloa.render``).
+"""The validation report's figures, in the paper's visual language (``cdrloa.env.render``).
 
 ``write_figures(out, results)`` writes, in this order (keys of the returned dict):
 
@@ -8,7 +8,7 @@
 4. ``worst_controls.png``: tau_u, tau_r and the action of the closest-call episodes.
 
 A figure with nothing to show (no runs, no episodes, no finite clearance) is skipped, not
-drawn empty. Like ``cdrloa.render`` this uses only ``Figure`` + ``FigureCanvasAgg`` (no pyplot,
+drawn empty. Like ``cdrloa.env.render`` this uses only ``Figure`` + ``FigureCanvasAgg`` (no pyplot,
 no backend switch), so it is headless-safe and leaves no figure registered anywhere; every file
 is written atomically.
 """
@@ -25,12 +25,12 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from ..atomic import atomic_open
-from ..observation import ACTIONS
-from ..render import COLORS, draw_episode, plot_controls
+from ..cosim.trace import EpisodeTrace
+from ..env.observation import ACTIONS
+from ..env.render import COLORS, draw_episode, plot_controls
+from ..util.atomic import atomic_open
 from .metrics import EpisodeMetrics, aggregate
 from .runner import RunResult
-from .trace import EpisodeTrace
 
 __all__ = [
     "FIGURES",

@@ -1,4 +1,4 @@
-"""The observation of many episodes at once, bit for bit what ``cdrloa.observation`` computes
+"""The observation of many episodes at once, bit for bit what ``cdrloa.env.observation`` computes
 for each on its own: the validator's fast path.
 
 Exactness rests on three facts, each checked by the tests: every elementwise numpy operation
@@ -15,8 +15,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..observation import ACTIONS, ObservationConfig
-from ..scenario import Scenario
+from ..env.observation import ACTIONS, ObservationConfig
+from ..world.scenario import Scenario
 
 _SIGNS = np.array(ACTIONS)  # (4, 2): thrust change sign, rudder sign
 

@@ -1,10 +1,11 @@
 """Per-episode metrics from an ``EpisodeTrace`` and their aggregation with Wilson intervals.
 
-Outcomes follow the training code's evaluation (``cdrloa.evaluation``): the start state is not
-judged; an episode is a *success* when the vessel enters the goal disc at some step and never
-enters a collision disc, a *collision* when it enters one at any step, and a *timeout* when it
-does neither. For a policy whose mission ends at the goal (metadata ``ends_at_goal``: trained
-with the episode ending there) the episode is judged up to its first entry into the goal disc.
+Outcomes follow the training code's evaluation (``cdrloa.training.evaluation``): the start
+state is not judged; an episode is a *success* when the vessel enters the goal disc at some step
+and never enters a collision disc, a *collision* when it enters one at any step, and a *timeout*
+when it does neither. For a policy whose mission ends at the goal (metadata ``ends_at_goal``:
+trained with the episode ending there) the episode is judged up to its first entry into the goal
+disc.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .trace import EpisodeTrace
+from ..cosim.trace import EpisodeTrace
 
 Z_95 = 1.959963984540054
 

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..onnx_policy import OnnxPolicy
-from ..policy_metadata import PolicyMetadata
+from ..policy.metadata import PolicyMetadata
+from ..policy.onnx_policy import OnnxPolicy
 
 
 @dataclass

@@ -10,7 +10,7 @@ import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from ..atomic import write_text_atomic
+from ..util.atomic import write_text_atomic
 from .runner import RunResult, Thresholds
 
 

@@ -20,11 +20,11 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 
-from ..scenario import Scenario, paper_scenario
+from ..cosim.trace import EpisodeTrace
+from ..world.scenario import Scenario, paper_scenario
+from ..world.sets import DrawnSet, random_set
 from .closed_loop import Conditions
 from .metrics import EpisodeMetrics, aggregate, episode_metrics
-from .scenarios import DrawnSet, random_set
-from .trace import EpisodeTrace
 
 FAMILIES = ("paper", "random", "disturbance", "start", "noise", "delay")
 GAIN_SWEEP = (0.0, 0.5, 1.0, 2.0)

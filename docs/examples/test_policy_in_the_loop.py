@@ -18,7 +18,7 @@ paper-scenario tests and fails the random-layout one, which is what a paper-mode
 
 import pytest
 
-from cdrloa.pytest_plugin import assert_success
+from cdrloa.testing.pytest_plugin import assert_success
 
 
 # The declarative form: the marker runs the closed loop before the test body and fails the test

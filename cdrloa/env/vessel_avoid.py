@@ -1,0 +1,278 @@
+"""Gymnasium obstacle-avoidance environment over the vessel FMU (``cdrloa/VesselAvoid-v0``).
+
+The FMU (through ``cdrloa.plant``) integrates the vessel; obstacles, sonar, goal and reward
+live here. Paper mode (the default) follows eqs. (12), (16), (32), (33) and Algorithm 1:
+
+- frame ``[sigma, u, v, r, x, y, psi, tau_u(t-1), tau_r(t-1)]`` with sigma the binary sonar flag
+  (any obstacle surface within ``sonar_range`` r_d) and psi wrapped to [-pi, pi); the
+  observation stacks the current frame and T_p = 3 previous ones, newest first, zero-padded at
+  the start of an episode: shape (4, 9), float32;
+- ``Discrete(4)`` actions, see ``ACTIONS``: thrust tau_u(t) = tau_u(t-1) +- delta_thrust
+  (5 N), rudder moment tau_r(t) = +-rudder_moment (5 N·m), tau_u(0) = tau_r(0) = 0. The thrust
+  saturates at the documented ``thrust_range`` (default [-10, 30] N: the propeller's limits);
+  ``info["thrust_saturated"]`` says when a step hit a limit;
+- ``max_steps`` T_c = 50 control steps of ``control_interval`` 0.5 s end an episode by
+  truncation; collision and goal terminate it only when asked (``terminate_on_collision``,
+  ``terminate_on_goal``), because the paper runs fixed-length control sequences.
+
+``obs_mode="relative"`` replaces the absolute pose with what generalises across scenarios: goal
+distance, sin/cos of the goal bearing in the body frame, u, v, r, the previous thrusts, and a
+ring of ``n_beams`` sonar ranges (normalised by r_d), again stacked 4 deep.
+
+The observation itself (sensors, frames, stack, thrust integration) is ``cdrloa.env.observation``,
+shared with the evaluation and the deployed runtime; this module adds the plant, the scenario,
+the reward and the episode.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from ..plant.vessel import Plant
+from ..world.scenario import Scenario, resolve_scenario
+from .observation import (
+    ACTIONS,
+    ObservationConfig,
+    ObservationPipeline,
+    _integer,
+    _positive,
+    measure,
+)
+from .reward import make_reward
+
+
+class VesselAvoidEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
+
+    def __init__(
+        self,
+        scenario: str | Scenario = "paper",
+        disturbance: bool | float = False,
+        reward: str = "basic",
+        reward_weights: Mapping[str, float] | None = None,
+        obs_mode: str = "paper",
+        *,
+        control_interval: float = 0.5,
+        max_steps: int = 50,
+        history: int = 3,
+        sonar_range: float = 3.0,
+        n_beams: int = 16,
+        delta_thrust: float = 5.0,
+        rudder_moment: float = 5.0,
+        thrust_range: tuple[float, float] = (-10.0, 30.0),
+        end_speed_floor: float = 0.1,
+        terminate_on_collision: bool = False,
+        terminate_on_goal: bool = False,
+        shaping_gamma: float | None = None,
+        fmu_path: str | None = None,
+        render_mode: str | None = None,
+    ):
+        self._scenario_spec = resolve_scenario(scenario)
+        self.disturbance_gain = _disturbance_gain(disturbance)
+        # shaping_gamma: gamma_s of the potential-based shaping terms (reward "goal"); None: 1
+        gamma_s = 1.0 if shaping_gamma is None else shaping_gamma
+        self.reward_fn = make_reward(reward, reward_weights, end_speed_floor, gamma_s)
+        config = ObservationConfig(
+            obs_mode=obs_mode, history=history, sonar_range=sonar_range, n_beams=n_beams,
+            delta_thrust=delta_thrust, rudder_moment=rudder_moment, thrust_range=thrust_range,
+        )  # fmt: skip
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode = {render_mode!r} must be None or 'rgb_array'")
+        self.observation_config, self.render_mode = config, render_mode
+        self.control_interval = _positive("control_interval", control_interval)
+        self.max_steps = _integer("max_steps", max_steps)
+        # the observation settings, validated and normalised by the config
+        self.obs_mode, self.history, self.n_beams = config.obs_mode, config.history, config.n_beams
+        self.sonar_range, self.thrust_range = config.sonar_range, config.thrust_range
+        self.delta_thrust, self.rudder_moment = config.delta_thrust, config.rudder_moment
+        self.terminate_on_collision = bool(terminate_on_collision)
+        self.terminate_on_goal = bool(terminate_on_goal)
+
+        self.beam_angles = config.beam_angles
+        self.features = config.features
+        low, high, scale = config.feature_bounds()
+        rows = config.frames
+        self.observation_space = spaces.Box(
+            np.tile(low, (rows, 1)), np.tile(high, (rows, 1)), dtype=np.float32
+        )
+        self.action_space = spaces.Discrete(len(ACTIONS))
+        # typical magnitude of each feature, for normalisation inside the Q-network
+        self.observation_scale = scale
+        # the port-starboard reflection of an observation, for mirror augmentation (relative
+        # observations only: the paper's absolute pose has no such symmetry)
+        self.observation_mirror = config.mirror() if config.obs_mode == "relative" else None
+
+        self.plant = Plant(
+            fmu_path, step_size=self.control_interval,
+            parameters={"disturbance_gain": self.disturbance_gain},
+        )  # fmt: skip
+        self._check_actuator_limits()
+        self._pipeline = ObservationPipeline(config)
+        self._renderer = None
+        self.scenario: Scenario | None = None
+
+    def _check_actuator_limits(self) -> None:
+        """Fail at construction, not mid-episode, when the actions exceed the FMU's inputs."""
+        for name, lo, hi in (("tau_u", *self.thrust_range),
+                             ("tau_r", -self.rudder_moment, self.rudder_moment)):  # fmt: skip
+            var = self.plant.variables[name]
+            if lo < float(var.min) or hi > float(var.max):
+                setting = "thrust_range" if name == "tau_u" else "rudder_moment"
+                self.plant.close()
+                raise ValueError(
+                    f"{setting} reaches [{lo:g}, {hi:g}] but the FMU's {name} accepts "
+                    f"[{float(var.min):g}, {float(var.max):g}]"
+                )
+
+    # --- episode --------------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        self._ensure_open()
+        super().reset(seed=seed)
+        options = dict(options or {})
+        spec = resolve_scenario(options.pop("scenario")) if "scenario" in options else None
+        if options:
+            raise ValueError(f"unknown reset options {sorted(options)}; known: ['scenario']")
+        spec = spec if spec is not None else self._scenario_spec
+        self.scenario = spec if isinstance(spec, Scenario) else spec(self.np_random)
+        self._obstacles = self.scenario.obstacle_array()
+        self._goal = np.asarray(self.scenario.goal, dtype=float)
+        sx, sy, spsi = self.scenario.start
+        state = self.plant.reset(initial_state={"x": sx, "y": sy, "psi": spsi})
+        self._pipeline.reset()
+        self._steps = 0
+        self._trajectory = [(sx, sy, spsi)]
+        self._sonar_flags = []
+        self._controls = []
+        obs, info = self._observe(state)
+        self._path_length = 0.0
+        return obs, info
+
+    def step(self, action):
+        self._ensure_open()
+        if not self.action_space.contains(action):
+            raise ValueError(f"action = {action!r} is not in {self.action_space}")
+        if self.scenario is None:
+            raise RuntimeError("call reset() before step()")
+        tau_u, tau_r, saturated = self._pipeline.act(int(action))
+        x0, y0 = self._trajectory[-1][:2]
+        state = self.plant.step(tau_u, tau_r)
+        self._steps += 1
+        self._trajectory.append((state[0], state[1], state[2]))
+        self._controls.append((tau_u, tau_r))
+        self._path_length += math.hypot(state[0] - x0, state[1] - y0)
+
+        previous = self._distance, self._clearance
+        obs, info = self._observe(state)
+        terms = self.reward_fn.terms(
+            info["distance_to_goal"], info["collided"], info["reached"], state[3], state[4],
+            clearance=info["min_clearance"], previous=previous,
+        )  # fmt: skip
+        reward = self.reward_fn.total(terms)
+        info.update(
+            reward_terms=terms,
+            reward_weights=dict(self.reward_fn.weights),
+            thrust_saturated=saturated,
+            path_length=self._path_length,
+        )
+        terminated = (self.terminate_on_collision and info["collided"]) or (
+            self.terminate_on_goal and info["reached"]
+        )
+        truncated = self._steps >= self.max_steps and not terminated
+        return obs, float(reward), bool(terminated), bool(truncated), info
+
+    def _observe(self, state: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        """Measures ``state``, pushes its frame; returns the observation and the measured part
+        of info."""
+        m = measure(
+            self.observation_config, state, self._obstacles, self._goal,
+            self.scenario.goal_tolerance,
+        )  # fmt: skip
+        obs = self._pipeline.observe(m.sensors)
+        self._sonar_flags.append(m.sigma)
+        # the shaping terms' state before the next step
+        self._distance, self._clearance = m.distance_to_goal, m.min_clearance
+        info = {
+            "distance_to_goal": m.distance_to_goal,
+            "min_clearance": m.min_clearance,
+            "collided": m.collided,
+            "reached": m.reached,
+            "sonar": m.sigma,
+            "step": self._steps,
+            "time": self.plant.time,
+            "tau_u": self._pipeline.tau_u,
+            "tau_r": self._pipeline.tau_r,
+            "u": float(state[3]),
+            "v": float(state[4]),
+            "sensors": m.sensors,  # measure's own array: nobody else holds it
+        }
+        return obs, info
+
+    # --- rendering and clean-up -------------------------------------------------------------
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if self.scenario is None:
+            raise RuntimeError("call reset() before render()")
+        from .render import FrameRenderer
+
+        if self._renderer is None:
+            self._renderer = FrameRenderer()
+        return self._renderer.render(
+            obstacles=self._obstacles,
+            goal=tuple(self._goal),
+            goal_tolerance=self.scenario.goal_tolerance,
+            trajectory=np.asarray(self._trajectory),
+            sonar_range=self.sonar_range,
+            sonar_flags=np.asarray(self._sonar_flags),
+            title=f"step {self._steps}/{self.max_steps}",
+            bounds=self._view_bounds(),
+        )
+
+    def _view_bounds(self) -> tuple[float, float, float, float]:
+        """A square view of the scenario and the path, on a 5 m grid: it changes rarely, so the
+        renderer can reuse its drawn axes."""
+        points = np.vstack([self._obstacles[:, :2], self._goal, self.trajectory[:, :2]])
+        margin = self.sonar_range + 1.0
+        lo = np.floor((points.min(axis=0) - margin) / 5.0) * 5.0
+        hi = np.ceil((points.max(axis=0) + margin) / 5.0) * 5.0
+        side = float(np.max(hi - lo))
+        return (lo[0], lo[0] + side, lo[1], lo[1] + side)
+
+    @property
+    def trajectory(self) -> np.ndarray:
+        """Poses (x, y, psi) of the current episode, start first."""
+        return np.asarray(self._trajectory)
+
+    @property
+    def controls(self) -> np.ndarray:
+        """Applied (tau_u, tau_r) per step of the current episode."""
+        return np.asarray(self._controls).reshape(-1, 2)
+
+    def _ensure_open(self) -> None:
+        if getattr(self, "plant", None) is None:  # close() released the FMU
+            raise RuntimeError("the environment is closed; make a new one")
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        if getattr(self, "plant", None) is not None:
+            self.plant.close()
+            self.plant = None
+
+
+def _disturbance_gain(disturbance: bool | float) -> float:
+    if isinstance(disturbance, bool):
+        return 1.0 if disturbance else 0.0
+    gain = float(disturbance)
+    if not (math.isfinite(gain) and 0.0 <= gain <= 100.0):
+        raise ValueError(f"disturbance = {disturbance!r} must be a bool or a gain in [0, 100]")
+    return gain

@@ -1,0 +1,1 @@
+"""Test support for users of cdrloa: the pytest plugin (``pytest_plugin``)."""

@@ -1,0 +1,448 @@
+"""Training run configuration: typed, loaded from TOML, written back resolved next to results."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..agent.config import DQNConfig  # torch-free: reading a config must not import torch
+
+ENV_KEYS = (
+    "scenario", "disturbance", "reward", "reward_weights", "obs_mode", "control_interval",
+    "max_steps", "history", "sonar_range", "n_beams", "delta_thrust", "rudder_moment",
+    "thrust_range", "end_speed_floor", "terminate_on_collision", "terminate_on_goal",
+    "shaping_gamma",
+)  # fmt: skip
+GUIDES = ("rule_based", "none")
+MAX_SEED = 2**63
+
+# Engineered defaults (see README "Training"): rewards scaled so one step is O(0.5), a shorter
+# horizon than 0.99, a rule-based controller choosing 80 % of the exploratory actions, a
+# Polyak-averaged target (tau = 1/50: a smooth target that trails the network by ~50 updates,
+# where the paper's copy every C = 50 trails by 0-50) and a shorter, lower epsilon schedule (the
+# guide already makes early exploration useful). Against the earlier defaults (hard copies,
+# eps_decay 5000, eps_end 0.05), median episodes to reliable success over 5 seeds went from 110
+# to 90 calm and from 110 to 80 with disturbance (benchmarks/bench_defaults.py).
+AGENT_DEFAULTS: dict[str, Any] = {
+    "reward_scale": 0.03,
+    "gamma": 0.95,
+    "lr": 1e-3,
+    "eps_decay": 3000,
+    "eps_end": 0.02,
+    "guide_fraction": 0.8,
+    "target_update": "polyak",
+    "tau": 0.02,
+}
+
+
+class ConfigError(ValueError):
+    """A configuration value or key is invalid; the message names it."""
+
+
+@dataclass
+class TrainConfig:
+    name: str = "paper"
+    episodes: int = 300
+    seed: int = 0
+    env: dict[str, Any] = field(default_factory=dict)  # VesselAvoidEnv keyword arguments
+    agent: dict[str, Any] = field(default_factory=lambda: dict(AGENT_DEFAULTS))  # DQNConfig
+    guide: str = "rule_based"  # exploration guide: "rule_based" or "none"
+    eval_every: int = 10  # episodes between greedy evaluations
+    eval_seeds: list[int] = field(default_factory=lambda: [0])
+    success_threshold: float = 1.0  # success rate an evaluation needs to count as a success
+    reliable_window: int = 4  # consecutive successful evaluations that make "reliable"
+    checkpoint_every: int = 50  # episodes between checkpoints (and always at the end)
+    # Policy selection: at every evaluation the greedy policy also runs one episode per
+    # selection seed, and the best one (selection success, then mean return) becomes policy.pt
+    # (the last weights stay in last_policy.pt). Empty: policy.pt is the last weights.
+    selection_seeds: list[int] = field(default_factory=list)
+    # Start perturbation of the selection episodes on a fixed scenario: uniform within
+    # +-[0] m in x and y and +-[1] rad in psi (a random scenario is new per seed anyway).
+    selection_start_noise: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    # Perturbed starts (a stream of their own) on which a policy is verified before it can be
+    # kept: flown only when its evaluation succeeds and its selection episodes score as well as
+    # the kept policy's, whose rate is then over selection + verification starts together. A
+    # rate from 20 starts overrates the best of many policies; over 100 it overrates less. 0: none.
+    verification_starts: int = 0
+    # Start perturbation of the training episodes on a fixed scenario, likewise (drawn from
+    # the episode's reset seed, so a resumed run draws the same starts). The evaluation and
+    # the selection start as they say.
+    start_noise: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    # Episodes over which random layouts grow from easy to full (cdrloa.world.curriculum); 0: none.
+    curriculum_episodes: int = 0
+    # Training past the budget until the kept policy is robust: while, after `episodes`, the
+    # kept policy's selection success (with verification_starts: over both sets of starts) is
+    # below `selection_target` (or its evaluation success below `success_threshold`), training
+    # goes on, up to `extra_episodes` more, stopping at the first evaluation after which it is
+    # not. 0: the run ends at `episodes`.
+    selection_target: float = 0.0
+    extra_episodes: int = 0
+
+    def __post_init__(self) -> None:
+        _check_name(self.name)
+        for table in ("env", "agent"):
+            value = getattr(self, table)
+            if not isinstance(value, dict):
+                raise ConfigError(f"{table} = {value!r} must be a table ([{table}] in TOML)")
+        unknown = sorted(set(self.env) - set(ENV_KEYS))
+        if unknown:
+            raise ConfigError(f"unknown env keys {unknown}; allowed: {list(ENV_KEYS)}")
+        weights = self.env.get("reward_weights")
+        if weights is not None and not isinstance(weights, dict):
+            raise ConfigError(
+                f"env.reward_weights = {weights!r} must be a table of term = weight "
+                "(reward_weights = { obstacles = -200.0 } in TOML)"
+            )
+        agent_fields = {f.name for f in dataclasses.fields(DQNConfig)} - {"seed"}
+        unknown = sorted(set(self.agent) - agent_fields)
+        if unknown:
+            raise ConfigError(f"unknown agent keys {unknown}; allowed: {sorted(agent_fields)}")
+        if self.guide not in GUIDES:
+            raise ConfigError(f"guide = {self.guide!r} must be one of {GUIDES}")
+        for key in ("episodes", "eval_every", "reliable_window", "checkpoint_every"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"{key} = {value!r} must be a positive integer")
+        c = self.curriculum_episodes
+        if isinstance(c, bool) or not isinstance(c, int) or c < 0:
+            raise ConfigError(f"curriculum_episodes = {c!r} must be an integer >= 0")
+        if c and self.env.get("scenario") != "random":
+            raise ConfigError(
+                f"curriculum_episodes = {c} grows random layouts; it needs env.scenario = "
+                f"'random', not {self.env.get('scenario', 'paper')!r}"
+            )
+        if self.agent.get("mirror_augment") and self.env.get("obs_mode", "paper") != "relative":
+            raise ConfigError(
+                "agent.mirror_augment = true mirrors relative observations; it needs "
+                f"env.obs_mode = 'relative', not {self.env.get('obs_mode', 'paper')!r}"
+            )
+        x = self.extra_episodes
+        if isinstance(x, bool) or not isinstance(x, int) or x < 0:
+            raise ConfigError(f"extra_episodes = {x!r} must be an integer >= 0")
+        t = self.selection_target
+        if isinstance(t, bool) or not isinstance(t, int | float) or not 0 <= t <= 1:
+            raise ConfigError(f"selection_target = {t!r} must be a number in [0, 1]")
+        if x and not (t and self.selection_seeds):
+            raise ConfigError(
+                f"extra_episodes = {x} trains on until the kept policy reaches "
+                "selection_target on the selection_seeds: set both"
+            )
+        if (
+            isinstance(self.seed, bool)
+            or not isinstance(self.seed, int)
+            or not 0 <= self.seed < MAX_SEED
+        ):
+            raise ConfigError(
+                f"seed = {self.seed!r} must be a non-negative integer below 2**63 (torch's seed "
+                "range, with room for the per-episode reset seeds seed + e)"
+            )
+        seeds = self.eval_seeds
+        if (
+            not isinstance(seeds, list | tuple)
+            or not seeds
+            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds)
+        ):
+            raise ConfigError(
+                f"eval_seeds = {seeds!r} must be a non-empty list of integers >= 0 (the reset "
+                "seeds of the greedy evaluation episodes)"
+            )
+        selection = self.selection_seeds
+        if not isinstance(selection, list | tuple) or not all(
+            isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in selection
+        ):
+            raise ConfigError(
+                f"selection_seeds = {selection!r} must be a list of integers >= 0 (reset seeds "
+                "of the policy-selection episodes; empty for none)"
+            )
+        for key in ("selection_start_noise", "start_noise"):
+            noise = getattr(self, key)
+            if (
+                not isinstance(noise, list | tuple)
+                or len(noise) != 2
+                or not all(
+                    isinstance(n, int | float) and not isinstance(n, bool) and 0 <= n < math.inf
+                    for n in noise
+                )
+            ):
+                raise ConfigError(
+                    f"{key} = {noise!r} must be [position m, heading rad], both finite and >= 0"
+                )
+        v = self.verification_starts
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise ConfigError(f"verification_starts = {v!r} must be an integer >= 0")
+        if v and not (self.selection_seeds and any(self.selection_start_noise)):
+            raise ConfigError(
+                f"verification_starts = {v} verifies the selection on more perturbed starts: "
+                "it needs selection_seeds and a selection_start_noise on a fixed scenario"
+            )
+        if not (
+            isinstance(self.success_threshold, int | float) and 0 < self.success_threshold <= 1
+        ):
+            raise ConfigError(f"success_threshold = {self.success_threshold!r} must be in (0, 1]")
+        for key, value in self.agent.items():
+            if key in _AGENT_INTS and (isinstance(value, bool) or not isinstance(value, int)):
+                raise ConfigError(f"agent.{key} = {value!r} must be an integer")
+            if key in _AGENT_INT_LISTS and (
+                not isinstance(value, list | tuple)
+                or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+            ):
+                raise ConfigError(f"agent.{key} = {value!r} must be a list of integers")
+        try:
+            self.dqn_config()
+        except (ValueError, TypeError) as exc:
+            raise ConfigError(f"agent: {exc}") from None
+
+    def dqn_config(self) -> DQNConfig:
+        return DQNConfig(**{**self.agent, "seed": self.seed})
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "config") -> TrainConfig:
+        allowed = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - allowed)
+        if unknown:
+            raise ConfigError(f"{source}: unknown keys {unknown}; allowed: {sorted(allowed)}")
+        try:
+            return cls(**data)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        return TrainConfig.from_dict({**self.to_dict(), **changes})
+
+
+# DQNConfig fields that must be integers in a config file (eps_decay may be any real number)
+_AGENT_INTS = {f.name for f in dataclasses.fields(DQNConfig) if f.type == "int"} - {
+    "seed",
+    "eps_decay",
+}
+_AGENT_INT_LISTS = {f.name for f in dataclasses.fields(DQNConfig) if f.type == "tuple[int, ...]"}
+
+
+def _check_name(name: object) -> None:
+    """A run name becomes a folder name (``runs/NAME-seedS``): one plain path component."""
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f"name = {name!r} must be a non-empty string")
+    if "/" in name or "\\" in name or ".." in name or any(ord(c) < 0x20 for c in name):
+        raise ConfigError(
+            f"name = {name!r} must not contain '/', '\\', '..' or control characters: it "
+            "names the run's folder (runs/NAME-seedS), which must stay inside runs/"
+        )
+
+
+# Reset seeds of validation layouts: far above any training episode's seed (seed + episode),
+# so the layouts a policy is selected on are never trained on.
+VALIDATION_SEED = 1_000_000_000
+
+
+def _preset(name: str, episodes: int, **kwargs: Any) -> TrainConfig:
+    return TrainConfig(name=name, episodes=episodes, **kwargs)
+
+
+# The paper presets train from starts perturbed within +-0.5 m, +-0.3 rad (StartNoise in
+# cdrloa.training.wrappers), so the policy learns a route from around the start, not from one point;
+# and they keep the best-evaluated policy: nominal success first, then success from 20 perturbed
+# starts (+-0.3 m, +-0.2 rad), so a final policy that only just found the nominal route (or lost it
+# late) is not the one kept.
+def _paper_robustness() -> dict[str, Any]:
+    return {
+        "selection_seeds": list(range(20)),
+        "selection_start_noise": [0.3, 0.2],
+        "start_noise": [0.5, 0.3],
+    }
+
+
+# Exploration without the hand-coded guide (README "Training"): ez-greedy, and a count bonus
+# beta / sqrt(visits) on the 1 m cell of the observed x, y (frame features 4, 5). With the
+# perturbed training starts it learns the paper scenario in 4 of 5 seeds calm and disturbed
+# within 300 episodes (benchmarks/bench_unguided.py).
+UNGUIDED_AGENT: dict[str, Any] = {
+    **AGENT_DEFAULTS,
+    "guide_fraction": 0.0,
+    "explore_repeat": "zeta",
+    "novelty_bonus": 10.0,
+    "novelty_features": [4, 5],
+}
+
+
+def _unguided(name: str, episodes: int, env: dict[str, Any]) -> TrainConfig:
+    return _preset(name, episodes, env=env, agent=dict(UNGUIDED_AGENT), guide="none",
+                   **_paper_robustness())  # fmt: skip
+
+
+# Not the paper: a policy for layouts it has never seen (README "Training"). The mission
+# ends at the goal or at a collision; the reward is the `goal` one, a collision costing 40
+# instead of 10; exploration is ez-greedy, no guide; layouts grow by a curriculum; the kept
+# policy is the best on 100 validation layouts (seeds far above any training seed; the
+# held-out test sets of `cdrloa validate` come from another stream altogether).
+def _generalise(name: str, **sonar: Any) -> TrainConfig:
+    """The `generalise` preset; ``sonar`` overrides its sonar (``sonar_range``, ``n_beams``)."""
+    return _preset(
+        name,
+        30000,
+        env={
+            "scenario": "random",
+            "obs_mode": "relative",
+            "reward": "goal",
+            "reward_weights": {"obstacles": -40.0},
+            "terminate_on_goal": True,
+            "terminate_on_collision": True,
+            # not the paper's 30 N: capped, the policy keeps a speed at which an obstacle
+            # between two beams is seen in time (README "Results", "Layouts never seen")
+            "thrust_range": [-10.0, 15.0],
+            **sonar,
+        },
+        agent={
+            **AGENT_DEFAULTS,
+            "reward_scale": 1.0,
+            "gamma": 0.97,
+            "lr": 5e-4,
+            "buffer_size": 300_000,
+            "batch_size": 128,
+            "train_freq": 2,
+            "eps_decay": 50_000,
+            "eps_end": 0.02,
+            "explore_repeat": "zeta",
+            "guide_fraction": 0.0,
+            "tau": 0.01,
+        },
+        guide="none",
+        curriculum_episodes=2000,
+        eval_every=250,
+        eval_seeds=list(range(VALIDATION_SEED, VALIDATION_SEED + 100)),
+        selection_seeds=list(range(VALIDATION_SEED, VALIDATION_SEED + 100)),
+        success_threshold=0.9,
+        reliable_window=3,
+        checkpoint_every=250,
+    )  # fmt: skip
+
+
+PRESETS = {
+    "paper": lambda: _preset("paper", 300, env={"reward": "basic"}, **_paper_robustness()),
+    "paper-unguided": lambda: _unguided("paper-unguided", 300, {"reward": "basic"}),
+    "paper-disturbed-unguided": lambda: _unguided(
+        "paper-disturbed-unguided", 1000, {"reward": "basic", "disturbance": True}
+    ),
+    "paper-end": lambda: _preset(
+        "paper-end", 300, env={"reward": "end_enhancement"}, **_paper_robustness()
+    ),
+    "paper-comprehensive": lambda: _preset(
+        "paper-comprehensive", 300, env={"reward": "comprehensive"}, **_paper_robustness()
+    ),
+    "paper-disturbed": lambda: _preset(
+        "paper-disturbed",
+        1000,
+        env={"reward": "basic", "disturbance": True},
+        **_paper_robustness(),
+    ),  # fmt: skip
+    "random-relative": lambda: _preset(
+        "random-relative",
+        1500,
+        # the paper's -30 makes ploughing through an obstacle cheaper than a detour around it
+        env={
+            "scenario": "random",
+            "obs_mode": "relative",
+            "reward": "basic",
+            "reward_weights": {"obstacles": -200.0},
+        },
+        eval_every=50,
+        eval_seeds=list(range(10_000, 10_020)),
+        success_threshold=0.8,
+        reliable_window=3,
+    ),  # fmt: skip
+    "generalise": lambda: _generalise("generalise"),
+    # Not the paper's sensor either: the sonar reaches 5 m instead of r_d = 3 m, on 32 beams
+    # so that an obstacle is on a beam anywhere within that reach (README "Layouts never seen")
+    "generalise-long-sonar": lambda: _generalise(
+        "generalise-long-sonar", sonar_range=5.0, n_beams=32
+    ),
+    "smoke": lambda: _preset(
+        "smoke",
+        6,
+        agent={**AGENT_DEFAULTS, "learning_starts": 100},
+        eval_every=2,
+        checkpoint_every=2,
+    ),  # fmt: skip
+}
+
+
+def preset(name: str) -> TrainConfig:
+    if name not in PRESETS:
+        raise ConfigError(f"preset = {name!r} is not one of {sorted(PRESETS)}")
+    return PRESETS[name]()
+
+
+def read_toml(path: str | os.PathLike) -> dict[str, Any]:
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc}") from None
+
+
+def load_config(path: str | os.PathLike) -> TrainConfig:
+    """A TOML file; keys not given take the defaults (agent keys merge over AGENT_DEFAULTS)."""
+    path = Path(path)
+    data = read_toml(path)
+    if isinstance(data.get("agent"), dict):  # anything else is refused by TrainConfig
+        data["agent"] = {**AGENT_DEFAULTS, **data["agent"]}
+    return TrainConfig.from_dict(data, source=str(path))
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool | np.bool_):
+        return "true" if value else "false"
+    if isinstance(value, numbers.Integral):  # also numpy integers
+        return str(int(value))
+    if isinstance(value, numbers.Real):  # also numpy floats, whose repr is not TOML
+        value = float(value)
+        return repr(value) if math.isfinite(value) else ("nan" if value != value else str(value))
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + " }"
+    if value is None:
+        raise ConfigError("TOML has no null; leave the key out instead")
+    raise ConfigError(f"cannot write {type(value).__name__} to TOML")
+
+
+# Settings added after runs were committed: left out of config.toml at their default, so the
+# resolved config (and its hash in exported policies) of a run that does not use them is the
+# text it always was.
+LATER_DEFAULTS: dict[str, Any] = {
+    "selection_seeds": [],
+    "selection_start_noise": [0.0, 0.0],
+    "curriculum_episodes": 0,
+    "start_noise": [0.0, 0.0],
+    "selection_target": 0.0,
+    "extra_episodes": 0,
+    "verification_starts": 0,
+}
+
+
+def to_toml(config: TrainConfig) -> str:
+    data = config.to_dict()
+    for key, default in LATER_DEFAULTS.items():
+        if (list(data[key]) if isinstance(default, list) else data[key]) == default:
+            del data[key]
+    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    for table in ("env", "agent"):
+        lines += ["", f"[{table}]"]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in data[table].items() if v is not None]
+    return "\n".join(lines) + "\n"
+
+
+def as_toml_data(config: TrainConfig) -> dict[str, Any]:
+    """``config`` as its TOML file reads back (tuples as lists, None left out)."""
+    return tomllib.loads(to_toml(config))
