@@ -148,7 +148,7 @@ def test_rejected_values_leave_the_instance_usable(any_fmu):
         rejected = [
             (lambda: fmu.port(["tau_u", "thrust"]), "unknown FMU variable 'thrust'"),
             (lambda: fmu.get_value("thrust"), "unknown FMU variable 'thrust'"),
-            (lambda: fmu.set_values({"tau_u": "full"}), "tau_u = 'full' is not a number"),
+            (lambda: fmu.set_values({"tau_u": "full"}), "tau_u = 'full' must be a number"),
             (lambda: fmu.set_values({"tau_u": 1e4}), "tau_u = 10000 is out of range"),
             (lambda: fmu.set_parameters({"m": -1.0}), r"m = -1 is out of range \[0.001"),
             (lambda: fmu.set_parameters({"mass": 1.0}), "not FMU parameters"),
@@ -182,7 +182,7 @@ def test_rejected_start_values_leave_the_simulation_as_it_was(any_fmu):
         fmu.do_step(0.1)
         with pytest.raises(FMUInputError, match="unknown FMU variable 'z'"):
             fmu.reset({"z": 1.0})
-        with pytest.raises(FMUInputError, match="x = None is not a number"):
+        with pytest.raises(FMUInputError, match="x = None must be a number"):
             fmu.reset({"x": None})
         fmu.do_step(0.1)
         assert fmu.time == pytest.approx(0.2) and fmu.get_value("x") == 2.0

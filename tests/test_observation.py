@@ -207,7 +207,7 @@ def test_config_derived_sizes_and_names():
 
 
 def test_config_normalises_its_values():
-    config = ObservationConfig(history=2.0, sonar_range=3, thrust_range=[-10, 30])
+    config = ObservationConfig(history=np.int64(2), sonar_range=3, thrust_range=[-10, 30])
     assert config.history == 2 and isinstance(config.history, int)
     assert config.thrust_range == (-10.0, 30.0) and isinstance(config.sonar_range, float)
     assert config == ObservationConfig(history=2) and hash(config) == hash(
@@ -234,9 +234,9 @@ def test_feature_bounds():
         ({"history": 1.5}, "history = 1.5 must be an integer >= 0"),
         ({"n_beams": 0}, "n_beams = 0 must be an integer >= 1"),
         ({"n_beams": math.inf}, "n_beams = inf must be an integer >= 1"),
-        ({"sonar_range": 0.0}, "sonar_range = 0.0 must be positive and finite"),
-        ({"delta_thrust": math.nan}, "delta_thrust = nan must be positive and finite"),
-        ({"rudder_moment": "five"}, "rudder_moment = 'five' must be positive and finite"),
+        ({"sonar_range": 0.0}, "sonar_range = 0.0 must be positive"),
+        ({"delta_thrust": math.nan}, "delta_thrust = nan must be finite"),
+        ({"rudder_moment": "five"}, "rudder_moment = 'five' must be a number"),
         ({"thrust_range": (5.0, 30.0)}, r"thrust_range = \(5.0, 30.0\) must be finite"),
         ({"thrust_range": (-10.0, math.nan)}, r"thrust_range = \(-10.0, nan\)"),
         ({"thrust_range": (-1.0, 0.0, 1.0)}, r"thrust_range = \(-1.0, 0.0, 1.0\)"),
@@ -316,6 +316,8 @@ def test_the_module_needs_no_plant_no_gymnasium_env_and_no_torch():
         "'cdrloa.env',",
         "'cdrloa.env.mirror',",
         "'cdrloa.env.observation',",
+        "'cdrloa.util',",
+        "'cdrloa.util.checks',",
         "'cdrloa.world',",
         "'cdrloa.world.geometry']",
     ]

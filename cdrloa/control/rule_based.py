@@ -17,6 +17,7 @@ import numpy as np
 
 from ..env.observation import ACTIONS
 from ..env.vessel_avoid import VesselAvoidEnv
+from ..util import checks
 from ..world.geometry import wrap_angle
 from ..world.scenario import GOAL_TOLERANCE, OBSTACLE_RADIUS
 
@@ -32,8 +33,7 @@ class RuleBasedController:
         self.env: VesselAvoidEnv = env.unwrapped
         self.cruise_thrust = cruise_thrust
         self.avoid_angle = avoid_angle  # heading offset from the goal while sigma = 1 (paper mode)
-        if not (math.isfinite(react_range) and react_range > 0):
-            raise ValueError(f"react_range = {react_range!r} must be a positive distance [m]")
+        react_range = checks.positive("react_range", react_range)  # m
         # relative mode: an echo ahead nearer than react_range [m] (the paper's r_d) is one to
         # turn from; a longer sonar does not make the rule turn from farther away (at 5 m it
         # turned from whatever it saw ahead and timed out in ~90 % of the layouts)
@@ -188,13 +188,13 @@ class ModelPredictiveController:
                 f"ModelPredictiveController needs obs_mode='relative' (goal bearing and sonar "
                 f"beams); this env has obs_mode={inner.obs_mode!r}"
             )
-        self.max_speed = _positive("max_speed", max_speed)
-        self.horizon = _count("horizon", horizon)
-        self.width = _count("width", width)
-        self.margin = _non_negative("margin", margin)
-        self.w_clear = _non_negative("w_clear", w_clear)
-        self.w_heading = _non_negative("w_heading", w_heading)
-        self.route_inflate = _non_negative("route_inflate", route_inflate)
+        self.max_speed = checks.positive("max_speed", max_speed)
+        self.horizon = checks.count("horizon", horizon)
+        self.width = checks.count("width", width)
+        self.margin = checks.non_negative("margin", margin)
+        self.w_clear = checks.non_negative("w_clear", w_clear)
+        self.w_heading = checks.non_negative("w_heading", w_heading)
+        self.route_inflate = checks.non_negative("route_inflate", route_inflate)
         self.estimate_disturbance = bool(estimate_disturbance)
 
         self.model = _VesselModel.from_plant(inner.plant)
@@ -595,33 +595,3 @@ def _segments_blocked(ax, ay, bx, by, cx, cy, radius):
 def _state(u: float, v: float, r: float) -> tuple:
     """A one-element state array tuple at the body-frame origin."""
     return tuple(np.array([float(a)]) for a in (0.0, 0.0, 0.0, u, v, r))
-
-
-def _positive(name: str, value) -> float:
-    number = _number(name, value)
-    if not number > 0.0:
-        raise ValueError(f"{name} = {value!r} must be positive")
-    return number
-
-
-def _non_negative(name: str, value) -> float:
-    number = _number(name, value)
-    if not number >= 0.0:
-        raise ValueError(f"{name} = {value!r} must be >= 0")
-    return number
-
-
-def _number(name: str, value) -> float:
-    try:
-        ok = not isinstance(value, bool) and math.isfinite(float(value))
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        raise ValueError(f"{name} = {value!r} must be a finite number")
-    return float(value)
-
-
-def _count(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} = {value!r} must be an integer >= 1")
-    return int(value)

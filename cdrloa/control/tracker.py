@@ -49,6 +49,7 @@ import math
 
 import numpy as np
 
+from ..util import checks
 from ..world.geometry import wrap_angle
 from ..world.planner import Plan, plan_path
 from ..world.scenario import Scenario, ScenarioError, certified_random_scenario
@@ -79,21 +80,23 @@ class PathTrackerController:
     ):
         self.env = env.unwrapped
         try:
-            self.margins = tuple(_number("margins", m, low=0.0) for m in margins)
+            self.margins = tuple(checks.non_negative("margins", m) for m in margins)
         except TypeError:
             raise ValueError(f"margins = {margins!r} must be a sequence of numbers") from None
         if not self.margins:
             raise ValueError("margins = () must hold at least one margin")
-        self.max_path_length = _number("max_path_length", max_path_length, low=0.0, inf=True)
-        self.lookahead = _number("lookahead", lookahead, low=0.0)
-        self.yaw_damping = _number("yaw_damping", yaw_damping, low=0.0)
-        self.turn_angle = _number("turn_angle", turn_angle, low=0.0)
-        self.approach_distance = _number("approach_distance", approach_distance, low=0.0)
-        self.hold_gain = _number("hold_gain", hold_gain, low=0.0)
-        self.cruise_thrust = _number("cruise_thrust", cruise_thrust)
-        self.turn_thrust = _number("turn_thrust", turn_thrust)
-        self.approach_thrust = _number("approach_thrust", approach_thrust)
-        self.hold_thrust = _number("hold_thrust", hold_thrust)
+        self.max_path_length = checks.non_negative(
+            "max_path_length", max_path_length, allow_inf=True
+        )
+        self.lookahead = checks.non_negative("lookahead", lookahead)
+        self.yaw_damping = checks.non_negative("yaw_damping", yaw_damping)
+        self.turn_angle = checks.non_negative("turn_angle", turn_angle)
+        self.approach_distance = checks.non_negative("approach_distance", approach_distance)
+        self.hold_gain = checks.non_negative("hold_gain", hold_gain)
+        self.cruise_thrust = checks.number("cruise_thrust", cruise_thrust)
+        self.turn_thrust = checks.number("turn_thrust", turn_thrust)
+        self.approach_thrust = checks.number("approach_thrust", approach_thrust)
+        self.hold_thrust = checks.number("hold_thrust", hold_thrust)
         self._tau_u = self.env.features.index("tau_u_prev")
         self.plan: Plan | None = None
         self._scenario = None
@@ -192,22 +195,9 @@ class PathTrackerController:
         return float(px), float(py)
 
 
-def _number(name: str, value: object, low: float | None = None, inf: bool = False) -> float:
-    """``value`` as a float, finite (or +inf when ``inf``) and >= ``low``; else ValueError."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name} = {value!r} must be a number")
-    number = float(value)
-    if math.isnan(number) or (math.isinf(number) and not (inf and number > 0)):
-        raise ValueError(f"{name} = {value!r} must be finite")
-    if low is not None and number < low:
-        raise ValueError(f"{name} = {value!r} must be >= {low:g}")
-    return number
-
-
 def tuning_scenarios(n: int, seed: int = 0) -> list[Scenario]:
     """``n`` certified scenarios of the tuning stream ``[seed, TUNING_TAG]``, disjoint from the
     held-out validation sets and from training's streams."""
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ScenarioError(f"n = {n!r} must be >= 1")
+    checks.count("n", n, error=ScenarioError)
     rng = np.random.default_rng([seed, TUNING_TAG])
     return [certified_random_scenario(rng, name=f"tuning-{seed}-{i}") for i in range(n)]

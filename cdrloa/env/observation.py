@@ -33,6 +33,7 @@ from functools import cached_property
 
 import numpy as np
 
+from ..util import checks
 from ..world import geometry
 from .mirror import ObservationMirror
 
@@ -83,11 +84,11 @@ class ObservationConfig:
                 f"thrust_range = {self.thrust_range!r} must be finite with lo <= 0 <= hi"
             )
         normalised = {
-            "history": _integer("history", self.history, minimum=0),
-            "sonar_range": _positive("sonar_range", self.sonar_range),
-            "n_beams": _integer("n_beams", self.n_beams),
-            "delta_thrust": _positive("delta_thrust", self.delta_thrust),
-            "rudder_moment": _positive("rudder_moment", self.rudder_moment),
+            "history": checks.integer("history", self.history, minimum=0),
+            "sonar_range": checks.positive("sonar_range", self.sonar_range),
+            "n_beams": checks.count("n_beams", self.n_beams),
+            "delta_thrust": checks.positive("delta_thrust", self.delta_thrust),
+            "rudder_moment": checks.positive("rudder_moment", self.rudder_moment),
             "thrust_range": (lo, hi),
         }
         for name, value in normalised.items():
@@ -308,23 +309,3 @@ class ObservationPipeline:
         tau_u, tau_r, saturated = apply_action(self.config, action, self._tau_u)
         self._tau_u, self._tau_r = tau_u, tau_r
         return tau_u, tau_r, saturated
-
-
-def _positive(name: str, value: float) -> float:
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} = {value!r} must be positive and finite") from None
-    if not (math.isfinite(value) and value > 0.0):
-        raise ValueError(f"{name} = {value!r} must be positive and finite")
-    return value
-
-
-def _integer(name: str, value: int, minimum: int = 1) -> int:
-    try:
-        ok = not isinstance(value, bool) and int(value) == value and value >= minimum
-    except (TypeError, ValueError, OverflowError):
-        ok = False
-    if not ok:
-        raise ValueError(f"{name} = {value!r} must be an integer >= {minimum}")
-    return int(value)

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from numbers import Integral, Real
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +24,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
 
+from ..util import checks
 from ..util.atomic import atomic_open
 
 __all__ = [
@@ -65,10 +65,10 @@ def vessel_outline(x: float, y: float, psi: float, scale: float = 1.0) -> np.nda
     Returns a (5, 2) array of vertices, counter-clockwise, the acute bow tip first. The shape is
     VESSEL_LENGTH x VESSEL_WIDTH times ``scale``, centred on (x, y).
     """
-    _finite_scalar("x", x)
-    _finite_scalar("y", y)
-    _finite_scalar("psi", psi)
-    _positive_scalar("scale", scale)
+    checks.number("x", x)
+    checks.number("y", y)
+    checks.number("psi", psi)
+    checks.positive("scale", scale)
     half_l, half_w = 0.5 * VESSEL_LENGTH * scale, 0.5 * VESSEL_WIDTH * scale
     shoulder = half_l - 0.8 * VESSEL_WIDTH * scale  # bow 0.8 W long -> tip angle ~64 deg, acute
     body = np.array(
@@ -85,25 +85,6 @@ def vessel_outline(x: float, y: float, psi: float, scale: float = 1.0) -> np.nda
 
 
 # --------------------------------------------------------------------------- validation
-
-
-def _finite_scalar(name: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, Real) or not np.isfinite(value):
-        raise ValueError(f"{name} must be a finite real number, got {value!r}")
-    return float(value)
-
-
-def _positive_scalar(name: str, value) -> float:
-    value = _finite_scalar(name, value)
-    if value <= 0:
-        raise ValueError(f"{name} must be > 0, got {value!r}")
-    return value
-
-
-def _positive_int(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, Integral) or value < 1:
-        raise ValueError(f"{name} must be a positive int, got {value!r}")
-    return int(value)
 
 
 def _array(name: str, value, shape: tuple) -> np.ndarray:
@@ -127,13 +108,11 @@ def _episode_inputs(obstacles, goal, goal_tolerance, trajectory, sonar_range, so
     if (obstacles[:, 2] <= 0).any():
         raise ValueError("obstacles radii (column 2) must be > 0")
     goal = _array("goal", goal, (2,))
-    goal_tolerance = _positive_scalar("goal_tolerance", goal_tolerance)
+    goal_tolerance = checks.positive("goal_tolerance", goal_tolerance)
     trajectory = _array("trajectory", trajectory, (None, 3))
     if len(trajectory) == 0:
         raise ValueError("trajectory must hold at least one pose (the start)")
-    sonar_range = _finite_scalar("sonar_range", sonar_range)
-    if sonar_range < 0:
-        raise ValueError(f"sonar_range must be >= 0, got {sonar_range!r}")
+    sonar_range = checks.non_negative("sonar_range", sonar_range)
     if sonar_flags is not None:
         sonar_flags = _array("sonar_flags", sonar_flags, (len(trajectory),))
         if not np.isin(sonar_flags, (0.0, 1.0)).all():
@@ -190,8 +169,8 @@ def _episode_artists(
     obstacles, goal, goal_tolerance, trajectory, sonar_range, sonar_flags = _episode_inputs(
         obstacles, goal, goal_tolerance, trajectory, sonar_range, sonar_flags
     )
-    every = _positive_int("every", every)
-    vessel_scale = _positive_scalar("vessel_scale", vessel_scale)
+    every = checks.count("every", every)
+    vessel_scale = checks.positive("vessel_scale", vessel_scale)
     reach = max(sonar_range, 0.5 * VESSEL_LENGTH * vessel_scale)
     bounds = _bounds(bounds, obstacles, goal, goal_tolerance, trajectory, reach)
 
@@ -335,9 +314,9 @@ class FrameRenderer:
     """
 
     def __init__(self, width: int = 480, height: int = 480, dpi: int = 100):
-        self.width = _positive_int("width", width)
-        self.height = _positive_int("height", height)
-        dpi = _positive_int("dpi", dpi)
+        self.width = checks.count("width", width)
+        self.height = checks.count("height", height)
+        dpi = checks.count("dpi", dpi)
         # +1e-3 px: Agg truncates the canvas size to int, and w / dpi * dpi can land just below w.
         size = ((self.width + 1e-3) / dpi, (self.height + 1e-3) / dpi)
         self.figure = Figure(figsize=size, dpi=dpi)
@@ -419,7 +398,7 @@ def plot_episode(path, *, figsize=(6.0, 6.0), dpi: int = 150, legend: bool = Tru
 
     ``episode`` takes the keyword arguments of draw_episode. Returns the written Path.
     """
-    figure = Figure(figsize=figsize, dpi=_positive_int("dpi", dpi))
+    figure = Figure(figsize=figsize, dpi=checks.count("dpi", dpi))
     FigureCanvasAgg(figure)
     draw_episode(figure.add_subplot(), legend=legend, **episode)
     return _save_atomic(figure, path)
@@ -436,7 +415,7 @@ def plot_controls(target, tau_u, tau_r, dt: float, *, title: str | None = None):
     tau_r = _array("tau_r", tau_r, (len(tau_u),))
     if len(tau_u) == 0:
         raise ValueError("tau_u must hold at least one control")
-    dt = _positive_scalar("dt", dt)
+    dt = checks.positive("dt", dt)
     t = np.arange(len(tau_u) + 1) * dt
     signals = [
         (r"$\tau_u$ [N]", np.append(tau_u, tau_u[-1]), "#1f77b4"),

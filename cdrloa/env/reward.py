@@ -38,6 +38,8 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
+from ..util import checks
+
 PAPER_TERMS = ("distance", "obstacles", "end", "drift")
 # reported only by rewards that weight them
 SHAPING_TERMS = ("goal", "time", "progress", "clearance")
@@ -120,17 +122,9 @@ def make_reward(
     for term, weight in (weights or {}).items():
         if term not in TERMS:
             raise ValueError(f"reward weight {term!r} is not a reward term; terms are {TERMS}")
-        try:
-            number = float(weight)
-        except (TypeError, ValueError):
-            raise ValueError(f"reward weight {term} = {weight!r} is not a number") from None
-        if not math.isfinite(number):
-            raise ValueError(f"reward weight {term} = {weight!r} must be finite")
-        merged[term] = number
-    if not (math.isfinite(end_speed_floor) and end_speed_floor > 0):
-        raise ValueError(f"end_speed_floor = {end_speed_floor!r} must be positive and finite")
-    if isinstance(shaping_gamma, bool) or not (
-        isinstance(shaping_gamma, int | float) and 0.0 <= shaping_gamma <= 1.0
-    ):
-        raise ValueError(f"shaping_gamma = {shaping_gamma!r} must be a number in [0, 1]")
-    return Reward(name, merged, end_speed_floor, float(shaping_gamma))
+        merged[term] = checks.number(f"reward weight {term}", weight)
+    end_speed_floor = checks.positive("end_speed_floor", end_speed_floor)
+    gamma = checks.number("shaping_gamma", shaping_gamma)
+    if not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"shaping_gamma = {shaping_gamma!r} must be in [0, 1]")
+    return Reward(name, merged, end_speed_floor, gamma)

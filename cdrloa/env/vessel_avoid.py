@@ -35,13 +35,12 @@ import numpy as np
 from gymnasium import spaces
 
 from ..plant.vessel import Plant
+from ..util import checks
 from ..world.scenario import Scenario, resolve_scenario
 from .observation import (
     ACTIONS,
     ObservationConfig,
     ObservationPipeline,
-    _integer,
-    _positive,
     measure,
 )
 from .reward import make_reward
@@ -85,8 +84,8 @@ class VesselAvoidEnv(gym.Env):
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode = {render_mode!r} must be None or 'rgb_array'")
         self.observation_config, self.render_mode = config, render_mode
-        self.control_interval = _positive("control_interval", control_interval)
-        self.max_steps = _integer("max_steps", max_steps)
+        self.control_interval = checks.positive("control_interval", control_interval)
+        self.max_steps = checks.count("max_steps", max_steps)
         # the observation settings, validated and normalised by the config
         self.obs_mode, self.history, self.n_beams = config.obs_mode, config.history, config.n_beams
         self.sonar_range, self.thrust_range = config.sonar_range, config.thrust_range

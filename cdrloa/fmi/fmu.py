@@ -30,7 +30,7 @@ Errors. Every failed FMI call raises, carrying what the FMU logged for it:
 ``reset()`` keeps the parameters of the last good reset when it fails and leaves the instance
 freshly instantiated: call ``reset()`` again before stepping.
 
-Logging. FMI 2 messages go through the process-wide router in ``fmi2_logging`` (fmpy's FMI 2
+Logging. FMI 2 messages go through the process-wide router in ``fmi2_log`` (fmpy's FMI 2
 logger proxy has a single global target), FMI 3 messages through the instance's own
 logMessage callback. Either way they reach the Python logger ``logger_name`` (Warning status
 at WARNING, the rest at DEBUG: errors also arrive as exceptions) and are kept, per instance,
@@ -70,7 +70,8 @@ from fmpy import freeLibrary as _free_library
 from fmpy.fmi2 import FMU2Slave
 from fmpy.fmi3 import FMU3Slave
 
-from . import fmi2_log as fmi2_logging
+from ..util import checks
+from . import fmi2_log
 
 STATUS_NAMES = ("OK", "Warning", "Discard", "Error", "Fatal", "Pending")
 FLOAT_TYPES = ("Real", "Float64")  # the FMI 2 and FMI 3 names of a double
@@ -263,7 +264,7 @@ class FMU:
         log = self._log
         try:
             if self.fmi_version == 2:
-                callbacks, self._log_key = fmi2_logging.callbacks_for(log.add)
+                callbacks, self._log_key = fmi2_log.callbacks_for(log.add)
                 self._callbacks = callbacks  # must outlive the instance
                 slave.instantiate(callbacks=callbacks)
             else:
@@ -275,7 +276,7 @@ class FMU:
                 slave.instantiate(logMessage=log_message)  # fmpy keeps the callback alive
         except Exception as exc:  # fmpy raises a bare Exception on a NULL instance
             slave.freeLibrary()
-            fmi2_logging.release(self._log_key)
+            fmi2_log.release(self._log_key)
             self._log_key = None
             raise FMUError(
                 f"could not instantiate {self.path}: {'; '.join(log.take()) or exc}",
@@ -318,7 +319,7 @@ class FMU:
 
     @step_size.setter
     def step_size(self, value: float | None) -> None:
-        self._step_size = None if value is None else _positive_finite("step_size", value)
+        self._step_size = None if value is None else _positive("step_size", value)
 
     @property
     def closed(self) -> bool:
@@ -348,7 +349,7 @@ class FMU:
 
     def _checked_parameter(self, name: str, value) -> float:
         var = self._float_variable(name)
-        number = _number(name, value)
+        number = _number(name, value)  # NaN passes here: it is named below
         lo = float(var.min) if var.min is not None else -math.inf
         hi = float(var.max) if var.max is not None else math.inf
         if not math.isfinite(number):
@@ -583,7 +584,7 @@ class FMU:
             )
             slave.freeLibrary()
         finally:
-            fmi2_logging.release(self._log_key)
+            fmi2_log.release(self._log_key)
             self._log_key = None
             extraction, self._extraction = self._extraction, None
             _release_extraction(extraction)
@@ -822,18 +823,13 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-# --- argument checks ----------------------------------------------------------------------
+# --- argument checks (cdrloa.util.checks, raising FMUInputError) ----------------------------
 
 
 def _number(name: str, value) -> float:
-    try:
-        return float(value)
-    except (TypeError, ValueError):
-        raise FMUInputError(f"{name} = {value!r} is not a number") from None
+    """Any float, NaN and the infinities included: the FMU itself refuses what it cannot take."""
+    return checks.number(name, value, finite=False, error=FMUInputError)
 
 
-def _positive_finite(name: str, value) -> float:
-    number = _number(name, value)
-    if not math.isfinite(number) or number <= 0.0:
-        raise FMUInputError(f"{name} = {value!r} must be positive and finite")
-    return number
+def _positive(name: str, value) -> float:
+    return checks.positive(name, value, error=FMUInputError)

@@ -51,6 +51,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..util import checks
 from .scenario import Scenario, ScenarioError
 
 DEFAULT_MARGIN = 0.5  # m beyond the collision disc; see the module docstring
@@ -132,7 +133,10 @@ def plan_path(
 
 def check_limits(margin: object, max_path_length: object) -> tuple[float, float]:
     """``(margin, max_path_length)`` as floats, or ``ScenarioError`` naming the bad one."""
-    return _non_negative("margin", margin), _positive("max_path_length", max_path_length)
+    return (
+        checks.non_negative("margin", margin, error=ScenarioError),
+        checks.positive("max_path_length", max_path_length, allow_inf=True, error=ScenarioError),
+    )
 
 
 def _no_plan(status: str, reason: str, margin: float) -> Plan:
@@ -378,29 +382,6 @@ def _circle_intersections(c1, c2) -> list[tuple[float, float]]:
     ux, uy = (x2 - x1) / d, (y2 - y1) / d
     mx, my = x1 + along * ux, y1 + along * uy
     return [(mx - half * uy, my + half * ux), (mx + half * uy, my - half * ux)]
-
-
-def _non_negative(name: str, value: object) -> float:
-    number = _number(name, value)
-    if number < 0.0:
-        raise ScenarioError(f"{name} = {value!r} must be >= 0 (m)")
-    return number
-
-
-def _positive(name: str, value: object) -> float:
-    number = _number(name, value)
-    if not number > 0.0:
-        raise ScenarioError(f"{name} = {value!r} must be positive (m; math.inf: no limit)")
-    return number
-
-
-def _number(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise ScenarioError(f"{name} = {value!r} must be a number (got {type(value).__name__})")
-    number = float(value)
-    if math.isnan(number) or (name == "margin" and math.isinf(number)):
-        raise ScenarioError(f"{name} = {value!r} must be a finite number")
-    return number
 
 
 def _pt(p) -> str:
