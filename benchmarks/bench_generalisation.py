@@ -33,7 +33,7 @@ import cdrloa  # noqa: E402
 from cdrloa.training.config import preset  # noqa: E402
 from cdrloa.training.evaluation import run_episode  # noqa: E402
 from cdrloa.training.train import resolved  # noqa: E402
-from cdrloa.validate.metrics import wilson_interval  # noqa: E402
+from cdrloa.util.stats import wilson_interval  # noqa: E402
 from cdrloa.world.sets import parse_scenarios  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -33,7 +33,7 @@ import cdrloa
 from cdrloa.control.rule_based import RuleBasedController
 from cdrloa.control.tracker import TUNING_TAG, PathTrackerController, tuning_scenarios
 from cdrloa.training.evaluation import run_episode
-from cdrloa.validate.metrics import wilson_interval
+from cdrloa.util.stats import wilson_interval
 from cdrloa.world.planner import DEFAULT_MARGIN, DEFAULT_MAX_PATH_LENGTH, plan_path
 from cdrloa.world.scenario import Obstacle, Scenario, certification_stats, random_scenario
 from cdrloa.world.sets import DEFAULT_RANDOM_SEED, HELD_OUT_TAG, parse_scenarios

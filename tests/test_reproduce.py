@@ -10,7 +10,6 @@ import pytest
 from cdrloa.experiments.reproduce import (
     LEARNER_SEED_STRIDE,
     experiments,
-    iqm,
     kept_run,
     learner_runs,
     report,
@@ -19,6 +18,7 @@ from cdrloa.experiments.reproduce import (
 )
 from cdrloa.training.config import ConfigError
 from cdrloa.training.train import RunDirectoryError
+from cdrloa.util.stats import iqm
 
 
 def test_iqm():

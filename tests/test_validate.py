@@ -19,10 +19,11 @@ from cdrloa.env.observation import ObservationConfig, ObservationPipeline, measu
 from cdrloa.export import export
 from cdrloa.policy.onnx_policy import OnnxPolicy
 from cdrloa.training.evaluation import run_episode
+from cdrloa.util.stats import wilson_interval
 from cdrloa.validate.closed_loop import Conditions, PolicyLoop
 from cdrloa.validate.command import ValidationInputError, disturbance_gain, validate
 from cdrloa.validate.lanes import LaneBatch
-from cdrloa.validate.metrics import episode_metrics, wilson_interval
+from cdrloa.validate.metrics import episode_metrics
 from cdrloa.validate.policies import onnx_policy, torch_policy
 from cdrloa.validate.runner import Thresholds, plan
 from cdrloa.world.scenario import (

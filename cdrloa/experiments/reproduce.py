@@ -29,6 +29,7 @@ from ..training.train import (
     train_or_reuse,
 )
 from ..util.atomic import atomic_open, remove_stale_temp_files, write_text_atomic
+from ..util.stats import iqm, median
 
 REWARDS = ("basic", "end_enhancement", "comprehensive")
 
@@ -208,21 +209,6 @@ def baseline_episode(exp: Experiment) -> EpisodeResult:
         env.close()
 
 
-def _median(values) -> float:
-    values = [v for v in values if v is not None]
-    return float(np.median(values)) if values else math.nan
-
-
-def iqm(values) -> float:
-    """Interquartile mean (rliable): the mean of the middle 50 % of the values."""
-    v = np.sort(np.asarray(values, dtype=float))
-    n = len(v)
-    if n == 0:
-        return math.nan
-    lo, hi = int(np.floor(0.25 * n)), int(np.ceil(0.75 * n))
-    return float(v[lo:hi].mean()) if hi > lo else float(v.mean())
-
-
 def summarise(out: Path, exp: Experiment, seeds: list[int], learners: int = LEARNERS) -> dict:
     if not seeds:
         raise ConfigError("seeds: at least one seed is needed")
@@ -251,7 +237,7 @@ def summarise(out: Path, exp: Experiment, seeds: list[int], learners: int = LEAR
         "experiment": exp.name,
         "seeds": len(seeds),
         "budget": exp.episodes,
-        "first_success_median": _median(firsts),
+        "first_success_median": median(firsts),
         "reliable_success_median": float(np.median(censored)),
         "reliable_success_iqm": iqm(censored),
         "reliable_per_seed": reliables,

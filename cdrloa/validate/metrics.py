@@ -16,8 +16,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..cosim.trace import EpisodeTrace
-
-Z_95 = 1.959963984540054
+from ..util.stats import wilson_interval
 
 
 @dataclass(frozen=True)
@@ -85,15 +84,6 @@ class Rate:
     def as_dict(self) -> dict:
         lo, hi = self.interval
         return {"rate": self.value, "count": self.successes, "n": self.n, "ci95": [lo, hi]}
-
-
-def wilson_interval(k: int, n: int, z: float = Z_95) -> tuple[float, float]:
-    if n == 0:
-        return (math.nan, math.nan)
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 def aggregate(episodes: list[EpisodeMetrics]) -> dict:

@@ -53,6 +53,7 @@ import numpy as np
 
 from ...training.config import ConfigError, TrainConfig, load_config, preset
 from ...util.atomic import atomic_open, remove_stale_temp_files, write_text_atomic
+from ...util.stats import iqm, median
 
 if TYPE_CHECKING:
     from ...backend import Backend
@@ -549,17 +550,6 @@ def _sweep_json(sweep: Sweep) -> dict:
 # --- the summary -------------------------------------------------------------------------------
 
 
-def _median(values: list) -> float:
-    return float(np.median(values)) if values else math.nan
-
-
-def iqm(values: list) -> float:
-    """Interquartile mean (as ``cdrloa.experiments.reproduce.iqm``): the mean of the middle 50 %."""
-    v = np.sort(np.asarray(values, dtype=float))
-    lo, hi = int(np.floor(0.25 * len(v))), int(np.ceil(0.75 * len(v)))
-    return float(v[lo:hi].mean()) if hi > lo else (float(v.mean()) if len(v) else math.nan)
-
-
 def rank(sweep: Sweep, results: list[dict]) -> list[dict]:
     """One row per configuration, best first: the lowest median episode of reliable success
     (runs that never got there count as budget + 1), ties by the higher final success rate; or,
@@ -581,10 +571,10 @@ def rank(sweep: Sweep, results: list[dict]) -> list[dict]:
             "finished": len(ok),
             "failed": len(pairs) - len(ok),
             "budget": budget,
-            "reliable_success_median": _median(censored),
+            "reliable_success_median": median(censored),
             "reliable_success_iqm": iqm(censored),
             "reliable_per_seed": [None if x is None else int(x) for x in reliable],
-            "first_success_median": _median(firsts),
+            "first_success_median": median(firsts),
             "final_success_rate": float(np.mean([r["final_success_rate"] for _, r in ok]))
             if ok else math.nan,
             "validation_success": float(np.mean(validation)) if validation else math.nan,
