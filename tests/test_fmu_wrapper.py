@@ -18,14 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdrloa.fmi.fmu import (
-    FMU,
-    FMUDiverged,
-    FMUError,
-    FMUFileError,
-    FMUInputError,
-    remove_stale_extractions,
-)
+from cdrloa.fmi.extraction import remove_stale_extractions
+from cdrloa.fmi.fmu import FMU, FMUDiverged, FMUError, FMUFileError, FMUInputError
 from cdrloa.plant import INPUTS, OUTPUTS, Plant
 
 BLOW_UP = {"X_uuu": 100.0, "X_absu_u": 0.0}  # as in test_error_contract: surge grows unbounded

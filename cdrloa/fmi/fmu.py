@@ -36,17 +36,11 @@ logMessage callback. Either way they reach the Python logger ``logger_name`` (Wa
 at WARNING, the rest at DEBUG: errors also arrive as exceptions) and are kept, per instance,
 for the exception of the failing call.
 
-Extraction. An FMU file is extracted once per process into
-``<tempdir>/cdrloa-fmu-<pid>-XXXXXX`` and its library loaded once; every instance of that file
-(same path, size, mtime and inode) opened while one is open shares them, each with its own
-instance memory (``fmiInstantiate``), so the 128 plants of a validation batch cost one
-extraction, not 128. The last instance to ``close()`` (also called by ``__del__`` and the
-context manager) removes the directory; instances close in any order. An FMU whose model
-description says ``canBeInstantiatedOnlyOncePerProcess`` gets an extraction (and so a library
-copy) of its own per instance, as before. A forked child never removes or reuses its parent's
-extraction. A process that dies first leaves its directory behind; opening a new extraction
-removes those whose pid is no longer alive (POSIX only, best effort: a single listing of the
-temp dir; other users' dirs are skipped).
+Extraction. An FMU file is extracted once per process and its library loaded once; the
+instances of one file share them (``cdrloa.fmi.extraction``), each with instance memory of its
+own. The last instance to ``close()`` (also called by ``__del__`` and the context manager)
+removes the extracted files. ``remove_stale_extractions`` (there) removes what processes that
+died without closing left behind.
 """
 
 from __future__ import annotations
@@ -56,22 +50,23 @@ import ctypes
 import logging
 import math
 import os
-import re
-import shutil
-import tempfile
-import threading
 import zipfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 import numpy as np
-from fmpy import extract, platform, platform_tuple, read_model_description, sharedLibraryExtension
-from fmpy import freeLibrary as _free_library
-from fmpy.fmi2 import FMU2Slave
-from fmpy.fmi3 import FMU3Slave
+from fmpy import platform, platform_tuple, read_model_description, sharedLibraryExtension
 
 from ..util import checks
-from . import fmi2_log
+from . import extraction, fmi2_log
+from .errors import (
+    FMUDiverged,
+    FMUError,
+    FMUFileError,
+    FMUFileNotFoundError,
+    FMUInputError,
+    FMUUnsupportedError,
+)
 
 STATUS_NAMES = ("OK", "Warning", "Discard", "Error", "Fatal", "Pending")
 FLOAT_TYPES = ("Real", "Float64")  # the FMI 2 and FMI 3 names of a double
@@ -82,51 +77,6 @@ _REJECTION_PHRASES = (
 )  # fmt: skip
 _FMI2_LAST_SUCCESSFUL_TIME = 2  # fmi2StatusKind
 _STALE = object()  # marks a cache to rebuild
-_DIR_PREFIX = "cdrloa-fmu-"
-_DIR_PATTERN = re.compile(re.escape(_DIR_PREFIX) + r"(\d+)-")
-
-
-class FMUError(RuntimeError):
-    """An FMI call failed; ``messages`` holds what the FMU logged for it."""
-
-    def __init__(
-        self,
-        message: str,
-        *,
-        function: str = "",
-        status: int = 3,
-        messages: Iterable[str] = (),
-        instance_name: str = "",
-    ):
-        super().__init__(message)
-        self.function = function
-        self.status = status
-        self.messages = list(messages)
-        self.instance_name = instance_name
-
-
-class FMUFileError(FMUError):
-    """The file is not a usable co-simulation FMU for this platform."""
-
-
-class FMUFileNotFoundError(FMUFileError, FileNotFoundError):
-    """There is no file at the given path."""
-
-
-class FMUUnsupportedError(FMUError, NotImplementedError):
-    """The FMU uses something this wrapper does not support (a non-Float64 variable)."""
-
-
-class FMUInputError(FMUError, ValueError):
-    """A value or argument was rejected; the value was not applied."""
-
-
-class FMUDiverged(FMUError):
-    """The integration diverged inside a step (Discard); ``time`` is the last good time."""
-
-    def __init__(self, message: str, *, time: float, **kwargs):
-        super().__init__(message, **kwargs)
-        self.time = time
 
 
 class Port:
@@ -201,12 +151,12 @@ class FMU:
         # ports carry the token of the open instance; close() replaces it by one no port has
         self._token = object()
         self._ready = False  # initialised and open: do_step may call into the library
-        self._extraction: _Extraction | None = None
+        self._extraction: extraction.Extraction | None = None
         self._log_key: int | None = None
 
         self.path = Path(path)
         self.instance_name = instance_name
-        key, shared = _open_extraction(self.path)
+        key, shared = extraction.find(self.path)
         # shared by the instances of one file (read it, do not change it)
         self.model_description = md = (
             shared.model_description if shared is not None else _read_model_description(self.path)
@@ -227,12 +177,12 @@ class FMU:
         self._good_parameters = self._parameters  # those of the last successful reset
         self._log = _Log(logging.getLogger(logger_name), instance_name)
 
-        self._extraction = _acquire_extraction(self.path, key, md)
+        self._extraction = extraction.acquire(self.path, key, md)
         try:
             self._instantiate()
         except BaseException:
-            extraction, self._extraction = self._extraction, None
-            _release_extraction(extraction)
+            files, self._extraction = self._extraction, None
+            extraction.release(files)
             raise
         self._bind_functions()
         self._first_reset = True
@@ -241,26 +191,26 @@ class FMU:
 
     def _instantiate(self) -> None:
         md = self.model_description
-        extraction = self._extraction
-        cls = _SharedFMU2Slave if self.fmi_version == 2 else _SharedFMU3Slave
+        files = self._extraction
+        cls = extraction.SharedFMU2Slave if self.fmi_version == 2 else extraction.SharedFMU3Slave
         # fmpy changes into the library's folder while it loads it and back (without finally):
         # the working directory is the process's, so one thread at a time, and it is restored
-        with _LOAD_LOCK:
+        with extraction.LOAD_LOCK:
             cwd = os.getcwd()
             try:
                 slave = cls(
                     guid=md.guid,
-                    unzipDirectory=str(extraction.directory),
+                    unzipDirectory=str(files.directory),
                     modelIdentifier=md.coSimulation.modelIdentifier,
                     instanceName=self.instance_name,
-                    functions=extraction.functions,
+                    functions=files.functions,
                 )
             except Exception as exc:  # a library that does not load or lacks FMI functions
                 raise FMUFileError(f"{self.path}: cannot load its binary: {exc}") from None
             finally:
                 os.chdir(cwd)
-        if extraction.functions is None:
-            extraction.keep_library(slave)
+        if files.functions is None:
+            files.keep_library(slave)
         log = self._log
         try:
             if self.fmi_version == 2:
@@ -586,8 +536,8 @@ class FMU:
         finally:
             fmi2_log.release(self._log_key)
             self._log_key = None
-            extraction, self._extraction = self._extraction, None
-            _release_extraction(extraction)
+            files, self._extraction = self._extraction, None
+            extraction.release(files)
 
     def __enter__(self) -> FMU:
         return self
@@ -641,186 +591,6 @@ def _read_model_description(path: Path):
             + (f" (it has binaries for {', '.join(found)})" if found else " (it has none)")
         )
     return md
-
-
-# --- extractions shared by the instances of one file ----------------------------------------
-
-
-class _Extraction:
-    """One FMU file unzipped by this process; ``users``: its open instances; ``functions``:
-    the FMI functions fmpy bound for the first of them (the library is loaded once)."""
-
-    __slots__ = ("key", "directory", "model_description", "users", "pid", "functions", "_handle")
-
-    def __init__(self, key: tuple | None, directory: Path, model_description):
-        self.key, self.directory, self.model_description = key, directory, model_description
-        self.users, self.pid = 0, os.getpid()
-        self.functions: dict | None = None
-        self._handle: int | None = None
-
-    def keep_library(self, slave) -> None:
-        """Keeps ``slave``'s FMI functions for the next instances, and a reference of our own
-        to its library (dlopen again: the same handle, one more reference), so that the
-        library stays loaded at those addresses for as long as this extraction exists, also
-        after ``slave``'s own instance has closed."""
-        with _EXTRACTIONS_LOCK:
-            if self.functions is not None:
-                return
-            handle = ctypes.CDLL(slave.dll._name)._handle
-            if handle != slave.dll._handle:  # pragma: no cover - dlopen always shares it
-                _free_library(handle)
-                return
-            self._handle, self.functions = handle, dict(slave._functions)
-
-    def drop_library(self) -> None:
-        handle, self._handle, self.functions = self._handle, None, None
-        if handle is not None:
-            _free_library(handle)
-
-
-def _sharing(base):
-    """``base`` (fmpy's FMU2Slave / FMU3Slave) that takes the FMI functions another instance
-    of the same library bound, instead of binding them again (fmpy inspects the signature of
-    every FMI function per instance: ~1 ms). Each instance still loads the library (dlopen
-    counts the references, so it stays loaded while any instance is open) and has its own
-    ``component``."""
-
-    class Sharing(base):
-        def __init__(self, *, functions: dict | None = None, **kwargs):
-            self._shared_functions = functions
-            super().__init__(**kwargs)
-
-        def _loadFunctions(self) -> None:
-            if self._shared_functions is None:
-                super()._loadFunctions()
-            else:
-                self._functions.update(self._shared_functions)
-
-    Sharing.__name__ = Sharing.__qualname__ = base.__name__  # fmpy picks the FMI prefix by name
-    return Sharing
-
-
-_SharedFMU2Slave, _SharedFMU3Slave = _sharing(FMU2Slave), _sharing(FMU3Slave)
-
-
-_EXTRACTIONS: dict[tuple, _Extraction] = {}  # file key -> this process's shared extraction
-_EXTRACTIONS_LOCK = threading.Lock()
-_LOAD_LOCK = threading.Lock()  # fmpy's library loading changes the working directory
-
-
-def _after_fork_in_child() -> None:
-    """New locks (a fork while another thread held one would keep it held) and an empty
-    registry: the parent's extractions are not this process's to share."""
-    global _EXTRACTIONS_LOCK, _LOAD_LOCK
-    _EXTRACTIONS_LOCK, _LOAD_LOCK = threading.Lock(), threading.Lock()
-    _EXTRACTIONS.clear()
-
-
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_after_fork_in_child)
-
-
-def _file_key(path: Path) -> tuple | None:
-    """What identifies the file's content for sharing (None: no such file; the model
-    description check then says what is wrong)."""
-    try:
-        stat = path.stat()
-        return (str(path.resolve()), stat.st_dev, stat.st_ino, stat.st_size, stat.st_mtime_ns)
-    except OSError:
-        return None
-
-
-def _open_extraction(path: Path) -> tuple[tuple | None, _Extraction | None]:
-    """The file's key and this process's open extraction of it (None if there is none)."""
-    key = _file_key(path)
-    with _EXTRACTIONS_LOCK:
-        found = _EXTRACTIONS.get(key) if key is not None else None
-    return key, found
-
-
-def _acquire_extraction(path: Path, key: tuple | None, model_description) -> _Extraction:
-    """A use of the shared extraction of ``path`` (made if there is none open), or one of its
-    own if the FMU can be instantiated only once per process."""
-    once = bool(getattr(model_description.coSimulation, "canBeInstantiatedOnlyOncePerProcess",
-                        False))  # fmt: skip
-    shared = key is not None and not once
-    with _EXTRACTIONS_LOCK:
-        found = _EXTRACTIONS.get(key) if shared else None
-        if found is None:
-            found = _extract(path, key if shared else None, model_description)
-            if shared:
-                _EXTRACTIONS[key] = found
-        found.users += 1
-        return found
-
-
-def _extract(path: Path, key: tuple | None, model_description) -> _Extraction:
-    remove_stale_extractions()
-    directory = Path(tempfile.mkdtemp(prefix=f"{_DIR_PREFIX}{os.getpid()}-"))
-    try:
-        extract(str(path), unzipdir=str(directory))
-    except Exception as exc:  # fmpy raises a bare Exception for illegal member names
-        shutil.rmtree(directory, ignore_errors=True)
-        raise FMUFileError(f"{path}: cannot extract: {exc}") from None
-    except BaseException:
-        shutil.rmtree(directory, ignore_errors=True)
-        raise
-    return _Extraction(key, directory, model_description)
-
-
-def _release_extraction(extraction: _Extraction | None) -> None:
-    """One instance less; the last one removes the directory (only in the process that made
-    it: a forked child's copy of the registry does not own its parent's files)."""
-    if extraction is None:
-        return
-    with _EXTRACTIONS_LOCK:
-        extraction.users -= 1
-        if extraction.users > 0:
-            return
-        if extraction.key is not None and _EXTRACTIONS.get(extraction.key) is extraction:
-            del _EXTRACTIONS[extraction.key]
-        extraction.drop_library()
-    if extraction.pid == os.getpid():
-        shutil.rmtree(extraction.directory, ignore_errors=True)
-
-
-# --- stale extraction directories ---------------------------------------------------------
-
-
-def remove_stale_extractions(directory: str | Path | None = None) -> list[Path]:
-    """Removes the extraction directories of processes that are no longer alive (those exited
-    without ``close()``, e.g. killed). POSIX only; best effort; returns what it removed."""
-    if os.name != "posix":
-        return []  # no cheap, side-effect-free liveness check by pid
-    root = Path(directory) if directory is not None else Path(tempfile.gettempdir())
-    removed = []
-    try:
-        entries = list(os.scandir(root))
-    except OSError:
-        return []
-    for entry in entries:
-        match = _DIR_PATTERN.match(entry.name)
-        if match is None or int(match.group(1)) == os.getpid():
-            continue
-        try:
-            if not entry.is_dir(follow_symlinks=False) or entry.stat().st_uid != os.getuid():
-                continue
-        except OSError:
-            continue
-        if not _pid_alive(int(match.group(1))):
-            shutil.rmtree(entry.path, ignore_errors=True)
-            removed.append(Path(entry.path))
-    return removed
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)  # signal 0: only checks that the process exists
-    except ProcessLookupError:
-        return False
-    except OSError:  # EPERM: it exists but belongs to someone else
-        return True
-    return True
 
 
 # --- argument checks (cdrloa.util.checks, raising FMUInputError) ----------------------------
