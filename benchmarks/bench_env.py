@@ -2,8 +2,9 @@
 
 1. ``cdrloa/VesselAvoid-v0`` ``env.step`` (FMU through cdrloa.plant, geometry and reward in Python);
 2. the plant hot path alone (``Plant.step``) at the same control interval;
-3. the same dynamics re-implemented in numpy, matrices per evaluation and RK4 with the same
-   0.01 s sub-step, as native-Python peers (gym-auv style) do it.
+3. the same dynamics in numpy (``cdrloa.plant.model.VesselModel`` with the eq. 11
+   disturbance, RK4 with the FMU's 0.01 s sub-step), as native-Python peers (gym-auv style)
+   step their vessels in Python.
 
 Targets: env.step <= 5x the plant hot-path step, and >= 8x faster than the numpy version.
 Run: `python benchmarks/bench_env.py`.
@@ -21,71 +22,30 @@ import gymnasium as gym
 import numpy as np
 
 import cdrloa  # noqa: F401  (registers the environment)
-from cdrloa.plant.vessel import Plant
+from cdrloa.plant import Plant
+from cdrloa.plant.model import VesselModel, eq11_disturbance
 
 sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402
 
 
 class NumpyVessel:
-    """Eqs. (1)-(11) in numpy, written the way native-Python vessel environments write them."""
+    """The vessel in numpy (``cdrloa.plant.model.VesselModel``, the FMU's equations and its
+    eq. 11 disturbance), stepped as the FMU steps: RK4 in equal 0.01 s sub-steps."""
 
-    def __init__(self, parameters: dict[str, float], gain: float = 0.0, sub_step: float = 0.01):
-        p = parameters
-        self.p, self.gain, self.sub_step = p, gain, sub_step
-        self.M = np.array(
-            [
-                [p["m"] - p["X_udot"], 0.0, 0.0],
-                [0.0, p["m"] - p["Y_vdot"], p["m"] * p["xg"] - p["Y_rdot"]],
-                [0.0, p["m"] * p["xg"] - p["N_vdot"], p["Iz"] - p["N_rdot"]],
-            ]
-        )
-        self.Minv = np.linalg.inv(self.M)
-        self.state = np.zeros(6)
-        self.t = 0.0
+    def __init__(self, plant: Plant, gain: float = 0.0):
+        self.model, self.gain = VesselModel.from_plant(plant), gain
+        self.state, self.t = (0.0,) * 6, 0.0
 
-    def derivative(self, t: float, s: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        p, M = self.p, self.M
-        u, v, r = s[3:]
-        c13 = -M[1, 1] * v - M[1, 2] * r
-        c23 = M[0, 0] * u
-        C = np.array([[0, 0, c13], [0, 0, c23], [-c13, -c23, 0]])
-        D = np.array(
-            [
-                [-p["X_u"] - p["X_absu_u"] * abs(u) - p["X_uuu"] * u * u, 0, 0],
-                [0, -p["Y_v"] - p["Y_absv_v"] * abs(v) - p["Y_absr_v"] * abs(r),
-                 -p["Y_r"] - p["Y_absv_r"] * abs(v) - p["Y_absr_r"] * abs(r)],
-                [0, -p["N_v"] - p["N_absv_v"] * abs(v) - p["N_absr_v"] * abs(r),
-                 -p["N_r"] - p["N_absv_r"] * abs(v) - p["N_absr_r"] * abs(r)],
-            ]
-        )  # fmt: skip
-        tw = np.array(
-            [
-                -2 * np.cos(0.5 * t) * np.cos(t) + 0.3 * np.cos(0.5 * t) * np.sin(0.5 * t) - 3,
-                0.01 * np.sin(0.1 * t),
-                0.6 * np.sin(1.1 * t) * np.cos(0.3 * t),
-            ]
-        )
-        nu = s[3:]
-        nu_dot = self.Minv @ (tau - C @ nu - D @ nu + self.gain * tw)
-        psi = s[2]
-        R = np.array([[np.cos(psi), -np.sin(psi), 0], [np.sin(psi), np.cos(psi), 0], [0, 0, 1]])
-        return np.concatenate([R @ nu, nu_dot])
+    def disturbance(self, t: float) -> tuple[float, float, float]:
+        surge, sway, yaw = eq11_disturbance(t)
+        return (self.gain * surge, self.gain * sway, self.gain * yaw)
 
     def step(self, tau_u: float, tau_r: float, h: float) -> np.ndarray:
-        tau = np.array([tau_u, 0.0, tau_r])
-        n = max(1, math.ceil(h / self.sub_step - 1e-9))
-        dt = h / n
-        s, t = self.state, self.t
-        for i in range(n):
-            ti = t + i * dt
-            k1 = self.derivative(ti, s, tau)
-            k2 = self.derivative(ti + dt / 2, s + dt / 2 * k1, tau)
-            k3 = self.derivative(ti + dt / 2, s + dt / 2 * k2, tau)
-            k4 = self.derivative(ti + dt, s + dt * k3, tau)
-            s = s + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        self.state, self.t = s, t + h
-        return s
+        force = self.disturbance if self.gain else (0.0, 0.0, 0.0)
+        self.state = self.model.advance(self.state, tau_u, tau_r, h, disturbance=force, t=self.t)
+        self.t += h
+        return np.array(self.state)
 
 
 class NumpyAvoidEnv:
@@ -93,9 +53,7 @@ class NumpyAvoidEnv:
 
     def __init__(self, env, plant: Plant):
         self.ref = env.unwrapped
-        # the same coefficients the FMU runs with: its parameters' start values
-        parameters = {n: float(plant.variables[n].start) for n in plant.parameter_names}
-        self.vessel = NumpyVessel(parameters, gain=self.ref.disturbance_gain)
+        self.vessel = NumpyVessel(plant, gain=self.ref.disturbance_gain)  # the FMU's coefficients
         self.tau_u = 0.0
 
     def step(self, action: int):

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..env.observation import ACTIONS
 from ..env.vessel_avoid import VesselAvoidEnv
+from ..plant.model import VesselModel
 from ..util import checks
 from ..world.geometry import wrap_angle
 from ..world.scenario import GOAL_TOLERANCE, OBSTACLE_RADIUS
@@ -95,12 +96,6 @@ COLLISION_PENALTY = 1000.0  # per predicted point inside a collision disc
 REACH_BONUS = 1000.0  # for a plan that enters the goal disc
 GOAL_MARGIN = 0.1  # m: a plan reaches the goal this far inside its disc
 SPEED_PENALTY = 50.0  # per step and m/s above max_speed
-
-_MODEL_COEFFICIENTS = (
-    "m", "Iz", "xg", "X_udot", "Y_vdot", "Y_rdot", "N_vdot", "N_rdot", "X_u", "X_absu_u",
-    "X_uuu", "Y_v", "Y_absv_v", "Y_absr_v", "Y_r", "Y_absv_r", "Y_absr_r", "N_v", "N_absv_v",
-    "N_absr_v", "N_r", "N_absv_r", "N_absr_r",
-)  # fmt: skip
 
 
 class ModelPredictiveController:
@@ -197,7 +192,7 @@ class ModelPredictiveController:
         self.route_inflate = checks.non_negative("route_inflate", route_inflate)
         self.estimate_disturbance = bool(estimate_disturbance)
 
-        self.model = _VesselModel.from_plant(inner.plant)
+        self.model = VesselModel.from_plant(inner.plant)
         self._index = {name: i for i, name in enumerate(inner.features)}
         self._beams = np.array([i for i, n in enumerate(inner.features) if n.startswith("sonar_")])
         self.sonar_range = inner.sonar_range
@@ -339,82 +334,6 @@ class ModelPredictiveController:
                 thrust, first, penalty = thrust[keep], first[keep], penalty[keep]
                 reach_time, score = reach_time[keep], score[keep]
         return int(first[np.argmin(score)])
-
-
-class _VesselModel:
-    """The FMU's calm-water equations (``fmu_build/vessel/vessel.c``), vectorised: RK4 over
-    arrays of states (x, y, psi, u, v, r) in the body frame of the decision."""
-
-    def __init__(self, coefficients: dict[str, float]):
-        p = self.p = coefficients
-        self.m11 = p["m"] - p["X_udot"]
-        self.m22 = p["m"] - p["Y_vdot"]
-        self.m23 = p["m"] * p["xg"] - p["Y_rdot"]
-        self.m32 = p["m"] * p["xg"] - p["N_vdot"]
-        self.m33 = p["Iz"] - p["N_rdot"]
-        det = self.m22 * self.m33 - self.m23 * self.m32
-        if not (self.m11 > 0 and self.m22 > 0 and det > 0):
-            raise ValueError("the FMU's mass matrix is not positive definite")
-        self._v_from = (self.m33 / det, -self.m23 / det)  # v_dot from the sway and yaw forces
-        self._r_from = (-self.m32 / det, self.m22 / det)
-
-    @classmethod
-    def from_plant(cls, plant) -> _VesselModel:
-        """The coefficients the plant's FMU runs with: its defaults and the overrides."""
-        missing = [n for n in _MODEL_COEFFICIENTS if n not in plant.variables]
-        if missing:
-            raise ValueError(f"the env's FMU lacks the vessel-model parameters {missing}")
-        values = {n: float(plant.variables[n].start) for n in _MODEL_COEFFICIENTS}
-        values.update({n: float(v) for n, v in plant.parameters.items() if n in values})
-        return cls(values)
-
-    def derivatives(self, psi, u, v, r, tau_u, tau_r, disturbance):
-        p = self.p
-        au, av, ar = np.abs(u), np.abs(v), np.abs(r)
-        c13 = -self.m22 * v - self.m23 * r
-        c23 = self.m11 * u
-        surge = tau_u - c13 * r + (p["X_u"] + p["X_absu_u"] * au + p["X_uuu"] * u * u) * u
-        sway = (
-            -c23 * r
-            + (p["Y_v"] + p["Y_absv_v"] * av + p["Y_absr_v"] * ar) * v
-            + (p["Y_r"] + p["Y_absv_r"] * av + p["Y_absr_r"] * ar) * r
-        )
-        yaw = (
-            tau_r + c13 * u + c23 * v
-            + (p["N_v"] + p["N_absv_v"] * av + p["N_absr_v"] * ar) * v
-            + (p["N_r"] + p["N_absv_r"] * av + p["N_absr_r"] * ar) * r
-        )  # fmt: skip
-        surge, sway, yaw = surge + disturbance[0], sway + disturbance[1], yaw + disturbance[2]
-        c, s = np.cos(psi), np.sin(psi)
-        return (
-            u * c - v * s,
-            u * s + v * c,
-            r,
-            surge / self.m11,
-            self._v_from[0] * sway + self._v_from[1] * yaw,
-            self._r_from[0] * sway + self._r_from[1] * yaw,
-        )
-
-    def step(self, state, tau_u, tau_r, h, disturbance=(0.0, 0.0, 0.0)):
-        """One RK4 step of ``h`` s; ``state`` is a tuple of six arrays (or floats)."""
-
-        def at(k, a):  # state + a * k, in the velocities that the derivatives read
-            return (state[2] + a * k[2], state[3] + a * k[3], state[4] + a * k[4],
-                    state[5] + a * k[5])  # fmt: skip
-
-        k1 = self.derivatives(*state[2:], tau_u, tau_r, disturbance)
-        k2 = self.derivatives(*at(k1, 0.5 * h), tau_u, tau_r, disturbance)
-        k3 = self.derivatives(*at(k2, 0.5 * h), tau_u, tau_r, disturbance)
-        k4 = self.derivatives(*at(k3, h), tau_u, tau_r, disturbance)
-        w = h / 6.0
-        return tuple(
-            s0 + w * (a + 2.0 * (b + c) + d)
-            for s0, a, b, c, d in zip(state, k1, k2, k3, k4, strict=True)
-        )
-
-    def force(self, du: float, dv: float, dr: float) -> tuple[float, float, float]:
-        """The generalised force M nu_dot behind the velocity rates (du, dv, dr)."""
-        return (self.m11 * du, self.m22 * dv + self.m23 * dr, self.m32 * dv + self.m33 * dr)
 
 
 class _EchoMap:
