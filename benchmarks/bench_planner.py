@@ -31,12 +31,19 @@ import numpy as np
 
 import cdrloa
 from cdrloa.control.rule_based import RuleBasedController
-from cdrloa.control.tracker import TUNING_TAG, PathTrackerController, tuning_scenarios
+from cdrloa.control.tracker import PathTrackerController
 from cdrloa.training.evaluation import run_episode
 from cdrloa.util.stats import wilson_interval
+from cdrloa.world.layouts import certification_stats, random_scenario
 from cdrloa.world.planner import DEFAULT_MARGIN, DEFAULT_MAX_PATH_LENGTH, plan_path
-from cdrloa.world.scenario import Obstacle, Scenario, certification_stats, random_scenario
-from cdrloa.world.sets import DEFAULT_RANDOM_SEED, HELD_OUT_TAG, parse_scenarios
+from cdrloa.world.scenario import Obstacle, Scenario
+from cdrloa.world.sets import (
+    DEFAULT_RANDOM_SEED,
+    HELD_OUT_TAG,
+    TUNING_TAG,
+    parse_scenarios,
+    tuning_scenarios,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 SECTIONS = ("stats", "tracker", "horizon", "gaps", "tune")

@@ -75,7 +75,7 @@ import numpy as np
 import cdrloa
 from cdrloa.control.rule_based import ModelPredictiveController, RuleBasedController
 from cdrloa.training.evaluation import run_episode
-from cdrloa.world.scenario import random_scenario
+from cdrloa.world.layouts import random_scenario
 from cdrloa.world.sets import HELD_OUT_TAG, parse_scenarios
 
 TUNING_TAG = 0xBA5E1  # the tuning stream's tag: not HELD_OUT_TAG, not a training seed stream

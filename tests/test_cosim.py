@@ -30,7 +30,8 @@ from cdrloa.env.observation import apply_action
 from cdrloa.export import export
 from cdrloa.fmi.fmu import FMU
 from cdrloa.policy.onnx_policy import OnnxPolicy
-from cdrloa.world.scenario import Obstacle, Scenario, paper_scenario, random_scenario
+from cdrloa.world.layouts import random_scenario
+from cdrloa.world.scenario import Obstacle, Scenario, paper_scenario
 
 REPO = Path(__file__).resolve().parent.parent
 RUNS = {

@@ -11,7 +11,8 @@ import pytest
 from cdrloa.env import VesselAvoidEnv
 from cdrloa.env.mirror import ObservationMirror
 from cdrloa.env.observation import ACTIONS, ObservationConfig, frame_from_sensors, measure
-from cdrloa.world.scenario import Scenario, random_scenario
+from cdrloa.world.layouts import random_scenario
+from cdrloa.world.scenario import Scenario
 
 
 @pytest.mark.parametrize("n_beams", [16, 5])

@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from cdrloa.world.layouts import random_scenario
 from cdrloa.world.planner import (
     DEFAULT_MARGIN,
     DEFAULT_MAX_PATH_LENGTH,
@@ -17,7 +18,7 @@ from cdrloa.world.planner import (
     TOO_LONG,
     plan_path,
 )
-from cdrloa.world.scenario import Obstacle, Scenario, ScenarioError, paper_scenario, random_scenario
+from cdrloa.world.scenario import Obstacle, Scenario, ScenarioError, paper_scenario
 
 TOL = 1.6  # goal_tolerance
 CD = 1.6  # collision distance of a radius-0.8 obstacle

@@ -11,18 +11,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cdrloa.world.layouts import (
+    certification_stats,
+    certified_random_scenario,
+    random_scenario,
+    resolve_scenario,
+)
 from cdrloa.world.planner import plan_path
 from cdrloa.world.scenario import (
     CLEARANCE_MARGIN,
     Obstacle,
     Scenario,
     ScenarioError,
-    certification_stats,
-    certified_random_scenario,
     load_scenario,
     paper_scenario,
-    random_scenario,
-    resolve_scenario,
     save_scenario,
 )
 from cdrloa.world.sets import certified_set, parse_scenarios, random_set

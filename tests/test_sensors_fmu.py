@@ -33,7 +33,8 @@ from cdrloa.cosim.sensors_fmu import (
 )
 from cdrloa.env.observation import ObservationConfig, measure
 from cdrloa.fmi.fmu import FMU, FMUError, FMUInputError
-from cdrloa.world.scenario import Scenario, paper_scenario, random_scenario
+from cdrloa.world.layouts import random_scenario
+from cdrloa.world.scenario import Scenario, paper_scenario
 
 MAX = 16
 CONFIGS = {

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 import cdrloa
-from cdrloa.control.tracker import TUNING_TAG, PathTrackerController, tuning_scenarios
+from cdrloa.control.tracker import PathTrackerController
 from cdrloa.training.evaluation import evaluate
 from cdrloa.world.scenario import Obstacle, Scenario, paper_scenario
-from cdrloa.world.sets import HELD_OUT_TAG, certified_set
+from cdrloa.world.sets import HELD_OUT_TAG, TUNING_TAG, certified_set, tuning_scenarios
 
 # the environments here run on the session's FMU, not build/Vessel.fmu in the checkout
 pytestmark = pytest.mark.usefixtures("library_fmu")

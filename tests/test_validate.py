@@ -26,13 +26,8 @@ from cdrloa.validate.lanes import LaneBatch
 from cdrloa.validate.metrics import episode_metrics
 from cdrloa.validate.policies import onnx_policy, torch_policy
 from cdrloa.validate.runner import Thresholds, plan
-from cdrloa.world.scenario import (
-    Scenario,
-    ScenarioError,
-    paper_scenario,
-    random_scenario,
-    save_scenario,
-)
+from cdrloa.world.layouts import random_scenario
+from cdrloa.world.scenario import Scenario, ScenarioError, paper_scenario, save_scenario
 from cdrloa.world.sets import parse_scenarios, random_set
 
 REPO = Path(__file__).resolve().parent.parent

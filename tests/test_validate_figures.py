@@ -26,7 +26,8 @@ from cdrloa.validate.figures import (
 )
 from cdrloa.validate.metrics import EpisodeMetrics, aggregate, episode_metrics
 from cdrloa.validate.runner import RunResult
-from cdrloa.world.scenario import Obstacle, Scenario, paper_scenario, random_scenario
+from cdrloa.world.layouts import random_scenario
+from cdrloa.world.scenario import Obstacle, Scenario, paper_scenario
 
 H = 0.5  # control interval [s]
 STEPS = 50  # T_c, as the validator runs

@@ -52,9 +52,7 @@ import numpy as np
 from ..util import checks
 from ..world.geometry import wrap_angle
 from ..world.planner import Plan, plan_path
-from ..world.scenario import Scenario, ScenarioError, certified_random_scenario
 
-TUNING_TAG = 0x7C0A5  # the tuning stream's tag: not HELD_OUT_TAG, not a training seed stream
 # widest first; fine steps so that in a gap the chosen path runs near its middle
 TRACKING_MARGINS = (1.0, 0.8, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1, 0.05)
 
@@ -193,11 +191,3 @@ class PathTrackerController:
         k = min(int(np.searchsorted(self._s, s, side="right")) - 1, len(self._seg_len) - 1)
         px, py = self._points[k] + (s - self._s[k]) / self._seg_len[k] * self._seg[k]
         return float(px), float(py)
-
-
-def tuning_scenarios(n: int, seed: int = 0) -> list[Scenario]:
-    """``n`` certified scenarios of the tuning stream ``[seed, TUNING_TAG]``, disjoint from the
-    held-out validation sets and from training's streams."""
-    checks.count("n", n, error=ScenarioError)
-    rng = np.random.default_rng([seed, TUNING_TAG])
-    return [certified_random_scenario(rng, name=f"tuning-{seed}-{i}") for i in range(n)]

@@ -36,7 +36,8 @@ from gymnasium import spaces
 
 from ..plant.vessel import Plant
 from ..util import checks
-from ..world.scenario import Scenario, resolve_scenario
+from ..world.layouts import resolve_scenario
+from ..world.scenario import Scenario
 from .observation import (
     ACTIONS,
     ObservationConfig,

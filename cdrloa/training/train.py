@@ -56,10 +56,9 @@ from ..control.rule_based import RuleBasedController
 from ..env.reward import PAPER_TERMS, Reward, make_reward
 from ..env.vessel_avoid import VesselAvoidEnv
 from ..util.atomic import remove_stale_temp_files, write_bytes_atomic, write_text_atomic
-from ..world.curriculum import Curriculum
 from .config import ConfigError, TrainConfig, as_toml_data, read_toml, to_toml
 from .evaluation import evaluate, run_episode
-from .wrappers import StartNoise, fixed_scenario
+from .wrappers import Curriculum, EpisodeRecorder, StartNoise, fixed_scenario
 
 METRIC_FIELDS = (
     "episode", "return", "steps", "reached", "collided", "final_distance", "path_length",
@@ -95,24 +94,6 @@ EVAL_FIELDS = (
     "episode", "success_rate", "reached_rate", "collided_rate", "mean_return",
     "mean_final_distance", "mean_path_length", "mean_terminal_speed", "mean_drift_fraction",
 )  # fmt: skip
-
-
-class EpisodeRecorder(gym.Wrapper):
-    """Accumulates what the metrics need over each episode (the agent only sees the last step)."""
-
-    def reset(self, **kwargs):
-        self.reached = self.collided = False
-        self.terms = dict.fromkeys(self.env.unwrapped.reward_fn.term_names, 0.0)
-        return self.env.reset(**kwargs)
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        self.reached |= info["reached"]
-        self.collided |= info["collided"]
-        for k, v in info["reward_terms"].items():
-            self.terms[k] += v
-        self.last_info = info
-        return obs, reward, terminated, truncated, info
 
 
 class RunDirectoryError(ValueError):

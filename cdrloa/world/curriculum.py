@@ -1,6 +1,8 @@
 """A curriculum over layout difficulty for training on random scenarios: the first episodes
 draw short legs with few obstacles, none of them on the straight line, and the layouts grow to
-the full generator's (``scenario.random_scenario`` defaults) by ``episodes``.
+the full generator's (``layouts.random_scenario`` defaults) by the last of the curriculum's
+episodes (``layout_generator(level)``; the training env's wrapper that sets the level per
+episode is ``cdrloa.training.wrappers.Curriculum``).
 
 Why: with the full layouts from the start, ez-greedy exploration almost never reaches a goal
 (1 % of the first 1500 training episodes), so the learner found that backing away from
@@ -14,10 +16,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from functools import partial
 
-import gymnasium as gym
 import numpy as np
 
-from .scenario import Scenario, random_scenario
+from .layouts import random_scenario
+from .scenario import Scenario
 
 FULL_OBSTACLES, FULL_DISTANCE = (2, 5), (8.0, 13.0)  # random_scenario's defaults
 EASY_DISTANCE = (4.0, 7.0)
@@ -34,23 +36,3 @@ def layout_generator(level: float) -> Callable[[np.random.Generator], Scenario]:
                                                            strict=True))  # fmt: skip
     return partial(random_scenario, n_obstacles=(lo, hi), goal_distance=distance,
                    blocking=int(level >= 0.5), name="curriculum")  # fmt: skip
-
-
-class Curriculum(gym.Wrapper):
-    """Resets its env on the layouts of the episode's level: ``first_episode / episodes`` and
-    rising by ``1 / episodes`` per reset until it reaches 1."""
-
-    def __init__(self, env: gym.Env, episodes: int, first_episode: int = 0):
-        super().__init__(env)
-        if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-            raise ValueError(f"curriculum episodes = {episodes!r} must be a positive integer")
-        self.episodes, self.episode = episodes, first_episode
-
-    @property
-    def level(self) -> float:
-        return min(1.0, self.episode / self.episodes)
-
-    def reset(self, *, seed=None, options=None):
-        options = {"scenario": layout_generator(self.level), **(options or {})}
-        self.episode += 1
-        return self.env.reset(seed=seed, options=options)

@@ -13,6 +13,9 @@ them all in order.
 Certified sets likewise: scenario ``i`` of ``certified:N:SEED`` is the first layout of its
 stream that ``cdrloa.world.planner`` certifies solvable within an episode
 (``certified_random_scenario``), named ``certified-SEED-i``.
+
+The tuning stream ``[SEED, TUNING_TAG]`` (``tuning_scenarios``) is where the controllers'
+defaults were tuned: disjoint from these held-out sets and from training's streams.
 """
 
 from __future__ import annotations
@@ -25,17 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .scenario import (
-    SUFFIXES,
-    Scenario,
-    ScenarioError,
-    certified_random_scenario,
-    load_scenario,
-    paper_scenario,
-    random_scenario,
-)
+from ..util import checks
+from .layouts import certified_random_scenario, random_scenario
+from .scenario import SUFFIXES, Scenario, ScenarioError, load_scenario, paper_scenario
 
 HELD_OUT_TAG = 0x5CE9A  # separates validation streams from every training seed
+TUNING_TAG = 0x7C0A5  # the tuning stream's tag: not HELD_OUT_TAG, not a training seed stream
 DEFAULT_RANDOM_SEED = 2026
 MIRRORED = "mirrored:"
 
@@ -154,3 +152,11 @@ def random_set(n: int, seed: int = DEFAULT_RANDOM_SEED) -> list[Scenario]:
 def certified_set(n: int, seed: int = DEFAULT_RANDOM_SEED) -> list[Scenario]:
     """The held-out certified layouts ``certified:n:seed``."""
     return _draw_set("certified", seed, n)
+
+
+def tuning_scenarios(n: int, seed: int = 0) -> list[Scenario]:
+    """``n`` certified scenarios of the tuning stream ``[seed, TUNING_TAG]``, disjoint from the
+    held-out validation sets and from training's streams."""
+    checks.count("n", n, error=ScenarioError)
+    rng = np.random.default_rng([seed, TUNING_TAG])
+    return [certified_random_scenario(rng, name=f"tuning-{seed}-{i}") for i in range(n)]
