@@ -184,7 +184,8 @@ def main() -> None:
                              "PRESET/LABEL/")  # fmt: skip
     parser.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md")
     args = parser.parse_args()
-    from cdrloa.control.rule_based import ModelPredictiveController, RuleBasedController
+    from cdrloa.control.mpc import ModelPredictiveController
+    from cdrloa.control.rule_based import RuleBasedController
     from cdrloa.control.tracker import PathTrackerController
     from cdrloa.export import export
 
@@ -214,11 +215,12 @@ def main() -> None:
             *(dqn_row(name, policy, args.scenarios, gain, reports_dir / f"{stem}-gain{gain:g}",
                       "`cdrloa validate`, onnxruntime + vessel FMU")
               for name, stem, policy in policies),
-            controller_row("model-predictive (sonar + model)", ModelPredictiveController, few,
-                           kwargs, "same sensors and actions"),
-            controller_row("rule-based (sonar)", RuleBasedController, scenarios, kwargs,
+            controller_row("model-predictive (sonar + model)",
+                           ModelPredictiveController.from_env, few, kwargs,
                            "same sensors and actions"),
-            controller_row("planner + tracker (ceiling)", PathTrackerController, scenarios,
+            controller_row("rule-based (sonar)", RuleBasedController.from_env, scenarios, kwargs,
+                           "same sensors and actions"),
+            controller_row("planner + tracker (ceiling)", PathTrackerController.from_env, scenarios,
                            kwargs, "privileged: true map and pose"),
         ]  # fmt: skip
         data[label] = rows

@@ -157,9 +157,9 @@ def tracker_section(n: int) -> list[str]:
     for name, obs_mode, disturbed in runs:
         env = gym.make(cdrloa.ENV_ID, obs_mode=obs_mode, disturbance=disturbed)
         if name == "rule-based":
-            policy = RuleBasedController(env).predict
+            policy = RuleBasedController.from_env(env).predict
         else:
-            policy = PathTrackerController(env).predict
+            policy = PathTrackerController.from_env(env).predict
         t0 = time.perf_counter()
         outcomes = [fly(env, policy, s, seed=i) for i, s in enumerate(scenarios)]
         seconds = time.perf_counter() - t0
@@ -201,12 +201,12 @@ def horizon_section(n: int) -> list[str]:
     ]
     for disturbed in (False, True):
         env = gym.make(cdrloa.ENV_ID, disturbance=disturbed)
-        tracker = PathTrackerController(env, max_path_length=math.inf)
+        tracker = PathTrackerController.from_env(env, max_path_length=math.inf)
         reach = []
         for i, s in enumerate(long_routes):
             fly(env, tracker.predict, s, seed=i)
             reach.append(tracker.progress)
-        tracker = PathTrackerController(env)
+        tracker = PathTrackerController.from_env(env)
         deviation = []
         for s in ordinary:
             obs, info = env.reset(options={"scenario": s})
@@ -258,7 +258,7 @@ def gaps_section(runs: int) -> list[str]:
         "|---|---|---|---|",
     ]
     envs = [gym.make(cdrloa.ENV_ID, disturbance=d) for d in (False, True)]
-    trackers = [PathTrackerController(env) for env in envs]
+    trackers = [PathTrackerController.from_env(env) for env in envs]
     for width in widths:
         cells = []
         for env, tracker in zip(envs, trackers, strict=True):
@@ -304,7 +304,7 @@ def tune_section(n: int) -> list[str]:
             if key not in flown:
                 flown[key] = []
                 for env in envs:
-                    tracker = PathTrackerController(env, **kwargs)
+                    tracker = PathTrackerController.from_env(env, **kwargs)
                     ok = sum(
                         fly(env, tracker.predict, s, seed=i).judged(False) == "success"
                         for i, s in enumerate(scenarios)
@@ -314,7 +314,7 @@ def tune_section(n: int) -> list[str]:
     confirm = tuning_scenarios(5 * n, 1)  # a fresh, larger draw of the stream
     cells = []
     for env in envs:
-        tracker = PathTrackerController(env)
+        tracker = PathTrackerController.from_env(env)
         outcomes = [fly(env, tracker.predict, s, seed=i) for i, s in enumerate(confirm)]
         cells.append(rate(sum(o.judged(False) == "success" for o in outcomes), len(confirm)))
         env.close()

@@ -68,12 +68,14 @@ from __future__ import annotations
 import argparse
 import time
 from dataclasses import dataclass
+from functools import partial
 
 import gymnasium as gym
 import numpy as np
 
 import cdrloa
-from cdrloa.control.rule_based import ModelPredictiveController, RuleBasedController
+from cdrloa.control.mpc import ModelPredictiveController
+from cdrloa.control.rule_based import RuleBasedController
 from cdrloa.training.evaluation import run_episode
 from cdrloa.world.layouts import random_scenario
 from cdrloa.world.sets import HELD_OUT_TAG, parse_scenarios
@@ -168,8 +170,8 @@ def search(scenarios) -> tuple[dict, dict[str, Outcome]]:
     def score(params: dict, label: str) -> float:
         key = tuple(sorted(params.items()))
         if key not in cache:
-            cache[key] = evaluate_both(lambda env: ModelPredictiveController(env, **params),
-                                       scenarios)  # fmt: skip
+            make = partial(ModelPredictiveController.from_env, **params)
+            cache[key] = evaluate_both(make, scenarios)
             calm, disturbed = cache[key]["calm"], cache[key]["disturbed"]
             print(
                 f"| {label} | {calm.cells()} | {disturbed.cells()} | "
@@ -211,8 +213,8 @@ def comparison(scenarios, label: str, params: dict | None = None, known=None) ->
         "| controller | condition | success | success to 1st entry | collided | timeout |",
         "|---|---|---|---|---|---|",
     ]
-    ours = known or evaluate_both(lambda env: ModelPredictiveController(env, **params), scenarios)
-    rule = evaluate_both(RuleBasedController, scenarios)
+    ours = known or evaluate_both(partial(ModelPredictiveController.from_env, **params), scenarios)
+    rule = evaluate_both(RuleBasedController.from_env, scenarios)
     for name, outcomes in (("ModelPredictiveController", ours), ("RuleBasedController", rule)):
         for condition, outcome in outcomes.items():
             lines.append(f"| {name} | {condition} | {outcome.cells()} |")

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import cdrloa
-from cdrloa.control.rule_based import ModelPredictiveController, RuleBasedController
+from cdrloa.control.mpc import ModelPredictiveController
+from cdrloa.control.rule_based import RuleBasedController
 from cdrloa.training.evaluation import evaluate, success_rate
 from cdrloa.world.scenario import Scenario, paper_scenario
 
@@ -26,7 +27,7 @@ def relative_env(**kwargs):
 
 def test_rule_based_controller_solves_the_calm_paper_scenario():
     env = gym.make(cdrloa.ENV_ID)
-    (result,) = evaluate(env, RuleBasedController(env).predict, [0], keep_arrays=True)
+    (result,) = evaluate(env, RuleBasedController.from_env(env).predict, [0], keep_arrays=True)
     assert result.success and result.first_reach_step <= 50
     assert result.trajectory.shape == (51, 3) and result.controls.shape == (50, 2)
     assert set(np.unique(result.controls[:, 1])) == {-5.0, 5.0}  # the paper's rudder moments
@@ -37,7 +38,7 @@ def test_rule_based_controller_solves_the_calm_paper_scenario():
 
 def test_rule_based_controller_in_relative_mode_on_random_scenarios():
     env = relative_env()
-    controller = RuleBasedController(env)
+    controller = RuleBasedController.from_env(env)
     results = evaluate(env, controller.predict, range(30))
     rate = success_rate(results)
     assert 0.1 <= rate < 1.0  # a floor, not a solution: the learned policy has room to beat it
@@ -51,7 +52,7 @@ def test_rule_based_controller_with_few_beams():
     decide (no empty-array crash), turn when the beam ahead has an echo, steer for the goal
     otherwise, and so reach the goal in most episodes."""
     env = relative_env(n_beams=4)
-    controller = RuleBasedController(env)
+    controller = RuleBasedController.from_env(env)
     results = evaluate(env, controller.predict, range(10))
     assert [r.steps for r in results] == [env.unwrapped.max_steps] * 10  # T_c, no early stop
     assert np.mean([r.reached for r in results]) >= 0.5
@@ -68,7 +69,7 @@ def test_rule_based_controller_with_four_beams_turns_away_from_the_nearer_abeam_
     beams: an echo ahead with a nearer one to port turns to starboard, and vice versa. (Before
     the fix both sides read "nothing" and it always turned to port.)"""
     env = relative_env(n_beams=4)
-    controller = RuleBasedController(env)
+    controller = RuleBasedController.from_env(env)
     obs, beam = _blank_obs(env)
     obs[0, beam(0.0)] = 0.5
     obs[0, beam(math.pi / 2)] = 0.4  # port abeam is nearer
@@ -84,18 +85,18 @@ def test_rule_based_controller_reacts_at_three_metres_on_a_longer_sonar():
     """On a 5 m sonar an echo ahead at 4 m is not yet one to turn from (the rule keeps its
     3 m reaction distance, the paper's r_d); at 2.5 m it is."""
     env = relative_env(n_beams=32, sonar_range=5.0)
-    controller = RuleBasedController(env)
+    controller = RuleBasedController.from_env(env)
     obs, beam = _blank_obs(env)
     obs[0, beam(0.0)] = 4.0 / 5.0
     assert controller.predict(obs) == STARBOARD  # toward the goal
     obs[0, beam(0.0)] = 2.5 / 5.0
     assert controller.predict(obs) == PORT  # away from the echo
-    assert RuleBasedController(env, react_range=5.0).predict(obs) == PORT
+    assert RuleBasedController.from_env(env, react_range=5.0).predict(obs) == PORT
     obs[0, beam(0.0)] = 4.0 / 5.0
-    assert RuleBasedController(env, react_range=5.0).predict(obs) == PORT  # reaches 5 m
+    assert RuleBasedController.from_env(env, react_range=5.0).predict(obs) == PORT  # reaches 5 m
     for bad in (0.0, -1.0, math.nan):
         with pytest.raises(ValueError, match="react_range"):
-            RuleBasedController(env, react_range=bad)
+            RuleBasedController.from_env(env, react_range=bad)
     env.close()
 
 
@@ -104,7 +105,7 @@ def test_rule_based_controller_decides_as_before_with_side_beams_ahead(n_beams):
     """Where each side has a beam ahead of abeam (16 beams, the default, and 8 or 6), the rule
     decides exactly as the committed results' rule did: random observations, both rules."""
     env = relative_env(n_beams=n_beams)
-    controller = RuleBasedController(env)
+    controller = RuleBasedController.from_env(env)
     f = {name: i for i, name in enumerate(env.unwrapped.features)}
     beams = [f[f"sonar_{k}"] for k in range(n_beams)]
     angles = env.unwrapped.beam_angles
@@ -174,7 +175,7 @@ def fly(env, controller, scenario: Scenario) -> dict:
 def test_model_predictive_controller_refuses_paper_mode():
     env = gym.make(cdrloa.ENV_ID)  # paper mode: a binary sigma, no beams, no goal bearing
     with pytest.raises(ValueError, match="obs_mode='relative'.*'paper'"):
-        ModelPredictiveController(env)
+        ModelPredictiveController.from_env(env)
     env.close()
 
 
@@ -187,7 +188,7 @@ def test_model_predictive_controller_refuses_paper_mode():
 def test_model_predictive_controller_names_a_bad_parameter(name, value):
     env = relative_env()
     with pytest.raises(ValueError, match=rf"^{name} = "):
-        ModelPredictiveController(env, **{name: value})
+        ModelPredictiveController.from_env(env, **{name: value})
     env.close()
 
 
@@ -195,7 +196,7 @@ def test_model_predictive_controller_names_a_bad_parameter(name, value):
 def test_model_predictive_controller_avoids_a_single_obstacle_straight_ahead(disturbance):
     env = relative_env(disturbance=disturbance)
     ahead = Scenario("ahead", start=(0.0, 0.0, 0.0), goal=(12.0, 0.0), obstacles=((6.0, 0.0),))
-    episode = fly(env, ModelPredictiveController(env), ahead)
+    episode = fly(env, ModelPredictiveController.from_env(env), ahead)
     assert episode["first_reach"] is not None and not episode["collided"]
     assert episode["clearance"] > 0.1
     env.close()
@@ -216,7 +217,7 @@ HAND_MADE = {
 @pytest.mark.parametrize("name", HAND_MADE)
 def test_model_predictive_controller_reaches_the_goal_of_hand_made_scenarios(name, disturbance):
     env = relative_env(disturbance=disturbance)
-    episode = fly(env, ModelPredictiveController(env), HAND_MADE[name])
+    episode = fly(env, ModelPredictiveController.from_env(env), HAND_MADE[name])
     assert episode["first_reach"] is not None and not episode["collided"], episode
     env.close()
 
@@ -225,14 +226,14 @@ def test_model_predictive_controller_flies_each_episode_like_a_fresh_one():
     """It remembers echoes within an episode: a new episode (its history zero-padded) starts it
     afresh, and asking twice about one observation changes nothing."""
     env = relative_env()
-    used = ModelPredictiveController(env)
+    used = ModelPredictiveController.from_env(env)
     fly(env, used, HAND_MADE["slalom"])
     after_another = fly(env, used, HAND_MADE["wall"])
-    fresh = fly(env, ModelPredictiveController(env), HAND_MADE["wall"])
+    fresh = fly(env, ModelPredictiveController.from_env(env), HAND_MADE["wall"])
     assert after_another["actions"] == fresh["actions"]
 
     obs, _ = env.reset(options={"scenario": HAND_MADE["wall"]})
-    controller = ModelPredictiveController(env)
+    controller = ModelPredictiveController.from_env(env)
     for action in fresh["actions"][:20]:
         assert controller.predict(obs) == controller.predict(obs) == action
         obs = env.step(action)[0]
@@ -246,7 +247,7 @@ def test_model_predictive_controller_beats_the_rule_on_random_scenarios(disturba
     disturbed with the tuned defaults."""
     env = relative_env(disturbance=disturbance)
     seeds = range(40)
-    ours = success_rate(evaluate(env, ModelPredictiveController(env).predict, seeds))
-    rule = success_rate(evaluate(env, RuleBasedController(env).predict, seeds))
+    ours = success_rate(evaluate(env, ModelPredictiveController.from_env(env).predict, seeds))
+    rule = success_rate(evaluate(env, RuleBasedController.from_env(env).predict, seeds))
     assert ours >= 0.8 and ours >= rule + 0.4, (ours, rule)
     env.close()

@@ -35,7 +35,7 @@ def episode_terms(env, seed, gamma, actions):
     clearance at the start and at the end, and whether the episode terminated; ``actions`` is
     a cycle of actions or "rule" (the rule-based controller)."""
     obs, _ = env.reset(seed=seed)
-    rule = RuleBasedController(env)
+    rule = RuleBasedController.from_env(env)
     start = env.unwrapped._distance, env.unwrapped._clearance
     sums, g = {}, 1.0
     for t in range(env.unwrapped.max_steps):

@@ -32,7 +32,7 @@ def fly(env, controller, scenario):
 @pytest.mark.parametrize("disturbance", [False, True], ids=["calm", "disturbed"])
 def test_the_tracker_solves_the_paper_scenario(disturbance):
     env = gym.make(cdrloa.ENV_ID, disturbance=disturbance)
-    controller = PathTrackerController(env)
+    controller = PathTrackerController.from_env(env)
     (result,) = evaluate(env, controller.predict, [0], keep_arrays=True)
     assert result.success and result.first_reach_step <= 40
     assert controller.plan.solvable and controller.plan.margin == 1.0
@@ -46,7 +46,7 @@ def test_the_tracker_solves_the_paper_scenario(disturbance):
 @pytest.mark.parametrize("obs_mode", ["paper", "relative"])
 def test_the_tracker_solves_certified_scenarios_in_both_obs_modes(obs_mode):
     env = gym.make(cdrloa.ENV_ID, obs_mode=obs_mode, disturbance=True)
-    controller = PathTrackerController(env)
+    controller = PathTrackerController.from_env(env)
     for scenario in tuning_scenarios(6, seed=1):
         first, collided, steps = fly(env, controller, scenario)
         assert first is not None and not collided and steps == 50, scenario.name
@@ -56,7 +56,7 @@ def test_the_tracker_solves_certified_scenarios_in_both_obs_modes(obs_mode):
 
 def test_an_env_drawing_certified_scenarios_each_episode():
     env = gym.make(cdrloa.ENV_ID, scenario="certified", obs_mode="relative")
-    controller = PathTrackerController(env)
+    controller = PathTrackerController.from_env(env)
     results = evaluate(env, controller.predict, range(4))
     assert all(r.success for r in results)
     env.reset(seed=0)
@@ -71,7 +71,7 @@ def test_the_observation_mode_does_not_change_the_run():
     runs = []
     for obs_mode in ("paper", "relative"):
         env = gym.make(cdrloa.ENV_ID, obs_mode=obs_mode)
-        fly(env, PathTrackerController(env), paper_scenario())
+        fly(env, PathTrackerController.from_env(env), paper_scenario())
         runs.append(env.unwrapped.trajectory.copy())
         env.close()
     np.testing.assert_array_equal(*runs)
@@ -79,7 +79,7 @@ def test_the_observation_mode_does_not_change_the_run():
 
 def test_it_replans_at_every_reset():
     env = gym.make(cdrloa.ENV_ID)
-    controller = PathTrackerController(env)
+    controller = PathTrackerController.from_env(env)
     a, b = tuning_scenarios(2, seed=2)
     fly(env, controller, a)
     plan_a, trajectory_a = controller.plan, env.unwrapped.trajectory.copy()
@@ -98,7 +98,7 @@ def test_a_gap_is_threaded_with_a_berth_that_fits():
     ys = [side * (1.2 + 1.6 + 2.4 * k) for side in (1, -1) for k in range(8)]
     scenario = Scenario("gap", (0.0, 0.0, 0.0), (12.0, 0.0), tuple(Obstacle(6.0, y) for y in ys))
     env = gym.make(cdrloa.ENV_ID)
-    controller = PathTrackerController(env)
+    controller = PathTrackerController.from_env(env)
     first, collided, _ = fly(env, controller, scenario)
     assert first is not None and not collided
     assert controller.plan.margin == 1.0 and controller.plan.length < 12.0
@@ -125,12 +125,12 @@ def test_the_tuning_stream_is_disjoint_from_the_held_out_one():
 def test_bad_settings_are_named(kwargs, message):
     env = gym.make(cdrloa.ENV_ID)
     with pytest.raises(ValueError, match=message):
-        PathTrackerController(env, **kwargs)
+        PathTrackerController.from_env(env, **kwargs)
     env.close()
 
 
 def test_predict_before_reset_says_so():
     env = gym.make(cdrloa.ENV_ID)
     with pytest.raises(RuntimeError, match="reset"):
-        PathTrackerController(env).predict(np.zeros(env.observation_space.shape))
+        PathTrackerController.from_env(env).predict(np.zeros(env.observation_space.shape))
     env.close()

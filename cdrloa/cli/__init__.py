@@ -61,7 +61,7 @@ def _demo(args: argparse.Namespace) -> int:
     result = train(config, out, progress=not args.quiet)
     env = gym.make(ENV_ID, **config.env)
     learned = run_episode(env, DQN.load(out / "policy.pt").predict, seed=0, keep_arrays=True)
-    rule = run_episode(env, RuleBasedController(env).predict, seed=0)
+    rule = run_episode(env, RuleBasedController.from_env(env).predict, seed=0)
     print(f"reliable success after {result.reliable_success_episode} episodes (paper: 300)")
     for name, r in (("DQN", learned), ("rule-based", rule)):
         print(

@@ -1,10 +1,10 @@
 """A privileged planner + tracker over the four actions: the ceiling a learned policy is held to.
 
 ``PathTrackerController`` has ``RuleBasedController``'s interface (``predict(obs) -> action``)
-but is *privileged*: at the first step of each episode it plans on the env's true scenario
-(``env.unwrapped.scenario``, with ``cdrloa.world.planner.plan_path``) and it steers with the plant's
-true state (``env.unwrapped.plant.state``: position, heading, velocities and yaw rate), not with
-what the observation holds. From the observation it reads only ``tau_u_prev`` (in both obs
+but is *privileged*: it is given a ``Truth`` (``cdrloa.control.truth``), and at the first step of
+each episode it plans on the true scenario (with ``cdrloa.world.planner.plan_path``) and it
+steers with the plant's true state (position, heading, velocities and yaw rate), not with what
+the observation holds. From the observation it reads only ``tau_u_prev`` (in both obs
 modes), the thrust it is changing. So it works alike in paper and relative mode, and with the
 disturbance on, since it closes the loop on the true pose whatever pushes the vessel.
 
@@ -49,9 +49,11 @@ import math
 
 import numpy as np
 
+from ..env.observation import ObservationConfig
 from ..util import checks
 from ..world.geometry import wrap_angle
 from ..world.planner import Plan, plan_path
+from .truth import Truth, observation_config
 
 # widest first; fine steps so that in a gap the chosen path runs near its middle
 TRACKING_MARGINS = (1.0, 0.8, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1, 0.05)
@@ -62,7 +64,8 @@ class PathTrackerController:
 
     def __init__(
         self,
-        env,
+        observation: ObservationConfig,
+        truth: Truth,
         *,
         margins: tuple[float, ...] = TRACKING_MARGINS,
         max_path_length: float = 20.0,
@@ -76,7 +79,12 @@ class PathTrackerController:
         hold_thrust: float = 15.0,
         hold_gain: float = 0.5,
     ):
-        self.env = env.unwrapped
+        self.observation = observation_config(observation, "PathTrackerController")
+        if not isinstance(truth, Truth):
+            raise TypeError(
+                f"truth must be a Truth (the episode's scenario and state), got {truth!r}"
+            )
+        self.truth = truth
         try:
             self.margins = tuple(checks.non_negative("margins", m) for m in margins)
         except TypeError:
@@ -95,11 +103,17 @@ class PathTrackerController:
         self.turn_thrust = checks.number("turn_thrust", turn_thrust)
         self.approach_thrust = checks.number("approach_thrust", approach_thrust)
         self.hold_thrust = checks.number("hold_thrust", hold_thrust)
-        self._tau_u = self.env.features.index("tau_u_prev")
+        self._tau_u = observation.features.index("tau_u_prev")
         self.plan: Plan | None = None
         self._scenario = None
         self._last_time: float | None = None
         self._progress = 0.0
+
+    @classmethod
+    def from_env(cls, env, **kwargs) -> PathTrackerController:
+        """The tracker for ``env`` (a ``VesselAvoidEnv``, wrapped or not): its observation
+        layout and its truth (scenario, plant state, clock)."""
+        return cls(env.unwrapped.observation_config, Truth.of_env(env), **kwargs)
 
     @property
     def progress(self) -> float:
@@ -111,14 +125,14 @@ class PathTrackerController:
     def _new_episode(self) -> bool:
         """A reset happened since the last call: the plant's clock went back, or the scenario
         changed (``env.reset`` restarts the clock at 0)."""
-        now = self.env.plant.time
+        now = self.truth.time()
         new = self._last_time is None or now < self._last_time
-        new = new or self.env.scenario is not self._scenario
+        new = new or self.truth.scenario() is not self._scenario
         self._last_time = now
         return new
 
     def _replan(self) -> None:
-        scenario = self.env.scenario
+        scenario = self.truth.scenario()
         if scenario is None:
             raise RuntimeError("call env.reset() before predict()")
         plans = []  # the widest margin that fits; the narrower ones only if it does not
@@ -144,8 +158,8 @@ class PathTrackerController:
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> int:
         if self._new_episode():
             self._replan()
-        x, y, psi, u, v, r = (float(value) for value in self.env.plant.state)
-        scenario = self.env.scenario
+        x, y, psi, u, v, r = (float(value) for value in self.truth.state())
+        scenario = self.truth.scenario()
         goal = scenario.goal
         self._reached |= math.hypot(goal[0] - x, goal[1] - y) < scenario.goal_tolerance
         tau_u = float(obs[0][self._tau_u])
@@ -168,7 +182,7 @@ class PathTrackerController:
         (offset to the goal centre)."""
         cos_psi, sin_psi = math.cos(psi), math.sin(psi)
         vx, vy = u * cos_psi - v * sin_psi, u * sin_psi + v * cos_psi
-        gx, gy = self.env.scenario.goal
+        gx, gy = self.truth.scenario().goal
         want_x, want_y = self.hold_gain * (gx - x) - vx, self.hold_gain * (gy - y) - vy
         return want_x * cos_psi + want_y * sin_psi > 0.0
 

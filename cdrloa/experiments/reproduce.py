@@ -204,7 +204,7 @@ def greedy_episode(policy_path: Path, exp: Experiment) -> EpisodeResult:
 def baseline_episode(exp: Experiment) -> EpisodeResult:
     env = gym.make(ENV_ID, **exp.env)
     try:
-        return run_episode(env, RuleBasedController(env).predict, seed=0, keep_arrays=True)
+        return run_episode(env, RuleBasedController.from_env(env).predict, seed=0, keep_arrays=True)
     finally:
         env.close()
 

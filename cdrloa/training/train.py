@@ -479,7 +479,7 @@ def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> 
         if not resume:
             scale = env.unwrapped.observation_scale
             agent = DQN.from_env(env, config.dqn_config(), obs_scale=scale)
-        guide = RuleBasedController(env).predict if config.guide == "rule_based" else None
+        guide = RuleBasedController.from_env(env).predict if config.guide == "rule_based" else None
         writer = _tensorboard(run_dir / "tb", purge_step=done)
         stack.callback(writer.close)
         bar = _progress(config.episodes, done, progress)
