@@ -17,7 +17,8 @@ import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from cdrloa.training.config import AGENT_DEFAULTS, preset
+from cdrloa.training.config import AGENT_DEFAULTS
+from cdrloa.training.presets import preset
 from cdrloa.training.train import train
 
 sys.path.insert(0, str(Path(__file__).parent))

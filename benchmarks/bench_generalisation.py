@@ -30,9 +30,9 @@ sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402
 
 import cdrloa  # noqa: E402
-from cdrloa.training.config import preset  # noqa: E402
+from cdrloa.training.config import resolved  # noqa: E402
 from cdrloa.training.evaluation import run_episode  # noqa: E402
-from cdrloa.training.train import resolved  # noqa: E402
+from cdrloa.training.presets import preset  # noqa: E402
 from cdrloa.util.stats import wilson_interval  # noqa: E402
 from cdrloa.world.sets import parse_scenarios  # noqa: E402
 

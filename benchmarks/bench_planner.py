@@ -352,7 +352,7 @@ def main() -> None:
         "# Certified scenarios: planner and tracker (`python benchmarks/bench_planner.py`)",
         "",
         f"Defaults: margin {DEFAULT_MARGIN:g} m, max_path_length {DEFAULT_MAX_PATH_LENGTH:g} m "
-        "(`cdrloa/planner.py`), tracker `cdrloa/tracker.py`.",
+        "(`cdrloa/world/planner.py`), tracker `cdrloa/control/tracker.py`.",
     ]
     for name in chosen:
         t0 = time.perf_counter()

@@ -28,8 +28,10 @@ import numpy as np
 
 from cdrloa.backend import make_backend
 from cdrloa.experiments.reproduce import band_figure
-from cdrloa.training.config import TrainConfig, preset
-from cdrloa.training.train import check_same_run, read_evaluations, reliable_episode, train_or_reuse
+from cdrloa.training.config import TrainConfig
+from cdrloa.training.presets import preset
+from cdrloa.training.rundir import check_same_run, read_evaluations, reliable_episode
+from cdrloa.training.train import train_or_reuse
 
 sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402

@@ -74,7 +74,7 @@ def test_resume_from_an_unreadable_checkpoint_exits_2(tmp_path, capsys, content)
 
 
 def test_a_run_directory_in_use_exits_2_naming_the_holder(tmp_path, capsys):
-    from cdrloa.training.train import lock_run_dir
+    from cdrloa.training.rundir import lock_run_dir
 
     out = tmp_path / "o"
     with lock_run_dir(out):

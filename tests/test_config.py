@@ -116,3 +116,18 @@ def test_cli_refuses_bad_env_settings_with_exit_2_before_writing(tmp_path, capsy
 def test_agent_values_of_the_wrong_type_are_refused(agent, match):
     with pytest.raises(ConfigError, match=match):
         TrainConfig(agent=agent)
+
+
+def test_the_env_defaults_are_the_envs_signature():
+    """``resolved`` writes the [env] defaults from ENV_DEFAULTS (importing no gymnasium): they
+    must be VesselAvoidEnv's own keyword defaults, in its order."""
+    import inspect
+
+    from cdrloa.env import VesselAvoidEnv
+    from cdrloa.training.config import ENV_DEFAULTS
+
+    signature = inspect.signature(VesselAvoidEnv.__init__).parameters
+    env = {
+        k: p.default for k, p in signature.items() if k not in ("self", "fmu_path", "render_mode")
+    }
+    assert list(env) == list(ENV_DEFAULTS) and env == ENV_DEFAULTS

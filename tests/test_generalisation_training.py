@@ -17,8 +17,9 @@ from cdrloa.agent.dqn import DQNConfig
 from cdrloa.control.rule_based import RuleBasedController
 from cdrloa.cosim.trace import EpisodeTrace
 from cdrloa.env.reward import make_reward, proximity
-from cdrloa.training.config import ConfigError, preset, to_toml
-from cdrloa.training.train import resolved, train
+from cdrloa.training.config import ConfigError, resolved, to_toml
+from cdrloa.training.presets import preset
+from cdrloa.training.train import train
 from cdrloa.validate.metrics import episode_metrics
 from cdrloa.world.scenario import Scenario
 
@@ -258,7 +259,7 @@ def test_a_run_whose_kept_policy_is_not_robust_trains_on_until_the_limit(tmp_pat
 
 
 def test_a_robust_kept_policy_ends_the_run_at_the_budget(tmp_path, monkeypatch):
-    from cdrloa.training.train import PolicySelector
+    from cdrloa.training.selection import PolicySelector
 
     monkeypatch.setattr(PolicySelector, "robust", lambda self: True)
     config = SMALL.replace(episodes=4, selection_target=1.0, extra_episodes=4)
@@ -307,7 +308,7 @@ class IdlePolicy:
     ],
 )
 def test_a_policy_is_verified_when_it_could_be_kept(tmp_path, kept, success, verified):
-    from cdrloa.training.train import PolicySelector
+    from cdrloa.training.selection import PolicySelector
 
     selector = PolicySelector(VERIFIED, tmp_path, kept)
     selection = {sc.start for sc in selector._scenarios}

@@ -100,7 +100,7 @@ import json, logging, sys
 logging.basicConfig(level=logging.INFO, stream=sys.stdout, format="LOG %(name)s %(message)s")
 import gymnasium as gym
 import cdrloa
-from cdrloa import resources
+from cdrloa.util import resources
 from cdrloa.export import c_code
 env = gym.make(cdrloa.ENV_ID)
 obs, _ = env.reset(seed=0)
@@ -214,7 +214,7 @@ def _modules_after(code: str) -> set[str]:
     "code",
     [
         "import cdrloa.cli; cdrloa.cli.build_parser()",
-        "import cdrloa.training.config; cdrloa.training.config.preset('paper').dqn_config()",
+        "import cdrloa.training.presets; cdrloa.training.presets.preset('paper').dqn_config()",
         "import cdrloa.agent; cdrloa.agent.DQNConfig()",
     ],
 )

@@ -17,7 +17,7 @@ from cdrloa.experiments.reproduce import (
     run_all,
 )
 from cdrloa.training.config import ConfigError
-from cdrloa.training.train import RunDirectoryError
+from cdrloa.training.rundir import RunDirectoryError
 from cdrloa.util.stats import iqm
 
 
@@ -95,7 +95,7 @@ def test_learners_must_be_a_positive_integer(tmp_path):
 
 
 def test_an_unguided_reproduction_explores_without_the_guide(tmp_path):
-    from cdrloa.training.config import preset
+    from cdrloa.training.presets import preset
 
     guided, unguided = experiments(), experiments(unguided=True)
     assert [e.name for e in unguided] == [e.name for e in guided]

@@ -3,9 +3,9 @@ one trainer at a time holds a directory, the checkpoint carries its own settings
 atomic and crash-safe (no litter, the umask respected), damaged files are refused by name, and a
 trainer SIGKILLed at many moments and resumed ends with the files of an uninterrupted run.
 
-Crash moments inside file writes come from ``CDRLOA_TEST_KILL_IN_WRITE`` (see cdrloa/atomic.py):
-the process SIGKILLs itself inside the n-th atomic write of a file, after the new content is in
-the temp file and before the replace."""
+Crash moments inside file writes come from ``CDRLOA_TEST_KILL_IN_WRITE`` (see
+cdrloa/util/atomic.py): the process SIGKILLs itself inside the n-th atomic write of a file, after
+the new content is in the temp file and before the replace."""
 
 from __future__ import annotations
 
@@ -26,14 +26,9 @@ import torch
 from cdrloa.agent.dqn import DQN, CheckpointError
 from cdrloa.cli import main
 from cdrloa.fmi.builder import default_fmu_path
-from cdrloa.training.config import preset
-from cdrloa.training.train import (
-    RunDirectoryError,
-    RunLockedError,
-    lock_run_dir,
-    train,
-    train_or_reuse,
-)
+from cdrloa.training.presets import preset
+from cdrloa.training.rundir import RunDirectoryError, RunLockedError, lock_run_dir
+from cdrloa.training.train import train, train_or_reuse
 from cdrloa.util.atomic import atomic_open, remove_stale_temp_files, write_text_atomic
 
 SMOKE = preset("smoke").replace(episodes=6, eval_every=2, checkpoint_every=2)
@@ -228,7 +223,7 @@ def test_the_lock_names_its_holder_and_is_released(tmp_path):
 
 def test_the_lock_of_a_killed_trainer_is_free(tmp_path):
     code = (
-        "import sys, time\nfrom cdrloa.training.train import lock_run_dir\n"
+        "import sys, time\nfrom cdrloa.training.rundir import lock_run_dir\n"
         f"with lock_run_dir({str(tmp_path)!r}):\n    print('locked', flush=True)\n"
         "    time.sleep(60)\n"
     )

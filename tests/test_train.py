@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 
 from cdrloa.cli import main
-from cdrloa.training.config import PRESETS, ConfigError, TrainConfig, load_config, preset, to_toml
-from cdrloa.training.train import check_same_run, reliable_episode, resolved, train
+from cdrloa.training.config import ConfigError, TrainConfig, load_config, resolved, to_toml
+from cdrloa.training.presets import PRESETS, preset
+from cdrloa.training.rundir import check_same_run, reliable_episode
+from cdrloa.training.train import train
 
 REPO = Path(__file__).resolve().parent.parent
 

@@ -51,8 +51,8 @@ def _demo(args: argparse.Namespace) -> int:
     from ..agent import DQN
     from ..control.rule_based import RuleBasedController
     from ..env.render import plot_episode
-    from ..training.config import preset
     from ..training.evaluation import run_episode
+    from ..training.presets import preset
     from ..training.train import train
 
     out = args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
@@ -95,7 +95,8 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from ..training.config import load_config, preset
+    from ..training.config import load_config
+    from ..training.presets import preset
     from ..training.train import train
 
     config = load_config(args.config) if args.config else preset(args.preset)
@@ -204,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=_demo)
 
-    from ..training.config import PRESETS
+    from ..training.presets import PRESETS
 
     p = sub.add_parser("train", help="train the DQN avoidance controller")
     source = p.add_mutually_exclusive_group()
@@ -274,13 +275,13 @@ def build_parser() -> argparse.ArgumentParser:
 # Errors that mean the user's input is unusable: exit status 2, as argparse uses. Each is named
 # by the module that defines it (tests/test_cli.py checks), see _bad_input_errors.
 BAD_INPUT_ERRORS = (
-    ("cdrloa.export.errors", "ExportError"), ("cdrloa.fmi.fmu", "FMUFileError"),
+    ("cdrloa.export.errors", "ExportError"), ("cdrloa.fmi.errors", "FMUFileError"),
     ("cdrloa.policy.onnx_policy", "PolicyFileError"),
     ("cdrloa.policy.onnx_policy", "PolicyInputError"),
     ("cdrloa.policy.metadata", "PolicyMetadataError"), ("cdrloa.world.scenario", "ScenarioError"),
     ("cdrloa.validate.command", "ValidationInputError"), ("cdrloa.cosim.master", "CosimError"),
     ("cdrloa.cosim.ssp", "SSPError"), ("cdrloa.training.config", "ConfigError"),
-    ("cdrloa.agent.dqn", "CheckpointError"), ("cdrloa.training.train", "RunDirectoryError"),
+    ("cdrloa.agent.dqn", "CheckpointError"), ("cdrloa.training.rundir", "RunDirectoryError"),
     ("cdrloa.backend", "BackendError"),
 )  # fmt: skip
 
@@ -305,7 +306,3 @@ def main(argv: list[str] | None = None) -> int:
     except (BuildError, OSError, ValueError, RuntimeError, ArithmeticError) as exc:
         print(f"cdrloa {args.command}: error: {exc}", file=sys.stderr)
         return 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -19,15 +19,11 @@ from .. import ENV_ID
 from ..agent import DQN
 from ..control.rule_based import RuleBasedController
 from ..env.render import plot_controls, plot_episode
-from ..training.config import ConfigError, TrainConfig, preset
+from ..training.config import ConfigError, TrainConfig
 from ..training.evaluation import EpisodeResult, run_episode
-from ..training.train import (
-    check_same_run,
-    read_evaluations,
-    read_summary,
-    reliable_episode,
-    train_or_reuse,
-)
+from ..training.presets import preset
+from ..training.rundir import check_same_run, read_evaluations, read_summary, reliable_episode
+from ..training.train import train_or_reuse
 from ..util.atomic import atomic_open, remove_stale_temp_files, write_text_atomic
 from ..util.stats import iqm, median
 

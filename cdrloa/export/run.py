@@ -6,11 +6,14 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from ..agent import DQN
-from ..training.config import ConfigError, TrainConfig, load_config, to_toml
-from ..training.train import resolved
+from ..training.config import ConfigError, TrainConfig, load_config, resolved, to_toml
+from ..training.rundir import CONFIG, POLICY
 from .errors import ExportError
+
+if TYPE_CHECKING:
+    from ..agent import DQN
 
 
 @dataclass(frozen=True)
@@ -33,7 +36,7 @@ class TrainedRun:
         return f"{self.config.name} seed {self.config.seed}{self.policy_note}"
 
 
-KEPT_POLICY = "policy.pt"
+KEPT_POLICY = POLICY
 
 
 def load_run(run_dir: str | Path) -> TrainedRun:
@@ -46,7 +49,7 @@ def load_run(run_dir: str | Path) -> TrainedRun:
         path, policy_name = path.parent, path.name
     if not path.is_dir():
         raise ExportError(f"{path}: no such run directory")
-    config_path, policy_path = path / "config.toml", path / policy_name
+    config_path, policy_path = path / CONFIG, path / policy_name
     for needed in (config_path, policy_path):
         if not needed.is_file():
             raise ExportError(
@@ -57,6 +60,8 @@ def load_run(run_dir: str | Path) -> TrainedRun:
         config = resolved(load_config(config_path))
     except (ConfigError, OSError, ValueError) as exc:
         raise ExportError(f"{config_path}: {exc}") from None
+    from ..agent import DQN  # torch: loaded when a policy is read, not when export is imported
+
     try:
         agent = DQN.load(policy_path)
     except Exception as exc:  # torch.load raises many types for a damaged file

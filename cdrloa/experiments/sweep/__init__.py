@@ -51,7 +51,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ...training.config import ConfigError, TrainConfig, load_config, preset
+from ...training.config import ConfigError, TrainConfig, load_config
+from ...training.presets import preset
 from ...util.atomic import atomic_open, remove_stale_temp_files, write_text_atomic
 from ...util.stats import iqm, median
 
@@ -172,7 +173,7 @@ def parse_sweep(data: dict, default_name: str = "sweep", folder: Path = Path("."
     for key in params:
         if key.split(".")[0] in ("seed", "name"):
             raise ConfigError(f"{key}: set by the sweep (seeds, name), not a swept key")
-    from ...training.train import resolved
+    from ...training.config import resolved
 
     base_values = resolved(base).to_dict()  # every default spelled out: which keys hold lists
     candidates: dict[str, list] = {}
@@ -366,7 +367,8 @@ RESULT_KEYS = ("status", "first_success_episode", "reliable_success_episode",
 def run_trial(trial: Trial) -> dict:
     """Train (or reuse, or resume) one trial's run and validate it; the outcome as a dict. An
     error is caught and returned (``status = "failed"``): the other trials go on."""
-    from ...training.train import read_summary, train_or_reuse
+    from ...training.rundir import read_summary
+    from ...training.train import train_or_reuse
 
     out: dict[str, Any] = dict.fromkeys(RESULT_KEYS)
     try:
@@ -450,7 +452,7 @@ def run_sweep(
     which is used as it is and left open) and write the summary."""
     from ...backend import DEFAULT_MAX_RETRIES, using_backend
     from ...fmi.builder import ensure_fmu
-    from ...training.train import check_same_run
+    from ...training.rundir import check_same_run
 
     if not isinstance(sweep, Sweep):
         sweep = load_sweep(sweep)

@@ -1,0 +1,7 @@
+"""``python -m cdrloa.cli``: the ``cdrloa`` command."""
+
+import sys
+
+from . import main
+
+sys.exit(main())
