@@ -26,13 +26,13 @@ import numpy as np
 import torch
 
 import cdrloa  # noqa: F401  (registers the environment)
-from cdrloa.agent.runtime import configure_torch_threads
 from cdrloa.export import export
 from cdrloa.export.recording import record_episodes
 from cdrloa.export.run import load_run
 from cdrloa.fmi.builder import find_compiler
 from cdrloa.fmi.fmu import FMU
 from cdrloa.policy.onnx_policy import OnnxPolicy
+from cdrloa.util.threads import configure_torch_threads
 
 sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402

@@ -11,10 +11,10 @@ from typing import TYPE_CHECKING
 from .config import DQNConfig
 
 if TYPE_CHECKING:
+    from ..util.threads import configure_torch_threads
     from .dqn import DQN, EpisodeStats, td_target
     from .network import QNetwork
     from .replay import ReplayBuffer, ReplaySample
-    from .runtime import configure_torch_threads
 
 _LAZY = {
     "DQN": "dqn",
@@ -23,7 +23,7 @@ _LAZY = {
     "QNetwork": "network",
     "ReplayBuffer": "replay",
     "ReplaySample": "replay",
-    "configure_torch_threads": "runtime",
+    "configure_torch_threads": "..util.threads",  # the agent's thread count, set per process
 }
 
 __all__ = [
@@ -42,7 +42,8 @@ def __getattr__(name: str):
     module = _LAZY.get(name)
     if module is None:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    module = module if module.startswith(".") else f".{module}"
+    value = getattr(importlib.import_module(module, __name__), name)
     globals()[name] = value  # later lookups skip __getattr__
     return value
 

@@ -46,7 +46,7 @@ from concurrent.futures import CancelledError, Future
 from multiprocessing import connection
 from typing import Any
 
-from . import (
+from .base import (
     DEFAULT_MAX_RETRIES,
     THREAD_ENV,
     Backend,
@@ -56,8 +56,8 @@ from . import (
     default_workers,
     environment,
 )
-from . import run_worker_exit as _run_worker_exit
-from . import worker_setup as _worker_setup
+from .base import run_worker_exit as _run_worker_exit
+from .base import worker_setup as _worker_setup
 
 _LIVE: weakref.WeakSet = weakref.WeakSet()  # backends to stop at interpreter exit
 

@@ -25,7 +25,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from . import (
+from .base import (
     DEFAULT_MAX_RETRIES,
     THREAD_ENV,
     Backend,
