@@ -59,8 +59,9 @@ def _base(module: str, path: Path, node: ast.ImportFrom) -> str:
     return ".".join(package + ([node.module] if node.module else []))
 
 
-def import_graph(package: Path = PACKAGE) -> dict[str, set[str]]:
-    """module -> the cdrloa modules it imports (anywhere in it)."""
+def import_graph(package: Path = PACKAGE, unknown: list | None = None) -> dict[str, set[str]]:
+    """module -> the cdrloa modules it imports (anywhere in it); ``unknown`` collects the
+    imports that name no module of the package (a lazy import gone stale)."""
     modules = _modules(package)
     root = package.name
 
@@ -81,7 +82,10 @@ def import_graph(package: Path = PACKAGE) -> dict[str, set[str]]:
                          for a in node.names]  # fmt: skip
             else:
                 continue
-            targets |= {known(n) for n in names if n == root or n.startswith(root + ".")}
+            names = [n for n in names if n == root or n.startswith(root + ".")]
+            if unknown is not None:
+                unknown += [f"{module}: {n}" for n in names if n not in modules]
+            targets |= {known(n) for n in names}
         graph[module] = targets - {module}
     return graph
 
@@ -149,6 +153,12 @@ def test_the_graph_is_read_from_every_kind_of_import(tmp_path):
     assert graph["cdrloa.a.x"] == {"cdrloa.a.y", "cdrloa.b"}
     assert graph["cdrloa.a.y"] == {"cdrloa.c"} and graph["cdrloa.b"] == {"cdrloa.a.x"}
     assert cycles(graph) == [["cdrloa.a.x", "cdrloa.b"]]
+
+
+def test_every_import_of_the_package_names_one_of_its_modules():
+    unknown: list[str] = []
+    import_graph(unknown=unknown)
+    assert unknown == []
 
 
 def test_no_import_cycle():

@@ -1,208 +1,33 @@
-"""The paper's §5 experiments, re-run: three reward functions, with and without disturbance,
-over several seeds, with figures, a results table and the paper's qualitative claims checked.
-
-Layout of ``OUT``: ``runs/<experiment>/seed<k>/`` (one training run each, resumable),
-``figures/``, ``results.md``, ``results.csv``."""
+"""The reproduction's report: per experiment the learning speed over seeds and the kept
+policies' checks (``summarise``), the figures, ``results.md`` with the paper's claims checked
+and ``results.csv`` (``report``)."""
 
 from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 from matplotlib.figure import Figure
 
-from .. import ENV_ID
-from ..agent import DQN
-from ..control.rule_based import RuleBasedController
-from ..env.render import plot_controls, plot_episode
-from ..training.config import ConfigError, TrainConfig
-from ..training.evaluation import EpisodeResult, run_episode
-from ..training.presets import preset
-from ..training.rundir import check_same_run, read_evaluations, read_summary, reliable_episode
-from ..training.train import train_or_reuse
-from ..util.atomic import atomic_open, remove_stale_temp_files, write_text_atomic
-from ..util.stats import iqm, median
-
-REWARDS = ("basic", "end_enhancement", "comprehensive")
-
-
-# Each run keeps a policy verified robust: one whose selection episodes (20 perturbed starts)
-# score as well as the kept policy's flies 80 more, and the run trains on (up to its budget
-# again) until the kept policy succeeds from VERIFIED_TARGET of its 100.
-VERIFICATION_STARTS, VERIFIED_TARGET = 80, 0.95
-# A seed whose run ends without such a policy (its learner settled on a policy that grazes an
-# obstacle on its way to the goal: the paper's rewards barely punish it) starts a fresh learner,
-# up to LEARNERS in all; learner k > 0 of seed s trains with seed s + k * LEARNER_SEED_STRIDE.
-LEARNERS, LEARNER_SEED_STRIDE = 3, 1_000_000
-
-
-@dataclass(frozen=True)
-class Experiment:
-    reward: str
-    disturbance: bool
-    episodes: int
-    base: str = "paper"  # the preset of its settings: "paper" (guided) or "paper-unguided"
-
-    @property
-    def name(self) -> str:
-        return self.reward + ("-disturbed" if self.disturbance else "")
-
-    @property
-    def env(self) -> dict:
-        return {"reward": self.reward, "disturbance": self.disturbance}
-
-    def config(self, seed: int, learner: int = 0) -> TrainConfig:
-        return preset(self.base).replace(
-            name=self.name, episodes=self.episodes, seed=seed + learner * LEARNER_SEED_STRIDE,
-            env=self.env, verification_starts=VERIFICATION_STARTS,
-            selection_target=VERIFIED_TARGET, extra_episodes=self.episodes,
-        )  # fmt: skip
-
-    def run_dir(self, out: Path, seed: int, learner: int = 0) -> Path:
-        """Learner 0's run is ``seed<s>``, a fresh learner k's ``seed<s>-restart<k>``."""
-        restart = f"-restart{learner}" if learner else ""
-        return out / "runs" / self.name / f"seed{seed}{restart}"
-
-
-def experiments(
-    calm_episodes: int = 300, disturbed_episodes: int = 1000, unguided: bool = False
-) -> list[Experiment]:
-    base = "paper-unguided" if unguided else "paper"
-    return [
-        Experiment(reward, disturbed, disturbed_episodes if disturbed else calm_episodes, base)
-        for disturbed in (False, True)
-        for reward in REWARDS
-    ]
-
-
-def run_all(
-    out: Path,
-    exps: list[Experiment],
-    seeds: list[int],
-    workers: int | None = 2,
-    backend: str = "local",
-    learners: int = LEARNERS,
-) -> None:
-    """Train (or reuse, or continue) every run on ``backend`` (``cdrloa.backend``: ``local``
-    worker processes or ``ray`` tasks), ``workers`` at once; then, up to ``learners`` per seed
-    in all, a fresh learner for each seed none of whose runs kept a policy meeting its
-    targets."""
-    if isinstance(learners, bool) or not isinstance(learners, int) or learners < 1:
-        raise ConfigError(f"learners = {learners!r} must be an integer >= 1")
-    pending = [(e, s) for e in exps for s in seeds]
-    for learner in range(learners):
-        jobs = [(e.config(s, learner), e.run_dir(out, s, learner)) for e, s in pending]
-        _train_all(jobs, workers, backend, f"restart {learner}" if learner else "training")
-        met = [meets_targets(read_summary(d / "summary.json")) for _, d in jobs]
-        pending = [job for job, ok in zip(pending, met, strict=True) if not ok]
-        if not pending:
-            break
-
-
-def _train_all(jobs: list[tuple[TrainConfig, Path]], workers, backend: str, label: str) -> None:
-    from ..backend import using_backend
-
-    # longest first so the two workers finish together
-    jobs = sorted(jobs, key=lambda j: -j[0].episodes)
-    for config, run_dir in jobs:  # before any training: never reuse runs with other settings
-        check_same_run(
-            run_dir, config, "reproduce", hint="Use another --out, or delete that run directory"
-        )
-    from tqdm import tqdm
-
-    bar = tqdm(total=len(jobs), unit="run", desc=label)
-    try:
-        with using_backend(backend, workers) as runner:
-            runner.map(train_or_reuse, [c for c, _ in jobs], [d.resolve() for _, d in jobs],
-                       on_result=lambda i, r: bar.update(1))  # fmt: skip
-    finally:
-        bar.close()
-
-
-def meets_targets(summary: dict) -> bool:
-    """The run's kept policy met its targets (what training on past the budget waits for)."""
-    return bool(summary.get("selected_meets_targets"))
-
-
-def learner_runs(
-    out: Path, exp: Experiment, seed: int, learners: int = LEARNERS
-) -> list[tuple[Path, dict]]:
-    """The seed's runs and their summaries in the order they were trained: its first
-    learner's, then each further learner's that exists, up to the first whose kept policy
-    meets its targets (and ``learners`` in all)."""
-    runs = []
-    while not runs or (
-        len(runs) < learners and (exp.run_dir(out, seed, len(runs)) / "summary.json").exists()
-    ):
-        run = exp.run_dir(out, seed, len(runs))
-        runs.append((run, read_summary(run / "summary.json")))
-        if meets_targets(runs[-1][1]):
-            break
-    return runs
-
-
-def kept_run(runs: list[tuple[Path, dict]]) -> tuple[Path, dict]:
-    """The run whose policy the seed delivers: the last of ``learner_runs`` if it meets its
-    targets, else the one with the best verified success (the earliest on a tie)."""
-    if meets_targets(runs[-1][1]):
-        return runs[-1]
-    rates = [summary.get("selected_robust_success_rate") or 0.0 for _, summary in runs]
-    return runs[rates.index(max(rates))]
-
-
-def evaluations(out: Path, exp: Experiment, seed: int) -> list[dict[str, float]]:
-    """The evaluation rows of one finished run: exactly those its budget implies (one every
-    ``eval_every`` episodes), or ``RunDirectoryError`` naming the file -- an empty, damaged or
-    short evaluations.csv would make a report from a partial history."""
-    return read_evaluations(exp.run_dir(out, seed), exp.config(seed))
-
-
-# The check of each final policy: 20 perturbed starts from a stream of their own (the runs
-# select their policy on starts drawn with train.SELECTION_TAG, so these are held out).
-CHECK_STARTS, CHECK_TAG, CHECK_NOISE = 20, 0xC4EC4, (0.3, 0.2)
-CHECK_PASS = 0.8  # share of perturbed starts a final policy must succeed from
-
-
-def perturbed_starts(n: int = CHECK_STARTS) -> list:
-    """The paper scenario from ``n`` starts uniform within +-0.3 m (x, y) and +-0.2 rad."""
-    from ..world.scenario import paper_scenario, perturbed_start
-
-    return [perturbed_start(paper_scenario(), np.random.default_rng([i, CHECK_TAG]),
-                            *CHECK_NOISE, f"paper-check-{i}")
-            for i in range(n)]  # fmt: skip
-
-
-def perturbed_success(policy_path: Path, exp: Experiment) -> float:
-    """Share of the held-out perturbed starts from which the policy succeeds."""
-    env = gym.make(ENV_ID, **exp.env)
-    try:
-        agent = DQN.load(policy_path)
-        results = [run_episode(env, agent.predict, seed=0, scenario=sc)
-                   for sc in perturbed_starts()]  # fmt: skip
-        return float(np.mean([r.success for r in results]))
-    finally:
-        env.close()
-
-
-def greedy_episode(policy_path: Path, exp: Experiment) -> EpisodeResult:
-    env = gym.make(ENV_ID, **exp.env)
-    try:
-        agent = DQN.load(policy_path)
-        return run_episode(env, agent.predict, seed=0, keep_arrays=True)
-    finally:
-        env.close()
-
-
-def baseline_episode(exp: Experiment) -> EpisodeResult:
-    env = gym.make(ENV_ID, **exp.env)
-    try:
-        return run_episode(env, RuleBasedController.from_env(env).predict, seed=0, keep_arrays=True)
-    finally:
-        env.close()
+from ... import ENV_ID
+from ...env.render import plot_controls, plot_episode
+from ...training.config import ConfigError
+from ...training.rundir import reliable_episode
+from ...util.atomic import atomic_open, remove_stale_temp_files, write_text_atomic
+from ...util.stats import iqm, median
+from .checks import CHECK_PASS, baseline_episode, greedy_episode, perturbed_success
+from .plan import (
+    LEARNER_SEED_STRIDE,
+    LEARNERS,
+    REWARDS,
+    Experiment,
+    evaluations,
+    kept_run,
+    learner_runs,
+)
 
 
 def summarise(out: Path, exp: Experiment, seeds: list[int], learners: int = LEARNERS) -> dict:
@@ -453,22 +278,3 @@ def report(
         for s in summaries.values():
             writer.writerow({k: s[k] for k in keys})
     return summaries
-
-
-def reproduce(
-    out: str | Path,
-    seeds: list[int],
-    calm_episodes: int = 300,
-    disturbed_episodes: int = 1000,
-    workers: int | None = 2,
-    backend: str = "local",
-    unguided: bool = False,
-    learners: int = LEARNERS,
-) -> dict[str, dict]:
-    """``unguided``: every run on the ``paper-unguided`` preset's exploration (no guide)."""
-    out = Path(out)
-    if not seeds:
-        raise ConfigError("seeds: at least one seed is needed")
-    exps = experiments(calm_episodes, disturbed_episodes, unguided)
-    run_all(out, exps, seeds, workers, backend, learners)
-    return report(out, exps, seeds, learners)
