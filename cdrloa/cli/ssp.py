@@ -12,7 +12,7 @@ import numpy as np
 LIBCOSIM_TOLERANCE = 1e-9  # states, libcosim vs our Jacobi master
 
 
-def add_export_ssp_parser(sub) -> None:
+def add_parsers(sub) -> None:
     p = sub.add_parser("export-ssp", help="write the FMU closed loop as an SSP 1.0 file",
                        description=__doc__)  # fmt: skip
     p.add_argument("--controller-fmu", type=Path, required=True, help="Controller.fmu (FMI 2)")

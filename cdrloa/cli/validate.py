@@ -9,7 +9,7 @@ from pathlib import Path
 from ..validate.runner import FAMILIES, Thresholds
 
 
-def add_validate_parser(sub) -> None:
+def add_parsers(sub) -> None:
     p = sub.add_parser(
         "validate",
         help="fly an exported controller against the vessel FMU over many scenarios",
