@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import tomllib
 
 import gymnasium as gym
 import numpy as np
@@ -226,7 +227,7 @@ def test_training_starts_are_perturbed_by_the_episode_seed_and_nothing_else_is(t
 
     config = preset("smoke").replace(episodes=4, eval_every=2, start_noise=[0.5, 0.3])
     run = train(config, tmp_path / "p", progress=False).run_dir
-    assert "start_noise = [0.5, 0.3]" in (run / "config.toml").read_text()
+    assert tomllib.loads((run / "config.toml").read_text())["start_noise"] == [0.5, 0.3]
     assert "start_noise" not in to_toml(preset("smoke"))  # off: configs read as they did
     assert len(read(run / "metrics.csv")) == 4 and len(read(run / "evaluations.csv")) == 2
     with pytest.raises(ConfigError, match="start_noise perturbs the start of a fixed scenario"):
@@ -245,7 +246,7 @@ def test_a_run_whose_kept_policy_is_not_robust_trains_on_until_the_limit(tmp_pat
     summary = json.loads((run / "summary.json").read_text())
     assert (summary["episodes"], summary["episodes_trained"]) == (4, 8)
     assert [int(r["episode"]) for r in read(run / "evaluations.csv")] == [2, 4, 6, 8]
-    assert "extra_episodes = 4" in (run / "config.toml").read_text()
+    assert tomllib.loads((run / "config.toml").read_text())["extra_episodes"] == 4
 
     budget_only = train(SMALL.replace(episodes=4), tmp_path / "b", progress=False).run_dir
     assert json.loads((budget_only / "summary.json").read_text())["episodes_trained"] == 4

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomli_w
 
 from ..agent.config import DQNConfig  # torch-free: reading a config must not import torch
 
@@ -286,23 +287,23 @@ def load_config(path: str | os.PathLike) -> TrainConfig:
     return TrainConfig.from_dict(data, source=str(path))
 
 
-def _toml_value(value: Any) -> str:
+def _plain(value: Any, key: str) -> Any:
+    """``value`` as the Python types TOML writes (numpy scalars and tuples too)."""
     if isinstance(value, bool | np.bool_):
-        return "true" if value else "false"
+        return bool(value)
     if isinstance(value, numbers.Integral):  # also numpy integers
-        return str(int(value))
-    if isinstance(value, numbers.Real):  # also numpy floats, whose repr is not TOML
-        value = float(value)
-        return repr(value) if math.isfinite(value) else ("nan" if value != value else str(value))
+        return int(value)
+    if isinstance(value, numbers.Real):  # also numpy floats
+        return float(value)
     if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return value
     if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+        return [_plain(v, key) for v in value]
     if isinstance(value, dict):
-        return "{ " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + " }"
+        return {k: _plain(v, f"{key}.{k}") for k, v in value.items() if v is not None}
     if value is None:
-        raise ConfigError("TOML has no null; leave the key out instead")
-    raise ConfigError(f"cannot write {type(value).__name__} to TOML")
+        raise ConfigError(f"{key}: TOML has no null; leave the key out instead")
+    raise ConfigError(f"{key}: cannot write {type(value).__name__} to TOML")
 
 
 # Settings added after runs were committed: left out of config.toml at their default, so the
@@ -324,11 +325,8 @@ def to_toml(config: TrainConfig) -> str:
     for key, default in LATER_DEFAULTS.items():
         if (list(data[key]) if isinstance(default, list) else data[key]) == default:
             del data[key]
-    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
-    for table in ("env", "agent"):
-        lines += ["", f"[{table}]"]
-        lines += [f"{k} = {_toml_value(v)}" for k, v in data[table].items() if v is not None]
-    return "\n".join(lines) + "\n"
+    # None inside [env] and [agent] means "the default": left out, as TOML has no null
+    return tomli_w.dumps({k: _plain(v, k) for k, v in data.items()})
 
 
 def as_toml_data(config: TrainConfig) -> dict[str, Any]:

@@ -54,6 +54,7 @@ from numbers import Real
 from pathlib import Path
 
 import numpy as np
+import tomli_w
 
 from ..util.atomic import write_text_atomic
 
@@ -377,7 +378,7 @@ def save_scenario(scenario: Scenario, path: str | os.PathLike) -> Path:
     """Write ``scenario`` as TOML or JSON (by suffix), atomically; return the path."""
     path = Path(path)
     data = scenario.to_dict()
-    text = _to_toml(data) if _suffix(path) == ".toml" else json.dumps(data, indent=2) + "\n"
+    text = tomli_w.dumps(data) if _suffix(path) == ".toml" else json.dumps(data, indent=2) + "\n"
     return write_text_atomic(path, text)
 
 
@@ -409,35 +410,3 @@ def _no_duplicates(pairs: list[tuple[str, object]]) -> dict:
             raise ScenarioError(f"duplicate key {key!r}")
         data[key] = value
     return data
-
-
-def _to_toml(data: dict) -> str:
-    """The schema's TOML: scalars, two inline tables, then one ``[[obstacles]]`` per obstacle."""
-
-    def inline(table: dict) -> str:
-        return "{ " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in table.items()) + " }"
-
-    lines = [
-        f"name = {_toml_value(data['name'])}",
-        f"goal_tolerance = {_toml_value(data['goal_tolerance'])}",
-        f"start = {inline(data['start'])}",
-        f"goal = {inline(data['goal'])}",
-    ]
-    for ob in data["obstacles"]:
-        lines += ["", "[[obstacles]]"] + [f"{k} = {_toml_value(v)}" for k, v in ob.items()]
-    return "\n".join(lines) + "\n"
-
-
-def _toml_value(value: object) -> str:
-    if isinstance(value, float):
-        return repr(value)  # shortest round-trip form; validation already ruled out nan/inf
-    # basic string: escape quote and backslash, and every control character TOML forbids raw
-    out = []
-    for ch in str(value):
-        if ch in '"\\':
-            out.append("\\" + ch)
-        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
-            out.append(f"\\u{ord(ch):04x}")
-        else:
-            out.append(ch)
-    return '"' + "".join(out) + '"'
