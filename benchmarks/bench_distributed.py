@@ -143,8 +143,14 @@ def validate_once(onnx: Path, fmu: Path, episodes: int, **backend) -> tuple[floa
     from cdrloa.validate.command import validate
 
     t0, c0 = time.perf_counter(), time.process_time()
-    outcome = validate(policy=onnx, fmu=fmu, scenarios=SCENARIOS.format(n=episodes),
-                       disturbance="on", figures=False, **backend)  # fmt: skip
+    outcome = validate(
+        policy=onnx,
+        fmu=fmu,
+        scenarios=SCENARIOS.format(n=episodes),
+        disturbance="on",
+        figures=False,
+        **backend,
+    )
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     return seconds, cpu, [r.summary for r in outcome.results]
 
@@ -195,8 +201,9 @@ def stepping(onnx: Path, fmu: Path, episodes: int, processes: int) -> tuple[floa
         for _ in range(processes):
             mine, theirs = ctx.Pipe()
             rounds = 2 if processes == 1 else 1
-            proc = ctx.Process(target=_stepper, args=(theirs, str(onnx), str(fmu), episodes,
-                                                      rounds))  # fmt: skip
+            proc = ctx.Process(
+                target=_stepper, args=(theirs, str(onnx), str(fmu), episodes, rounds)
+            )
             proc.start()
             pipes.append(mine)
             procs.append(proc)
@@ -219,8 +226,10 @@ def stepping(onnx: Path, fmu: Path, episodes: int, processes: int) -> tuple[floa
 
 
 def _all_times(times: dict) -> str:
-    return "; ".join(f"{job} {backend} ×{w}: " + " / ".join(f"{s:.1f}" for s in v)
-                     for (job, backend, w), v in times.items())  # fmt: skip
+    return "; ".join(
+        f"{job} {backend} ×{w}: " + " / ".join(f"{s:.1f}" for s in v)
+        for (job, backend, w), v in times.items()
+    )
 
 
 def load() -> str:
@@ -290,9 +299,12 @@ def main() -> None:
                     wall, cpus = stepping(onnx, fmu, half, processes)
                     ceiling[processes].append(wall)
                     ceiling_cpu[processes].append(sum(cpus))
-                print(f"round {repeat + 1}: validation, one process: {seconds:.1f} s; "
-                      f"stepping {2 * half} episodes alone {ceiling[1][-1]:.2f} s, {half} each in "
-                      f"two processes at once {ceiling[2][-1]:.2f} s", flush=True)  # fmt: skip
+                print(
+                    f"round {repeat + 1}: validation, one process: {seconds:.1f} s; "
+                    f"stepping {2 * half} episodes alone {ceiling[1][-1]:.2f} s, {half} each in "
+                    f"two processes at once {ceiling[2][-1]:.2f} s",
+                    flush=True,
+                )
             for job in jobs:
                 for workers, backend in row_order(repeat):
                     key = (job, backend, workers)
@@ -325,10 +337,16 @@ def main() -> None:
     serial = rows[("validation", "one process", 1)]
     ceilings = [a / b for a, b in zip(ceiling[1], ceiling[2], strict=True)]
     draw = median(drawing)
-    speedups = {(job, backend): paired(times, (job, backend, 1), (job, backend, 2))
-                for job in rounds for backend in ("local", "ray")}  # fmt: skip
-    overheads = {(job, w): [r - 1 for r in paired(times, (job, "ray", w), (job, "local", w))]
-                 for job in rounds for w in (1, 2)}  # fmt: skip
+    speedups = {
+        (job, backend): paired(times, (job, backend, 1), (job, backend, 2))
+        for job in rounds
+        for backend in ("local", "ray")
+    }
+    overheads = {
+        (job, w): [r - 1 for r in paired(times, (job, "ray", w), (job, "local", w))]
+        for job in rounds
+        for w in (1, 2)
+    }
 
     def ratio(job: str, backend: str) -> float:
         return median(speedups[(job, backend)])
@@ -346,8 +364,10 @@ def main() -> None:
         return " / ".join(f"{v:.2f}×" for v in values)
 
     # what this process does itself in a validation: merging the chunks the workers measured
-    parent = " and ".join(f"{median(parent_cpu[(b, 1)]):.2f} / {median(parent_cpu[(b, 2)]):.2f} "
-                          f"s {b}" for b in ("local", "ray"))  # fmt: skip
+    parent = " and ".join(
+        f"{median(parent_cpu[(b, 1)]):.2f} / {median(parent_cpu[(b, 2)]):.2f} s {b}"
+        for b in ("local", "ray")
+    )
     lines = [
         "## Execution backends: local pool vs Ray, 1 vs 2 workers "
         "(`python benchmarks/bench_distributed.py`)",

@@ -132,7 +132,7 @@ def main() -> None:
             f"| {env_us:.1f} | {plant_us:.1f} | {numpy_us:.1f} | **{env_us / plant_us:.2f}×** "
             f"| **{numpy_us / env_us:.1f}×** |",
         ]
-    )  # fmt: skip
+    )
     print(report)
     if not args.no_write:
         update_section("bench_env", report)

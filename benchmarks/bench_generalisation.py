@@ -47,8 +47,14 @@ def rate(hits: int, n: int) -> str:
 
 
 def row(name: str, success: int, collision: int, n: int, note: str) -> dict:
-    return {"controller": name, "n": n, "success": success, "collision": collision,
-            "timeout": n - success - collision, "note": note}  # fmt: skip
+    return {
+        "controller": name,
+        "n": n,
+        "success": success,
+        "collision": collision,
+        "timeout": n - success - collision,
+        "note": note,
+    }
 
 
 def controller_row(name, make, scenarios, env_kwargs, note) -> dict:
@@ -64,8 +70,7 @@ def controller_row(name, make, scenarios, env_kwargs, note) -> dict:
 def dqn_row(name: str, policy: Path, spec: str, gain: float, report: Path, note: str) -> dict:
     from cdrloa.validate.command import validate
 
-    outcome = validate(policy=policy, scenarios=spec, disturbance=gain, report=report,
-                       figures=True)  # fmt: skip
+    outcome = validate(policy=policy, scenarios=spec, disturbance=gain, report=report, figures=True)
     nominal = outcome.results[0]
     success = sum(e.success for e in nominal.episodes)
     collision = sum(e.collision for e in nominal.episodes)
@@ -103,9 +108,11 @@ def seed_table(runs: list[Path], spec: str) -> list[str]:
     validator's loop, which is the exported ONNX policy's closed loop), and the median."""
     from cdrloa.validate.command import validate
 
-    lines = ["| seed | kept from episode | validation success | calm: success [95 % CI] | "
-             "calm: collision | disturbed: success [95 % CI] | disturbed: collision |",
-             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        "| seed | kept from episode | validation success | calm: success [95 % CI] | "
+        "calm: collision | disturbed: success [95 % CI] | disturbed: collision |",
+        "|---|---|---|---|---|---|---|",
+    ]
     rates = {gain: [] for _, gain in CONDITIONS}  # gain: [(success, collision) per seed]
     for run in runs:
         summary = json.loads((run / "summary.json").read_text())
@@ -152,36 +159,49 @@ def ensemble_line(members: list[Path]) -> list[str]:
     if not members:
         return []
     listed = " ".join(str(m.relative_to(ROOT)) for m in members)
-    return [f"Ensemble: one ONNX network whose Q-values are the mean of {len(members)} "
-            f"policies', each seed's kept and last (`cdrloa export {listed} --out DIR`); "
-            "every committed seed, none picked."]  # fmt: skip
+    return [
+        f"Ensemble: one ONNX network whose Q-values are the mean of {len(members)} "
+        f"policies', each seed's kept and last (`cdrloa export {listed} --out DIR`); "
+        "every committed seed, none picked."
+    ]
 
 
 def table(rows: list[dict]) -> list[str]:
-    lines = ["| controller | episodes | success [95 % CI] | collision [95 % CI] | timeout | note |",
-             "|---|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        "| controller | episodes | success [95 % CI] | collision [95 % CI] | timeout | note |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in rows:
         success, collision = rate(r["success"], r["n"]), rate(r["collision"], r["n"])
-        lines.append(f"| {r['controller']} | {r['n']} | {success} | {collision} | "
-                     f"{r['timeout']} | {r['note']} |")  # fmt: skip
+        lines.append(
+            f"| {r['controller']} | {r['n']} | {success} | {collision} | "
+            f"{r['timeout']} | {r['note']} |"
+        )
     return lines
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--preset", default="generalise",
-                        choices=("generalise", "generalise-long-sonar"),
-                        help="the preset whose runs (results/generalisation/PRESET/seed*) and "
-                             "sensors are measured")  # fmt: skip
-    parser.add_argument("--run", type=Path,
-                        help="the run whose kept policy is exported and validated (default: "
-                             "the preset's lowest seed)")  # fmt: skip
+    parser.add_argument(
+        "--preset",
+        default="generalise",
+        choices=("generalise", "generalise-long-sonar"),
+        help="the preset whose runs (results/generalisation/PRESET/seed*) and sensors are measured",
+    )
+    parser.add_argument(
+        "--run",
+        type=Path,
+        help="the run whose kept policy is exported and validated (default: "
+        "the preset's lowest seed)",
+    )
     parser.add_argument("--scenarios", default="certified:1000")
     parser.add_argument("--baseline-episodes", type=int, default=1000)
-    parser.add_argument("--label",
-                        help="a measurement of its own (e.g. `confirmation` on a fresh "
-                             "--scenarios stream): NAME-LABEL.md/json, reports under "
-                             "PRESET/LABEL/")  # fmt: skip
+    parser.add_argument(
+        "--label",
+        help="a measurement of its own (e.g. `confirmation` on a fresh "
+        "--scenarios stream): NAME-LABEL.md/json, reports under "
+        "PRESET/LABEL/",
+    )
     parser.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md")
     args = parser.parse_args()
     from cdrloa.control.mpc import ModelPredictiveController
@@ -193,8 +213,10 @@ def main() -> None:
     reports_dir = runs_dir / args.label if args.label else runs_dir
     runs = sorted(runs_dir.glob("seed*"), key=lambda run: int(run.name[4:]))
     if args.run is None and not runs:
-        raise SystemExit(f"{runs_dir} holds no seed* run; train one with `cdrloa train "
-                         f"--preset {args.preset} --seed 0 --out {runs_dir}/seed0`")  # fmt: skip
+        raise SystemExit(
+            f"{runs_dir} holds no seed* run; train one with `cdrloa train "
+            f"--preset {args.preset} --seed 0 --out {runs_dir}/seed0`"
+        )
     run = args.run or runs[0]
     single = export(run, runs_dir / "export", c_code=False, fmu_versions=()).onnx_path
     policies = [(f"DQN, seed {seed_of(run)} (learned, unguided)", "validation", single)]
@@ -212,20 +234,41 @@ def main() -> None:
         few = scenarios[: args.baseline_episodes]
         started = time.perf_counter()
         rows = [
-            *(dqn_row(name, policy, args.scenarios, gain, reports_dir / f"{stem}-gain{gain:g}",
-                      "`cdrloa validate`, onnxruntime + vessel FMU")
-              for name, stem, policy in policies),
-            controller_row("model-predictive (sonar + model)",
-                           ModelPredictiveController.from_env, few, kwargs,
-                           "same sensors and actions"),
-            controller_row("rule-based (sonar)", RuleBasedController.from_env, scenarios, kwargs,
-                           "same sensors and actions"),
-            controller_row("planner + tracker (ceiling)", PathTrackerController.from_env, scenarios,
-                           kwargs, "privileged: true map and pose"),
-        ]  # fmt: skip
+            *(
+                dqn_row(
+                    name,
+                    policy,
+                    args.scenarios,
+                    gain,
+                    reports_dir / f"{stem}-gain{gain:g}",
+                    "`cdrloa validate`, onnxruntime + vessel FMU",
+                )
+                for name, stem, policy in policies
+            ),
+            controller_row(
+                "model-predictive (sonar + model)",
+                ModelPredictiveController.from_env,
+                few,
+                kwargs,
+                "same sensors and actions",
+            ),
+            controller_row(
+                "rule-based (sonar)",
+                RuleBasedController.from_env,
+                scenarios,
+                kwargs,
+                "same sensors and actions",
+            ),
+            controller_row(
+                "planner + tracker (ceiling)",
+                PathTrackerController.from_env,
+                scenarios,
+                kwargs,
+                "privileged: true map and pose",
+            ),
+        ]
         data[label] = rows
-        sections += ["", f"### {label} ({time.perf_counter() - started:.0f} s)", "",
-                     *table(rows)]  # fmt: skip
+        sections += ["", f"### {label} ({time.perf_counter() - started:.0f} s)", "", *table(rows)]
     default = args.preset == "generalise"
     command = (
         "python benchmarks/bench_generalisation.py"
@@ -246,17 +289,23 @@ def main() -> None:
         *sections,
     ]
     if runs:
-        lines += ["", "Learning curve: " + learning_curve(runs, reports_dir / "curve.png"),
-                  "", f"### every seed's kept policy on `{args.scenarios}`", "",
-                  *seed_table(runs, args.scenarios)]  # fmt: skip
+        lines += [
+            "",
+            "Learning curve: " + learning_curve(runs, reports_dir / "curve.png"),
+            "",
+            f"### every seed's kept policy on `{args.scenarios}`",
+            "",
+            *seed_table(runs, args.scenarios),
+        ]
     report = "\n".join(lines)
     print(report)
     name = ("generalisation" if default else args.preset) + (f"-{args.label}" if args.label else "")
     (OUT / f"{name}.md").write_text(report + "\n")
     (OUT / f"{name}.json").write_text(json.dumps(data, indent=2) + "\n")
     if not args.no_write:
-        update_section("bench_generalisation" if name == "generalisation" else f"bench_{name}",
-                       report)  # fmt: skip
+        update_section(
+            "bench_generalisation" if name == "generalisation" else f"bench_{name}", report
+        )
 
 
 if __name__ == "__main__":

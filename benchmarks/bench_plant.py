@@ -71,11 +71,17 @@ def build_c_loop(out_dir: Path) -> Path:
     exe = out_dir / "bench_model"
     src = DEFAULT_SOURCE_DIR
     cmd = [
-        find_compiler(), *BASE_FLAGS, f"-I{src / 'glue'}", f"-I{src / 'vessel'}",
+        find_compiler(),
+        *BASE_FLAGS,
+        f"-I{src / 'glue'}",
+        f"-I{src / 'vessel'}",
         str(Path(__file__).parent / "c" / "bench_model.c"),
-        str(src / "vessel" / "vessel.c"), str(src / "vessel" / "vessel_binding.c"),
-        "-o", str(exe), "-lm",
-    ]  # fmt: skip
+        str(src / "vessel" / "vessel.c"),
+        str(src / "vessel" / "vessel_binding.c"),
+        "-o",
+        str(exe),
+        "-lm",
+    ]
     subprocess.run(cmd, check=True)
     return exe
 
@@ -130,7 +136,7 @@ def main() -> None:
         "| step h | fmpy convenience API | cdrloa.plant.vessel hot path | pure-C loop | hot / C "
         "| fmpy / hot |",
         "|---|---|---|---|---|---|",
-    ]  # fmt: skip
+    ]
     for h, conv, hot, c in rows:
         lines.append(
             f"| {h} s | {conv:.2f} | {hot:.2f} | {c:.2f} | **{hot / c:.2f}×** | {conv / hot:.1f}× |"

@@ -86,16 +86,29 @@ def time_batch(fn, batch: np.ndarray, repeats: int) -> float:
 
 def time_c(c_dir: Path, sources, obs, sensors, repeats: int, tmp: Path, flags=("-O2",)):
     binary = tmp / f"bench_policy{''.join(flags)}"
-    cmd = [find_compiler(), "-std=c99", *flags, "-Wall", "-Wextra", "-Werror", f"-I{c_dir}",
-           str(REPO / "benchmarks" / "c" / "bench_policy.c"), *(str(c_dir / s) for s in sources),
-           "-o", str(binary), "-lm"]  # fmt: skip
+    cmd = [
+        find_compiler(),
+        "-std=c99",
+        *flags,
+        "-Wall",
+        "-Wextra",
+        "-Werror",
+        f"-I{c_dir}",
+        str(REPO / "benchmarks" / "c" / "bench_policy.c"),
+        *(str(c_dir / s) for s in sources),
+        "-o",
+        str(binary),
+        "-lm",
+    ]
     subprocess.run(cmd, check=True)
     obs.astype(np.float32).tofile(tmp / "obs.bin")
     sensors.astype(np.float64).tofile(tmp / "sensors.bin")
     out = subprocess.run(
         [str(binary), str(tmp / "obs.bin"), str(tmp / "sensors.bin"), str(repeats)],
-        check=True, capture_output=True, text=True,
-    ).stdout  # fmt: skip
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
     fields = {line.split()[0]: line.split()[1:] for line in out.splitlines()}
     return {
         "evaluate": (float(fields["evaluate"][1]), float(fields["evaluate"][3])),
@@ -177,29 +190,33 @@ def main() -> None:
             f"{1000 / b['c'] * 1e9 / 1e3:.0f}k |"
         )
     n_obs = sum(r["observations"] for r in results.values())
-    body = "\n".join([
-        "## Exported policy (`python benchmarks/bench_policy.py`)",
-        "",
-        f"Committed policies (`basic-disturbed/seed0`, paper mode; `generalisation/seed0`, "
-        f"relative mode) exported with `cdrloa export`; {n_obs} observations recorded from "
-        f"{args.episodes} closed-loop episodes per mode (random scenarios, disturbance on), "
-        f"{args.repeats} passes. Latency = Q-values + greedy action for one observation.",
-        "",
-        "| policy | implementation | p50 µs | p99 µs |",
-        "|---|---|---|---|",
-        *rows,
-        "",
-        "Ratios at p50 (targets: ORT ≥ 5× faster than torch, C ≥ 2× faster than ORT, FMU step "
-        "≤ 2× the bare C step; ORT / C for the -O2 and the host build, FMU vs the -O2 step it is "
-        "built with) and batch-1000 throughput in observations/s (torch / ORT / C host build):",
-        "",
-        "| policy | torch / ORT | ORT / C (-O2 / host) | FMU step / C step | batch 1000 (obs/s) |",
-        "|---|---|---|---|---|",
-        *ratios,
-        "",
-        "The FMU row is timed from Python through `cdrloa.fmi.fmu` ports (ctypes calls included), "
-        "the C rows inside C.",
-    ])  # fmt: skip
+    body = "\n".join(
+        [
+            "## Exported policy (`python benchmarks/bench_policy.py`)",
+            "",
+            f"Committed policies (`basic-disturbed/seed0`, paper mode; `generalisation/seed0`, "
+            f"relative mode) exported with `cdrloa export`; {n_obs} observations recorded from "
+            f"{args.episodes} closed-loop episodes per mode (random scenarios, disturbance on), "
+            f"{args.repeats} passes. Latency = Q-values + greedy action for one observation.",
+            "",
+            "| policy | implementation | p50 µs | p99 µs |",
+            "|---|---|---|---|",
+            *rows,
+            "",
+            "Ratios at p50 (targets: ORT ≥ 5× faster than torch, C ≥ 2× faster than ORT, FMU "
+            "step ≤ 2× the bare C step; ORT / C for the -O2 and the host build, FMU vs the -O2 "
+            "step it is built with) and batch-1000 throughput in observations/s (torch / ORT / "
+            "C host build):",
+            "",
+            "| policy | torch / ORT | ORT / C (-O2 / host) | FMU step / C step "
+            "| batch 1000 (obs/s) |",
+            "|---|---|---|---|---|",
+            *ratios,
+            "",
+            "The FMU row is timed from Python through `cdrloa.fmi.fmu` ports (ctypes calls "
+            "included), the C rows inside C.",
+        ]
+    )
     print(body)
     update_section("bench_policy", body)
 

@@ -43,9 +43,17 @@ sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402
 
 # Shared hyperparameters; each agent's own spelling is derived from these.
-COMMON = dict(lr=5e-4, gamma=0.99, batch_size=64, buffer_size=50_000, learning_starts=500,
-              target_update_interval=50, epsilon=0.05, max_grad_norm=10.0,
-              train_freq=1)  # fmt: skip
+COMMON = dict(
+    lr=5e-4,
+    gamma=0.99,
+    batch_size=64,
+    buffer_size=50_000,
+    learning_starts=500,
+    target_update_interval=50,
+    epsilon=0.05,
+    max_grad_norm=10.0,
+    train_freq=1,
+)
 NET = dict(conv_channels=(32, 64), kernel_sizes=(2, 2), hidden=128)
 
 
@@ -54,12 +62,22 @@ def ours_config(matched: bool) -> DQNConfig:
     c = COMMON
     extras = dict(double_dqn=False, dueling=False, n_step=1) if matched else {}
     return DQNConfig(
-        lr=c["lr"], gamma=c["gamma"], batch_size=c["batch_size"], buffer_size=c["buffer_size"],
-        learning_starts=c["learning_starts"], train_freq=c["train_freq"], gradient_steps=1,
-        target_update="hard", target_update_interval=c["target_update_interval"],
-        eps_start=c["epsilon"], eps_end=c["epsilon"], huber=True,
-        max_grad_norm=c["max_grad_norm"], **NET, **extras,
-    )  # fmt: skip
+        lr=c["lr"],
+        gamma=c["gamma"],
+        batch_size=c["batch_size"],
+        buffer_size=c["buffer_size"],
+        learning_starts=c["learning_starts"],
+        train_freq=c["train_freq"],
+        gradient_steps=1,
+        target_update="hard",
+        target_update_interval=c["target_update_interval"],
+        eps_start=c["epsilon"],
+        eps_end=c["epsilon"],
+        huber=True,
+        max_grad_norm=c["max_grad_norm"],
+        **NET,
+        **extras,
+    )
 
 
 class QNetworkFeatures(BaseFeaturesExtractor):
@@ -78,19 +96,31 @@ def make_sb3(env: gym.Env) -> SB3DQN:
     c = COMMON
     scale = env.unwrapped.observation_scale
     return SB3DQN(
-        "MlpPolicy", env, learning_rate=c["lr"], gamma=c["gamma"], batch_size=c["batch_size"],
-        buffer_size=c["buffer_size"], learning_starts=c["learning_starts"],
-        train_freq=c["train_freq"], gradient_steps=1, tau=1.0,
+        "MlpPolicy",
+        env,
+        learning_rate=c["lr"],
+        gamma=c["gamma"],
+        batch_size=c["batch_size"],
+        buffer_size=c["buffer_size"],
+        learning_starts=c["learning_starts"],
+        train_freq=c["train_freq"],
+        gradient_steps=1,
+        tau=1.0,
         # SB3 counts its target interval in env steps, we count updates
         target_update_interval=c["target_update_interval"] * c["train_freq"],
-        exploration_initial_eps=c["epsilon"], exploration_final_eps=c["epsilon"],
-        max_grad_norm=c["max_grad_norm"], n_steps=1, device="cpu", seed=0, verbose=0,
+        exploration_initial_eps=c["epsilon"],
+        exploration_final_eps=c["epsilon"],
+        max_grad_norm=c["max_grad_norm"],
+        n_steps=1,
+        device="cpu",
+        seed=0,
+        verbose=0,
         policy_kwargs=dict(
             net_arch=[],
             features_extractor_class=QNetworkFeatures,
             features_extractor_kwargs=dict(obs_scale=scale),
         ),
-    )  # fmt: skip
+    )
 
 
 def n_params(module: nn.Module) -> int:

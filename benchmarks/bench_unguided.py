@@ -105,8 +105,9 @@ def main() -> None:
         shown = ", ".join("–" if r is None else str(r) for r in found)
         ok = sum(r is not None for r in found)
         water = "disturbed" if disturbed else "calm"
-        lines.append(f"| {variant} | {water} | {shown} | {ok} / {len(found)} "
-                     f"| {np.median(censored):.0f} |")  # fmt: skip
+        lines.append(
+            f"| {variant} | {water} | {shown} | {ok} / {len(found)} | {np.median(censored):.0f} |"
+        )
     body = "\n".join(lines)
     print(body)
     if not args.no_write:

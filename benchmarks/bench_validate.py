@@ -101,11 +101,13 @@ def main() -> None:
         )
 
         backend = make_backend("local", 2)
-        args_backend = dict(policy=exported.onnx_path, fmu=fmu, disturbance="on", figures=False,
-                            backend=backend)  # fmt: skip
+        args_backend = dict(
+            policy=exported.onnx_path, fmu=fmu, disturbance="on", figures=False, backend=backend
+        )
         validate(scenarios="random:512:1", **args_backend)  # workers open plants and sessions
-        two_workers, outcome = timed(lambda: validate(scenarios=f"random:{args.episodes}:7",
-                                                      **args_backend))  # fmt: skip
+        two_workers, outcome = timed(
+            lambda: validate(scenarios=f"random:{args.episodes}:7", **args_backend)
+        )
         backend.close()
         same_backend = [e.success for e in outcome.results[0].episodes] == [
             bool(t.reached[1:].any() and not t.collided[1:].any()) for t in traces
@@ -114,45 +116,48 @@ def main() -> None:
         sensors = build_sensors_fmu(Path(tmp) / "Sensors.fmu", loaded.metadata.observation_config())
         with ClosedLoopSystem(fmu, sensors, exported.fmus[2], loaded.metadata) as system:
             subset = scenarios[: args.cosim_episodes]
-            cosim, cosim_traces = timed(lambda: [
-                system.run_episode(s, disturbance_gain=1.0) for s in subset
-            ])  # fmt: skip
-        cosim_same = all(np.array_equal(a.actions, b.actions)
-                         for a, b in zip(cosim_traces, traces, strict=False))  # fmt: skip
+            cosim, cosim_traces = timed(
+                lambda: [system.run_episode(s, disturbance_gain=1.0) for s in subset]
+            )
+        cosim_same = all(
+            np.array_equal(a.actions, b.actions) for a, b in zip(cosim_traces, traces, strict=False)
+        )
     cosim_scaled = cosim * args.episodes / args.cosim_episodes
     success = np.mean([t.reached[1:].any() and not t.collided[1:].any() for t in traces])
-    body = "\n".join([
-        "## Closed-loop validation (`python benchmarks/bench_validate.py`)",
-        "",
-        f"{args.episodes} episodes × 50 steps of 0.5 s on held-out random scenarios "
-        f"(`random:{args.episodes}:7`), relative-mode committed policy "
-        "(`results/generalisation/seed0`, exported), disturbance gain 1, figures off; one run, "
-        "side by side.",
-        "",
-        "| path | seconds | per episode ms |",
-        "|---|---|---|",
-        f"| batched: {batched_loop.batch_size} lanes in lockstep, one batched ORT call per "
-        f"step | {batched:.2f} | {1e3 * batched / args.episodes:.2f} |",
-        f"| one episode at a time, ORT | {single:.2f} | {1e3 * single / args.episodes:.2f} |",
-        f"| co-simulation, Vessel + Sensors + Controller FMUs, Gauss–Seidel "
-        f"({args.cosim_episodes} episodes, scaled) | {cosim_scaled:.2f} | "
-        f"{1e3 * cosim / args.cosim_episodes:.2f} |",
-        f"| batched on the local backend, 2 workers (kept warm) | {two_workers:.2f} | "
-        f"{1e3 * two_workers / args.episodes:.2f} |",
-        f"| plant alone: the same FMU steps, one instance, no policy | {floor:.2f} | "
-        f"{1e3 * floor / args.episodes:.2f} |",
-        f"| plant alone, split over 2 processes | {floor_two:.2f} | "
-        f"{1e3 * floor_two / args.episodes:.2f} |",
-        "",
-        f"Batched vs one at a time: **{single / batched:.1f}×** (target ≥ 3×); batched "
-        f"{batched:.2f} s in one process, **{two_workers:.2f} s on 2 workers** (target ≤ 1 s; "
-        f"not included: a first batch that instantiates the {batched_loop.batch_size} plants, "
-        f"{setup_batched:.2f} s; the workers' first call). Same outcomes on 2 workers: "
-        f"{same_backend}. Identical trajectories "
-        f"batched and one at a time: {same}; co-simulation actions identical to the policy "
-        f"path: {cosim_same}. "
-        f"Success on this set: {success:.3f}.",
-    ])  # fmt: skip
+    body = "\n".join(
+        [
+            "## Closed-loop validation (`python benchmarks/bench_validate.py`)",
+            "",
+            f"{args.episodes} episodes × 50 steps of 0.5 s on held-out random scenarios "
+            f"(`random:{args.episodes}:7`), relative-mode committed policy "
+            "(`results/generalisation/seed0`, exported), disturbance gain 1, figures off; one run, "
+            "side by side.",
+            "",
+            "| path | seconds | per episode ms |",
+            "|---|---|---|",
+            f"| batched: {batched_loop.batch_size} lanes in lockstep, one batched ORT call per "
+            f"step | {batched:.2f} | {1e3 * batched / args.episodes:.2f} |",
+            f"| one episode at a time, ORT | {single:.2f} | {1e3 * single / args.episodes:.2f} |",
+            f"| co-simulation, Vessel + Sensors + Controller FMUs, Gauss–Seidel "
+            f"({args.cosim_episodes} episodes, scaled) | {cosim_scaled:.2f} | "
+            f"{1e3 * cosim / args.cosim_episodes:.2f} |",
+            f"| batched on the local backend, 2 workers (kept warm) | {two_workers:.2f} | "
+            f"{1e3 * two_workers / args.episodes:.2f} |",
+            f"| plant alone: the same FMU steps, one instance, no policy | {floor:.2f} | "
+            f"{1e3 * floor / args.episodes:.2f} |",
+            f"| plant alone, split over 2 processes | {floor_two:.2f} | "
+            f"{1e3 * floor_two / args.episodes:.2f} |",
+            "",
+            f"Batched vs one at a time: **{single / batched:.1f}×** (target ≥ 3×); batched "
+            f"{batched:.2f} s in one process, **{two_workers:.2f} s on 2 workers** (target ≤ 1 s; "
+            f"not included: a first batch that instantiates the {batched_loop.batch_size} plants, "
+            f"{setup_batched:.2f} s; the workers' first call). Same outcomes on 2 workers: "
+            f"{same_backend}. Identical trajectories "
+            f"batched and one at a time: {same}; co-simulation actions identical to the policy "
+            f"path: {cosim_same}. "
+            f"Success on this set: {success:.3f}.",
+        ]
+    )
     print(body)
     if not args.no_write:
         update_section("bench_validate", body)

@@ -44,8 +44,9 @@ def collision_step(env, policy, scenario) -> tuple[float, float, float, float]:
     gaps = np.hypot(obstacles[:, 0] - x, obstacles[:, 1] - y) - 2 * obstacles[:, 2]
     struck = obstacles[int(np.argmin(gaps))]
     bearing = wrap_angle(math.atan2(struck[1] - y, struck[0] - x) - psi)
-    read = sonar_ranges(before[0], before[1], before[2], struck[None], unwrapped.beam_angles,
-                        unwrapped.sonar_range).min()  # fmt: skip
+    read = sonar_ranges(
+        before[0], before[1], before[2], struck[None], unwrapped.beam_angles, unwrapped.sonar_range
+    ).min()
     return math.degrees(bearing), float(u), float(v), float(read)
 
 
@@ -60,24 +61,34 @@ def main() -> None:
     with open(args.report / "episodes.csv") as f:
         rows = [r for r in csv.DictReader(f) if r["family"] == "nominal"]
     scenarios = {s.name: s for s in parse_scenarios(args.scenarios)}
-    env_settings = {k: v for k, v in load_config(args.run / "config.toml").env.items()
-                    if k != "scenario"}  # fmt: skip
+    env_settings = {
+        k: v for k, v in load_config(args.run / "config.toml").env.items() if k != "scenario"
+    }
     env = gym.make(cdrloa.ENV_ID, **{**env_settings, "disturbance": args.disturbance})
     policy = OnnxPolicy(args.policy)
-    hits = [collision_step(env, policy, scenarios[r["scenario"]])
-            for r in rows if r["collision"] == "True"]  # fmt: skip
+    hits = [
+        collision_step(env, policy, scenarios[r["scenario"]])
+        for r in rows
+        if r["collision"] == "True"
+    ]
     env.close()
     if not hits:
         print(f"no collisions in {len(rows)} episodes")
         return
     bearing, u, v, read = (np.array(c) for c in zip(*hits, strict=True))
     seen = read < env.unwrapped.sonar_range
-    print(f"{len(hits)} collisions in {len(rows)} episodes: going astern (u < 0) "
-          f"{np.mean(u < 0):.2f}, obstacle abaft the beam (|bearing| > 90 deg) "
-          f"{np.mean(np.abs(bearing) > 90):.2f}, struck obstacle on a beam one step before "
-          f"{np.mean(seen):.2f}")  # fmt: skip
-    for name, values in (("|bearing| deg", np.abs(bearing)), ("u m/s", u), ("v m/s", v),
-                         ("beam range on it one step before, m", read[seen])):  # fmt: skip
+    print(
+        f"{len(hits)} collisions in {len(rows)} episodes: going astern (u < 0) "
+        f"{np.mean(u < 0):.2f}, obstacle abaft the beam (|bearing| > 90 deg) "
+        f"{np.mean(np.abs(bearing) > 90):.2f}, struck obstacle on a beam one step before "
+        f"{np.mean(seen):.2f}"
+    )
+    for name, values in (
+        ("|bearing| deg", np.abs(bearing)),
+        ("u m/s", u),
+        ("v m/s", v),
+        ("beam range on it one step before, m", read[seen]),
+    ):
         q = np.percentile(values, [10, 25, 50, 75, 90])
         print(f"  {name}: 10/25/50/75/90 % = " + " / ".join(f"{x:.2f}" for x in q))
 

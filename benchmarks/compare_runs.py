@@ -20,8 +20,10 @@ def read_evaluations(run: Path) -> dict[int, tuple[float, float]]:
     if not path.is_file():
         raise SystemExit(f"{path}: no evaluations.csv (is {run} a training run directory?)")
     with open(path, newline="") as f:
-        return {int(row["episode"]): (float(row["success_rate"]), float(row["collided_rate"]))
-                for row in csv.DictReader(f)}  # fmt: skip
+        return {
+            int(row["episode"]): (float(row["success_rate"]), float(row["collided_rate"]))
+            for row in csv.DictReader(f)
+        }
 
 
 def main() -> None:
@@ -40,8 +42,10 @@ def main() -> None:
         success = sum(evaluations[e][0] for e in episodes) / len(episodes)
         collided = sum(evaluations[e][1] for e in episodes) / len(episodes)
         best = max((evaluations[e][0], e) for e in evaluations if e <= last)
-        print(f"{name:9s} mean success {success:.2f}, collisions {collided:.2f}; "
-              f"best {best[0]:.2f} at episode {best[1]}")  # fmt: skip
+        print(
+            f"{name:9s} mean success {success:.2f}, collisions {collided:.2f}; "
+            f"best {best[0]:.2f} at episode {best[1]}"
+        )
 
 
 if __name__ == "__main__":

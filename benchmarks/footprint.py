@@ -56,9 +56,16 @@ QEMU = "qemu-system-arm -M mps2-an386 -nographic -semihosting-config enable=on,t
 FLASH_SECTIONS = (".text", ".rodata")
 RAM_SECTIONS = (".data", ".bss")
 PART_ORDER = (
-    "network", "runtime", "harness main", "recording", "startup",
-    "libm", "libgcc", "newlib-nano + rdimon", "linker fill",
-)  # fmt: skip
+    "network",
+    "runtime",
+    "harness main",
+    "recording",
+    "startup",
+    "libm",
+    "libgcc",
+    "newlib-nano + rdimon",
+    "linker fill",
+)
 
 
 def run(cmd: list[str], **kwargs) -> str:
@@ -381,9 +388,12 @@ def measure(mode: str, work: Path) -> Footprint:
     measured, heap, summary = None, None, "not run (qemu-system-arm not found)"
     if shutil.which("qemu-system-arm"):
         result = subprocess.run(
-            [*QEMU.split(), "-kernel", elf], capture_output=True, text=True, timeout=60,
+            [*QEMU.split(), "-kernel", elf],
+            capture_output=True,
+            text=True,
+            timeout=60,
             stdin=subprocess.DEVNULL,
-        )  # fmt: skip
+        )
         if result.returncode != 0:
             raise SystemExit(f"QEMU run failed ({result.returncode}):\n{result.stdout}")
         if m := re.search(

@@ -60,8 +60,9 @@ def rates(act, metadata, scenarios, gain: float) -> tuple[float, float]:
         traces = loop.run(scenarios, Conditions(disturbance_gain=gain))
     finally:
         loop.close()
-    episodes = measure_episodes(traces, scenarios, metadata.control_interval,
-                                until_goal=metadata.ends_at_goal)  # fmt: skip
+    episodes = measure_episodes(
+        traces, scenarios, metadata.control_interval, until_goal=metadata.ends_at_goal
+    )
     n = len(episodes)
     return sum(e.success for e in episodes) / n, sum(e.collision for e in episodes) / n
 
@@ -72,17 +73,23 @@ def main() -> None:
     parser.add_argument("members", type=Path, nargs="+", help="policy.pt files to average")
     parser.add_argument("--scenarios", default="certified:1000:7")
     parser.add_argument("--disturbance", type=float, default=0.0, help="gain")
-    parser.add_argument("--pessimism", type=float, default=0.0,
-                        help="K: the ensemble acts on the Q-values' mean - K * their standard "
-                             "deviation across the members")  # fmt: skip
+    parser.add_argument(
+        "--pessimism",
+        type=float,
+        default=0.0,
+        help="K: the ensemble acts on the Q-values' mean - K * their standard "
+        "deviation across the members",
+    )
     args = parser.parse_args()
     metadata = metadata_for(load_run(args.run))
     agents = [DQN.load(path) for path in args.members]
     for path, agent in zip(args.members, agents, strict=True):
         if agent.obs_shape != agents[0].obs_shape or agent.n_actions != agents[0].n_actions:
-            raise SystemExit(f"{path}: observes {agent.obs_shape} with {agent.n_actions} "
-                             f"actions; {args.members[0]} {agents[0].obs_shape} with "
-                             f"{agents[0].n_actions}")  # fmt: skip
+            raise SystemExit(
+                f"{path}: observes {agent.obs_shape} with {agent.n_actions} "
+                f"actions; {args.members[0]} {agents[0].obs_shape} with "
+                f"{agents[0].n_actions}"
+            )
     scenarios = parse_scenarios(args.scenarios)
     print(f"{args.scenarios}, disturbance gain {args.disturbance:g}: success / collisions")
     for path, agent in zip(args.members, agents, strict=True):
@@ -91,8 +98,10 @@ def main() -> None:
     if len(agents) > 1:
         act = ensemble_policy(agents, args.pessimism)
         success, collision = rates(act, metadata, scenarios, args.disturbance)
-        print(f"  ensemble of {len(agents)}, pessimism {args.pessimism:g}: "
-              f"{success:.3f} / {collision:.3f}")  # fmt: skip
+        print(
+            f"  ensemble of {len(agents)}, pessimism {args.pessimism:g}: "
+            f"{success:.3f} / {collision:.3f}"
+        )
 
 
 if __name__ == "__main__":

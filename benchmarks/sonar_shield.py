@@ -35,8 +35,14 @@ def sector_beams(n_beams: int, centre: int, half_width: int) -> np.ndarray:
     return np.array([(centre + k) % n_beams for k in range(-half_width, half_width + 1)])
 
 
-def shielded_policy(agent: DQN, config: ObservationConfig, distance: float, half_width: int,
-                    bow: bool, any_surge: bool):  # fmt: skip
+def shielded_policy(
+    agent: DQN,
+    config: ObservationConfig,
+    distance: float,
+    half_width: int,
+    bow: bool,
+    any_surge: bool,
+):
     """(B, frames, features) -> (B,) actions: the argmax of the Q-values the shield allows."""
     stern = sector_beams(config.n_beams, 0, half_width)
     ahead = sector_beams(config.n_beams, config.n_beams // 2, half_width)
@@ -63,12 +69,14 @@ def shielded_policy(agent: DQN, config: ObservationConfig, distance: float, half
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path, help="a run directory with its policy.pt")
-    parser.add_argument("--distance", type=float, nargs="+", default=[1.0],
-                        help="shield distances [m] to try")  # fmt: skip
+    parser.add_argument(
+        "--distance", type=float, nargs="+", default=[1.0], help="shield distances [m] to try"
+    )
     parser.add_argument("--sector", type=int, default=1, help="beams each side of the centre")
     parser.add_argument("--bow", action="store_true", help="shield the bow sector too")
-    parser.add_argument("--any-surge", action="store_true",
-                        help="shield the stern sector going ahead too")  # fmt: skip
+    parser.add_argument(
+        "--any-surge", action="store_true", help="shield the stern sector going ahead too"
+    )
     parser.add_argument("--scenarios", default="certified:1000:11")
     parser.add_argument("--disturbance", type=float, default=0.0, help="gain")
     args = parser.parse_args()
@@ -82,9 +90,11 @@ def main() -> None:
         raise SystemExit(f"--sector {args.sector}: must be in [0, {config.n_beams // 4})")
     agent = DQN.load(args.run / "policy.pt")
     scenarios = parse_scenarios(args.scenarios)
-    print(f"{args.scenarios}, disturbance gain {args.disturbance:g}, stern sector ±{args.sector} "
-          f"beams{' and bow' if args.bow else ''}, "
-          f"{'any surge' if args.any_surge else 'going astern'}: success / collisions")  # fmt: skip
+    print(
+        f"{args.scenarios}, disturbance gain {args.disturbance:g}, stern sector ±{args.sector} "
+        f"beams{' and bow' if args.bow else ''}, "
+        f"{'any surge' if args.any_surge else 'going astern'}: success / collisions"
+    )
     success, collision = rates(ensemble_policy([agent]), metadata, scenarios, args.disturbance)
     print(f"  no shield: {success:.3f} / {collision:.3f}")
     for distance in args.distance:

@@ -232,9 +232,12 @@ def main() -> None:
         "--held-out", action="store_true", help="the defaults and the rule on validation random:200"
     )
     parser.add_argument(
-        "--set", action="append", default=[], metavar="NAME=VALUE",
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
         help="with --evaluate or --held-out: override a default (repeatable)",
-    )  # fmt: skip
+    )
     args = parser.parse_args()
     overrides = dict(_assignment(a) for a in args.set)
 

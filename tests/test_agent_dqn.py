@@ -235,24 +235,37 @@ def test_same_seed_identical_different_seed_differs():
 
 # A made-up reflection of ChainEnv's frames and actions: not a symmetry of its dynamics, but
 # an involution of the right sizes, which is all that resuming and refusing need.
-CHAIN_MIRROR = ObservationMirror((0, 1, 2, 3, 4, 5, 6, 7, 8), (1, -1, 1, 1, 1, 1, 1, 1, -1),
-                                 (1, 0, 3, 2))  # fmt: skip
+CHAIN_MIRROR = ObservationMirror(
+    (0, 1, 2, 3, 4, 5, 6, 7, 8), (1, -1, 1, 1, 1, 1, 1, 1, -1), (1, 0, 3, 2)
+)
 
 
 @pytest.mark.parametrize(
     "target_update, prioritized, lr_end, average, mirror",
-    [("hard", False, None, None, False), ("polyak", False, None, None, False),
-     ("polyak", True, None, None, False), ("polyak", False, 1e-5, None, False),
-     ("hard", False, None, 0.02, False), ("polyak", True, None, None, True)],
-)  # fmt: skip
-def test_checkpoint_resume_equals_straight_run(tmp_path, target_update, prioritized, lr_end,
-                                               average, mirror):  # fmt: skip
+    [
+        ("hard", False, None, None, False),
+        ("polyak", False, None, None, False),
+        ("polyak", True, None, None, False),
+        ("polyak", False, 1e-5, None, False),
+        ("hard", False, None, 0.02, False),
+        ("polyak", True, None, None, True),
+    ],
+)
+def test_checkpoint_resume_equals_straight_run(
+    tmp_path, target_update, prioritized, lr_end, average, mirror
+):
     env = ChainEnv()
     if mirror:
         env.observation_mirror = CHAIN_MIRROR
-    cfg = small_config(target_update=target_update, tau=0.05, prioritized_replay=prioritized,
-                       lr_end=lr_end, lr_decay_steps=200, policy_average=average,
-                       mirror_augment=mirror)  # fmt: skip
+    cfg = small_config(
+        target_update=target_update,
+        tau=0.05,
+        prioritized_replay=prioritized,
+        lr_end=lr_end,
+        lr_decay_steps=200,
+        policy_average=average,
+        mirror_augment=mirror,
+    )
     n = 6
 
     # Straight run; a callback checkpoints after episode n/2 the way a trainer would.
@@ -356,8 +369,9 @@ def test_mirror_augment_trains_on_each_transition_or_its_mirror_image_half_and_h
         original, seen = getattr(batch, field), getattr(augmented, field)
         np.testing.assert_array_equal(seen[flipped], CHAIN_MIRROR.observations(original[flipped]))
         np.testing.assert_array_equal(seen[~flipped], original[~flipped])
-    np.testing.assert_array_equal(augmented.actions[flipped],
-                                  CHAIN_MIRROR.actions(batch.actions[flipped]))  # fmt: skip
+    np.testing.assert_array_equal(
+        augmented.actions[flipped], CHAIN_MIRROR.actions(batch.actions[flipped])
+    )
     for field in ("rewards", "discounts", "indices", "n_steps"):
         np.testing.assert_array_equal(getattr(augmented, field), getattr(batch, field))
     assert not np.shares_memory(augmented.obs, agent.replay.obs)  # the replay is left as it was
@@ -377,8 +391,9 @@ def test_mirror_augment_without_a_mirror_map_or_with_one_of_another_size_is_refu
         small_config(mirror_augment=1)
 
 
-@pytest.mark.parametrize("bad", [dict(lr_end=0.0), dict(lr_end=-1e-4), dict(lr_end=math.inf),
-                                 dict(lr_decay_steps=0)])  # fmt: skip
+@pytest.mark.parametrize(
+    "bad", [dict(lr_end=0.0), dict(lr_end=-1e-4), dict(lr_end=math.inf), dict(lr_decay_steps=0)]
+)
 def test_bad_lr_schedule_is_refused_by_name(bad):
     with pytest.raises(ValueError, match=f"DQNConfig.{next(iter(bad))} "):
         small_config(**bad)
@@ -512,8 +527,9 @@ def test_learns_chain_much_better_than_random(seed, prioritized):
     assert random_return < -30  # random play stays far from the goal for ~all 50 steps
 
     # Default hyperparameters, except a budget-sized exploration phase.
-    config = DQNConfig(learning_starts=200, eps_decay=1000, seed=seed,
-                       prioritized_replay=prioritized)  # fmt: skip
+    config = DQNConfig(
+        learning_starts=200, eps_decay=1000, seed=seed, prioritized_replay=prioritized
+    )
     agent = DQN.from_env(env, config)
     agent.learn(env, 60)  # ~1000 env steps
     learned = greedy_return(agent, env, seeds=range(1000, 1006))

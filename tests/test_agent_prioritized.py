@@ -58,8 +58,9 @@ def test_windows_are_drawn_in_proportion_to_priority_with_weights_that_undo_it()
 def test_alpha_flattens_the_priorities_and_bad_errors_are_refused():
     buffer = _filled(2, alpha=0.5)
     buffer.update_priorities(np.array([0, 1]), np.array([-3.0, 8.0]))  # |error|
-    np.testing.assert_allclose(buffer.tree.get(np.array([0, 1])),
-                               np.sqrt(np.array([3.0, 8.0]) + PRIORITY_EPSILON))  # fmt: skip
+    np.testing.assert_allclose(
+        buffer.tree.get(np.array([0, 1])), np.sqrt(np.array([3.0, 8.0]) + PRIORITY_EPSILON)
+    )
     with pytest.raises(ValueError, match="not finite"):
         buffer.update_priorities(np.array([0]), np.array([np.nan]))
     with pytest.raises(ValueError, match="alpha"):

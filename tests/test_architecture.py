@@ -78,8 +78,10 @@ def import_graph(package: Path = PACKAGE, unknown: list | None = None) -> dict[s
                 names = [a.name for a in node.names]
             elif isinstance(node, ast.ImportFrom):
                 base = _base(module, path, node)
-                names = [f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base
-                         for a in node.names]  # fmt: skip
+                names = [
+                    f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base
+                    for a in node.names
+                ]
             else:
                 continue
             names = [n for n in names if n == root or n.startswith(root + ".")]
@@ -176,8 +178,9 @@ def test_every_module_has_a_stage():
 
 def _loaded(code: str) -> set[str]:
     probe = f"{code}\nimport json, sys\nprint(json.dumps(sorted(sys.modules)))"
-    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
-                         cwd=REPO, check=True)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, cwd=REPO, check=True
+    )
     return {m.split(".")[0] for m in json.loads(out.stdout.splitlines()[-1])}
 
 

@@ -36,8 +36,12 @@ from cdrloa.validate.command import (
 
 REPO = Path(__file__).resolve().parent.parent
 RELATIVE_RUN = REPO / "results" / "generalisation" / "seed0"
-ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
-              "CDRLOA_TORCH_THREADS": "1"}  # fmt: skip
+ONE_THREAD = {
+    "OMP_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "CDRLOA_TORCH_THREADS": "1",
+}
 
 
 @pytest.fixture(scope="module")
@@ -140,8 +144,13 @@ with make_backend(sys.argv[1], 1, preload=("cdrloa.backend.local", asked)) as ba
 def test_local_workers_import_the_preload_asked_for_before_their_first_task(tmp_path):
     """In a fresh process (its forkserver is started by this backend): the validator's modules
     are there before the first task, torch (the training preload) is not."""
-    done = subprocess.run([sys.executable, "-c", PRELOAD_PROBE, "local"], capture_output=True,
-                          text=True, cwd=tmp_path, timeout=300)  # fmt: skip
+    done = subprocess.run(
+        [sys.executable, "-c", PRELOAD_PROBE, "local"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     assert json.loads(done.stdout.strip().splitlines()[-1]) == ["cdrloa.validate.closed_loop"]
 
@@ -149,12 +158,16 @@ def test_local_workers_import_the_preload_asked_for_before_their_first_task(tmp_
 def test_the_validators_preload_starts_no_thread_and_loads_neither_torch_nor_onnxruntime():
     """What the forkserver imports must be safe to fork from: no thread (onnxruntime starts
     one at import), and light (no torch)."""
-    code = ("import os, sys\n" + "".join(f"import {m}\n" for m in WORKER_PRELOAD)
-            + "print(len(os.listdir('/proc/self/task')), 'torch' in sys.modules, "
-              "'onnxruntime' in sys.modules)")  # fmt: skip
+    code = (
+        "import os, sys\n"
+        + "".join(f"import {m}\n" for m in WORKER_PRELOAD)
+        + "print(len(os.listdir('/proc/self/task')), 'torch' in sys.modules, "
+        "'onnxruntime' in sys.modules)"
+    )
     env = {**os.environ, **ONE_THREAD}
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
-                          check=True)  # fmt: skip
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+    )
     assert done.stdout.split() == ["1", "False", "False"]
 
 
@@ -197,8 +210,13 @@ with make_backend("ray", 1, tune=True) as backend:
 def test_a_backend_for_tune_grids_imports_ray_tune_and_warms_no_task_worker(tmp_path):
     """Tune's trials run in processes of their own: warming task workers would only cost time;
     ``ray.tune`` is what this process needs. In a fresh process, which starts its own Ray."""
-    done = subprocess.run([sys.executable, "-c", TUNE_PROBE], capture_output=True, text=True,
-                          cwd=tmp_path, timeout=300)  # fmt: skip
+    done = subprocess.run(
+        [sys.executable, "-c", TUNE_PROBE],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip().splitlines()[-1] == "True [] [4]"
 
@@ -231,8 +249,9 @@ def test_tune_trials_run_in_workers_ray_started_with_the_training_code_imported(
     processes started on demand (which import torch with their first trial: ~4 s, measured)."""
     script = tmp_path / "probe.py"  # a file: Tune pickles the trial function by reference
     script.write_text(TRIAL_PROBE)
-    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
-                          cwd=tmp_path, timeout=300)  # fmt: skip
+    done = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path, timeout=300
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     for trial in json.loads(done.stdout.strip().splitlines()[-1]):
         assert trial["loaded"] and trial["env"] == ["1", "1", "1"]
@@ -289,10 +308,12 @@ def test_tune_map_runs_the_grid_once_and_logs_csv_and_json_not_tensorboard(ray_s
     items = [(x, str(tmp_path / f"ran{x}")) for x in range(3)]
     names = [f"t{x}" for x in range(3)]
     with make_backend("ray", 2) as backend:
-        first = backend.tune_map(_square_trial, items, storage_path=tmp_path / "tune",
-                                 trial_names=names)  # fmt: skip
-        again = backend.tune_map(_square_trial, items, storage_path=tmp_path / "tune",
-                                 trial_names=names)  # fmt: skip
+        first = backend.tune_map(
+            _square_trial, items, storage_path=tmp_path / "tune", trial_names=names
+        )
+        again = backend.tune_map(
+            _square_trial, items, storage_path=tmp_path / "tune", trial_names=names
+        )
     assert [r["square"] for r in first] == [0, 1, 4] == [r["square"] for r in again]
     assert [(tmp_path / f"ran{x}").read_text() for x in range(3)] == ["0\n", "1\n", "2\n"]
     (grid,) = (tmp_path / "tune").glob("grid-*")
@@ -329,8 +350,9 @@ def test_a_reproduction_on_ray_equals_the_local_pool_file_for_file(ray_started, 
 
 @pytest.fixture(scope="module")
 def relative_onnx(tmp_path_factory) -> Path:
-    return export(RELATIVE_RUN, tmp_path_factory.mktemp("onnx"), c_code=False,
-                  fmu_versions=()).onnx_path  # fmt: skip
+    return export(
+        RELATIVE_RUN, tmp_path_factory.mktemp("onnx"), c_code=False, fmu_versions=()
+    ).onnx_path
 
 
 def test_chunks_are_whole_batches():
@@ -351,9 +373,16 @@ def test_packed_traces_come_back_field_for_field():
 
     def trace(steps: int, order: str = "gauss-seidel") -> EpisodeTrace:
         n = steps + 1
-        return EpisodeTrace(rng.normal(size=(n, 6)), rng.integers(0, 9, steps),
-                            rng.normal(size=(steps, 2)), rng.random(n) < 0.5, rng.random(n) < 0.5,
-                            rng.random(n), rng.random(n), order)  # fmt: skip
+        return EpisodeTrace(
+            rng.normal(size=(n, 6)),
+            rng.integers(0, 9, steps),
+            rng.normal(size=(steps, 2)),
+            rng.random(n) < 0.5,
+            rng.random(n) < 0.5,
+            rng.random(n),
+            rng.random(n),
+            order,
+        )
 
     same = [trace(5), trace(5, "jacobi"), trace(5)]
     packed = pack(same)
@@ -361,25 +390,38 @@ def test_packed_traces_come_back_field_for_field():
     back = unpack(pickle.loads(pickle.dumps(packed)))
     assert len(back) == 3 and [t.order for t in back] == ["gauss-seidel", "jacobi", "gauss-seidel"]
     for a, b in zip(back, same, strict=True):
-        for name in ("states", "actions", "taus", "collided", "reached", "min_clearance",
-                     "distance_to_goal"):  # fmt: skip
+        for name in (
+            "states",
+            "actions",
+            "taus",
+            "collided",
+            "reached",
+            "min_clearance",
+            "distance_to_goal",
+        ):
             x, y = getattr(a, name), getattr(b, name)
             assert x.dtype == y.dtype and np.array_equal(x, y), name
     mixed = [trace(5), trace(3)]  # an episode that ended early: sent as it is
     assert pack(mixed) is mixed and unpack(mixed) is mixed and pack([]) == []
 
 
-def test_local_workers_close_their_plants_and_leave_no_extraction_behind(relative_onnx,
-                                                                         vessel_fmu):  # fmt: skip
+def test_local_workers_close_their_plants_and_leave_no_extraction_behind(relative_onnx, vessel_fmu):
     import tempfile
 
     with LocalBackend(2) as backend:
-        outcome = validate(policy=relative_onnx, fmu=vessel_fmu, scenarios="random:40:3",
-                           figures=False, backend=backend, chunk_episodes=16,
-                           batch_size=16)  # fmt: skip
+        outcome = validate(
+            policy=relative_onnx,
+            fmu=vessel_fmu,
+            scenarios="random:40:3",
+            figures=False,
+            backend=backend,
+            chunk_episodes=16,
+            batch_size=16,
+        )
         assert len(outcome.results[0].episodes) == 40 and len(backend.pids) == 2
-        during = [list(Path(tempfile.gettempdir()).glob(f"cdrloa-fmu-{pid}-*"))
-                  for pid in backend.pids]  # fmt: skip
+        during = [
+            list(Path(tempfile.gettempdir()).glob(f"cdrloa-fmu-{pid}-*")) for pid in backend.pids
+        ]
     # One extraction per worker for all its plants; which worker gets the three chunks is the
     # scheduler's business (a slow-starting worker may get none, and then opens nothing).
     assert all(len(d) <= 1 for d in during) and any(during)
@@ -392,9 +434,17 @@ def test_the_workers_draw_the_scenarios_of_their_chunks(relative_onnx, vessel_fm
 
     drawn_scenario.cache_clear()
     with LocalBackend(2) as backend:
-        outcome = validate(policy=relative_onnx, fmu=vessel_fmu, scenarios="random:20:8",
-                           families=["random"], seed=4, figures=False, backend=backend,
-                           chunk_episodes=8, batch_size=8)  # fmt: skip
+        outcome = validate(
+            policy=relative_onnx,
+            fmu=vessel_fmu,
+            scenarios="random:20:8",
+            families=["random"],
+            seed=4,
+            figures=False,
+            backend=backend,
+            chunk_episodes=8,
+            batch_size=8,
+        )
     assert drawn_scenario.cache_info().misses == 0  # none drawn here, the held-out family's neither
     nominal, held_out = outcome.results
     assert nominal.scenarios == random_set(20, seed=8)  # the ones the workers drew
@@ -417,15 +467,26 @@ def test_bad_scenarios_and_families_are_refused_before_a_worker_starts(relative_
 
 
 @pytest.mark.slow
-def test_validation_on_workers_is_the_one_process_run(ray_started, relative_onnx, vessel_fmu,
-                                                      tmp_path):  # fmt: skip
+def test_validation_on_workers_is_the_one_process_run(
+    ray_started, relative_onnx, vessel_fmu, tmp_path
+):
     """Chunks of 16 episodes split every run (noise and start draws seeded by the global
     episode index): the same episodes.csv and summary.json numbers as one process."""
-    common = dict(policy=relative_onnx, fmu=vessel_fmu, scenarios="random:40:3", disturbance="on",
-                  families=("start", "noise"), figures=False, batch_size=16)  # fmt: skip
+    common = dict(
+        policy=relative_onnx,
+        fmu=vessel_fmu,
+        scenarios="random:40:3",
+        disturbance="on",
+        families=("start", "noise"),
+        figures=False,
+        batch_size=16,
+    )
     reports = {}
-    for name, extra in (("one", {}), ("local", dict(backend="local", workers=2)),
-                        ("ray", dict(backend="ray", workers=2))):  # fmt: skip
+    for name, extra in (
+        ("one", {}),
+        ("local", dict(backend="local", workers=2)),
+        ("ray", dict(backend="ray", workers=2)),
+    ):
         chunks = {} if name == "one" else {"chunk_episodes": 16}
         outcome = validate(report=tmp_path / name, **common, **extra, **chunks)
         summary = json.loads((tmp_path / name / "summary.json").read_text())

@@ -37,9 +37,13 @@ def exported(tmp_path_factory) -> dict:
 
 def _recording(result, vessel_fmu, mode, disturbance, seeds):
     env = gym.make(
-        "cdrloa/VesselAvoid-v0", scenario="random" if mode == "relative" else "paper",
-        obs_mode=mode, disturbance=disturbance, reward="basic", fmu_path=str(vessel_fmu),
-    )  # fmt: skip
+        "cdrloa/VesselAvoid-v0",
+        scenario="random" if mode == "relative" else "paper",
+        obs_mode=mode,
+        disturbance=disturbance,
+        reward="basic",
+        fmu_path=str(vessel_fmu),
+    )
     recording = record_episodes(env, OnnxPolicy(result.onnx_path), seeds)
     env.close()
     return recording
@@ -91,9 +95,12 @@ def test_controller_fmu_takes_the_episodes_actions(
     recording = _recording(result, vessel_fmu, mode, disturbance, seeds)
     with _controller(result, version) as controller:
         for sensors, actions, taus, obs in zip(
-            recording.sensors, recording.actions, recording.taus, recording.observations,
+            recording.sensors,
+            recording.actions,
+            recording.taus,
+            recording.observations,
             strict=True,
-        ):  # fmt: skip
+        ):
             out = _replay(controller, sensors)
             assert np.array_equal(out[:, 0].astype(int), actions)
             assert np.array_equal(out[:, 1:3], taus)
@@ -106,9 +113,12 @@ def test_controller_and_vessel_fmus_close_the_loop_like_the_env(exported, vessel
     plant doStep) with two FMUs reproduces the env's trajectory exactly."""
     result = exported["paper"]
     env = gym.make(
-        "cdrloa/VesselAvoid-v0", scenario="paper", disturbance=True, reward="basic",
+        "cdrloa/VesselAvoid-v0",
+        scenario="paper",
+        disturbance=True,
+        reward="basic",
         fmu_path=str(vessel_fmu),
-    )  # fmt: skip
+    )
     policy = OnnxPolicy(result.onnx_path)
     obs, _ = env.reset(seed=0)
     done = False
@@ -129,8 +139,9 @@ def test_controller_and_vessel_fmus_close_the_loop_like_the_env(exported, vessel
         state = plant.reset(initial_state={"x": x, "y": y, "psi": psi})
         trajectory = [tuple(state[:3])]
         for _ in range(50):
-            m = measure(config, state, scenario.obstacle_array(), scenario.goal,
-                        scenario.goal_tolerance)  # fmt: skip
+            m = measure(
+                config, state, scenario.obstacle_array(), scenario.goal, scenario.goal_tolerance
+            )
             sensors_in.values[:] = m.sensors
             controller.set(sensors_in)
             controller.do_step(0.5)

@@ -168,8 +168,12 @@ def fly(env, controller, scenario: Scenario) -> dict:
             first_reach = step
         clearance = min(clearance, info["min_clearance"])
         collided |= info["collided"]
-    return {"first_reach": first_reach, "clearance": clearance, "collided": collided,
-            "actions": actions}  # fmt: skip
+    return {
+        "first_reach": first_reach,
+        "clearance": clearance,
+        "collided": collided,
+        "actions": actions,
+    }
 
 
 def test_model_predictive_controller_refuses_paper_mode():
@@ -181,10 +185,18 @@ def test_model_predictive_controller_refuses_paper_mode():
 
 @pytest.mark.parametrize(
     "name, value",
-    [("max_speed", 0.0), ("max_speed", math.nan), ("horizon", 0), ("horizon", 2.5),
-     ("width", True), ("margin", -0.1), ("w_clear", "a lot"), ("route_inflate", math.inf),
-     ("w_heading", -1.0)],
-)  # fmt: skip
+    [
+        ("max_speed", 0.0),
+        ("max_speed", math.nan),
+        ("horizon", 0),
+        ("horizon", 2.5),
+        ("width", True),
+        ("margin", -0.1),
+        ("w_clear", "a lot"),
+        ("route_inflate", math.inf),
+        ("w_heading", -1.0),
+    ],
+)
 def test_model_predictive_controller_names_a_bad_parameter(name, value):
     env = relative_env()
     with pytest.raises(ValueError, match=rf"^{name} = "):

@@ -74,9 +74,13 @@ def systems(exported, sensors_fmus, vessel_fmu):
 def _env_episode(vessel_fmu, result, mode, disturbance, seed) -> tuple[Scenario, EpisodeTrace]:
     """One episode of the training environment driven by the onnxruntime policy."""
     env = gym.make(
-        "cdrloa/VesselAvoid-v0", scenario="paper" if mode == "paper" else "random",
-        obs_mode=mode, disturbance=disturbance, reward="basic", fmu_path=str(vessel_fmu),
-    )  # fmt: skip
+        "cdrloa/VesselAvoid-v0",
+        scenario="paper" if mode == "paper" else "random",
+        obs_mode=mode,
+        disturbance=disturbance,
+        reward="basic",
+        fmu_path=str(vessel_fmu),
+    )
     policy, inner = OnnxPolicy(result.onnx_path), env.unwrapped
     obs, info = env.reset(seed=seed)
     states, actions, taus, infos = [inner.plant.state.copy()], [], [], [info]
@@ -91,12 +95,14 @@ def _env_episode(vessel_fmu, result, mode, disturbance, seed) -> tuple[Scenario,
     scenario = inner.scenario
     env.close()
     trace = EpisodeTrace(
-        states=np.array(states), actions=np.array(actions), taus=np.array(taus),
+        states=np.array(states),
+        actions=np.array(actions),
+        taus=np.array(taus),
         collided=np.array([i["collided"] for i in infos]),
         reached=np.array([i["reached"] for i in infos]),
         min_clearance=np.array([i["min_clearance"] for i in infos]),
         distance_to_goal=np.array([i["distance_to_goal"] for i in infos]),
-    )  # fmt: skip
+    )
     return scenario, trace
 
 
@@ -132,8 +138,9 @@ def test_gauss_seidel_reproduces_the_env_bitwise(
 
 def test_episodes_do_not_leak_into_each_other(systems):
     system = systems["relative"]
-    many, few = (random_scenario(np.random.default_rng(s), n_obstacles=(n, n)) for s, n in
-                 ((1, 5), (2, 2)))  # fmt: skip
+    many, few = (
+        random_scenario(np.random.default_rng(s), n_obstacles=(n, n)) for s, n in ((1, 5), (2, 2))
+    )
     first = system.run_episode(few, disturbance_gain=0.0)
     system.run_episode(many, disturbance_gain=1.0, order="jacobi")
     _assert_same(system.run_episode(few, disturbance_gain=0.0), first)
@@ -194,14 +201,20 @@ def test_ssp_file_structure(systems, paper_ssp):
     with zipfile.ZipFile(paper_ssp) as z:
         names = set(z.namelist())
         ssd = z.read(SSD_NAME)
-    assert names == {SSD_NAME, "resources/Vessel.fmu", "resources/Sensors.fmu",
-                     "resources/Controller.fmu"}  # fmt: skip
+    assert names == {
+        SSD_NAME,
+        "resources/Vessel.fmu",
+        "resources/Sensors.fmu",
+        "resources/Controller.fmu",
+    }
     validate_ssd(ssd)  # SSP 1.0 XSD (fmpy's copy); fmpy's reader validates it again:
     from fmpy.ssp.ssd import read_ssd as fmpy_read_ssd
 
     assert [c.name for c in fmpy_read_ssd(str(paper_ssp)).system.elements] == [
-        "Vessel", "Sensors", "Controller"
-    ]  # fmt: skip
+        "Vessel",
+        "Sensors",
+        "Controller",
+    ]
     info = read_ssd(paper_ssp)
     comps = info["components"]
     assert {n: c["source"] for n, c in comps.items()} == {
@@ -225,14 +238,21 @@ def test_ssp_file_structure(systems, paper_ssp):
     assert comps["Controller"]["connectors"]["tau_u"] == "output"
     assert comps["Sensors"]["connectors"]["x"] == "input"
     # the episode's values
-    assert comps["Vessel"]["parameters"] == {"disturbance_gain": 1.0, "x": 0.5, "y": -0.4,
-                                             "psi": 0.3}  # fmt: skip
+    assert comps["Vessel"]["parameters"] == {
+        "disturbance_gain": 1.0,
+        "x": 0.5,
+        "y": -0.4,
+        "psi": 0.3,
+    }
     sensors = comps["Sensors"]["parameters"]
     assert (sensors["goal_x"], sensors["goal_y"], sensors["n_obstacles"]) == (10.0, 8.0, 3.0)
     assert sensors["goal_tolerance"] == OFF_ORIGIN.goal_tolerance
     for k, ob in enumerate(OFF_ORIGIN.obstacles):
-        assert (sensors[f"obstacle_{k}_x"], sensors[f"obstacle_{k}_y"],
-                sensors[f"obstacle_{k}_r"]) == (ob.x, ob.y, ob.radius)  # fmt: skip
+        assert (
+            sensors[f"obstacle_{k}_x"],
+            sensors[f"obstacle_{k}_y"],
+            sensors[f"obstacle_{k}_r"],
+        ) == (ob.x, ob.y, ob.radius)
     assert len([p for p in sensors if p.startswith("obstacle_")]) == 3 * system.max_obstacles
     assert comps["Controller"]["parameters"] == {}
     assert (info["start_time"], info["stop_time"], info["step_size"]) == (0.0, 25.0, 0.5)
@@ -250,11 +270,18 @@ def test_libcosim_equals_our_jacobi_master(systems, paper_ssp, tmp_path):
     policy off the origin with disturbance (inline values), relative policy on a random
     layout (.ssv resources)."""
     relative_scenario = random_scenario(np.random.default_rng(3))
-    relative_ssp = write_ssp(systems["relative"], relative_scenario, tmp_path / "rel.ssp",
-                             disturbance_gain=0.5, parameter_values="ssv")  # fmt: skip
+    relative_ssp = write_ssp(
+        systems["relative"],
+        relative_scenario,
+        tmp_path / "rel.ssp",
+        disturbance_gain=0.5,
+        parameter_values="ssv",
+    )
     assert "resources/Sensors.ssv" in zipfile.ZipFile(relative_ssp).namelist()
-    cases = [("paper", OFF_ORIGIN, 1.0, paper_ssp),
-             ("relative", relative_scenario, 0.5, relative_ssp)]  # fmt: skip
+    cases = [
+        ("paper", OFF_ORIGIN, 1.0, paper_ssp),
+        ("relative", relative_scenario, 0.5, relative_ssp),
+    ]
     for mode, scenario, gain, ssp in cases:
         ours = systems[mode].run_episode(scenario, disturbance_gain=gain, order="jacobi")
         theirs = run_ssp_libcosim(ssp)
@@ -272,8 +299,9 @@ def test_libcosim_equals_our_jacobi_master_with_shorter_steps(systems, tmp_path)
     times are whole nanoseconds, ours sums of h, so they differ in the last bit and so do the
     (time-dependent) disturbed states; within 1e-9 all the same."""
     system = systems["paper"]
-    ssp = write_ssp(system, OFF_ORIGIN, tmp_path / "fine.ssp", disturbance_gain=1.0, h=0.2,
-                    steps=60)  # fmt: skip
+    ssp = write_ssp(
+        system, OFF_ORIGIN, tmp_path / "fine.ssp", disturbance_gain=1.0, h=0.2, steps=60
+    )
     ours = system.run_episode(OFF_ORIGIN, disturbance_gain=1.0, h=0.2, steps=60, order="jacobi")
     theirs = run_ssp_libcosim(ssp)
     assert np.array_equal(theirs.actions, ours.actions)
@@ -306,8 +334,11 @@ def test_fmpy_ssp_starts_every_connection_at_zero(systems, tmp_path):
 
 def test_an_fmu_lacking_a_variable_is_refused(exported, vessel_fmu):
     result = exported["paper"]
-    with pytest.raises(CosimError, match=r"Sensors FMU Vessel.fmu lacks the input variable"
-                                         r"\(s\) \['x', 'y', 'psi'\]"):  # fmt: skip
+    with pytest.raises(
+        CosimError,
+        match=r"Sensors FMU Vessel.fmu lacks the input variable"
+        r"\(s\) \['x', 'y', 'psi'\]",
+    ):
         ClosedLoopSystem(vessel_fmu, vessel_fmu, result.fmus[2], result.metadata)
     with pytest.raises(CosimError, match=r"Vessel FMU Controller.fmu lacks the output .*'x'"):
         ClosedLoopSystem(result.fmus[2], vessel_fmu, result.fmus[2], result.metadata)
@@ -315,10 +346,15 @@ def test_an_fmu_lacking_a_variable_is_refused(exported, vessel_fmu):
 
 def test_too_many_obstacles_are_refused(systems, tmp_path):
     system = systems["paper"]
-    crowd = Scenario(name="crowd", start=(0.0, 0.0, 0.0), goal=(10.0, 0.0),
-                     obstacles=tuple(Obstacle(4.0 * k, 20.0) for k in range(17)))  # fmt: skip
-    with pytest.raises(CosimError, match="'crowd' has 17 obstacles; the Sensors FMU "
-                                         "Sensors.fmu takes at most 16"):  # fmt: skip
+    crowd = Scenario(
+        name="crowd",
+        start=(0.0, 0.0, 0.0),
+        goal=(10.0, 0.0),
+        obstacles=tuple(Obstacle(4.0 * k, 20.0) for k in range(17)),
+    )
+    with pytest.raises(
+        CosimError, match="'crowd' has 17 obstacles; the Sensors FMU Sensors.fmu takes at most 16"
+    ):
         system.run_episode(crowd, disturbance_gain=0.0)
     with pytest.raises(CosimError, match="has 17 obstacles"):
         write_ssp(system, crowd, tmp_path / "crowd.ssp", disturbance_gain=0.0)
@@ -329,12 +365,18 @@ def test_too_many_obstacles_are_refused(systems, tmp_path):
 def test_a_controller_that_does_not_fit_is_refused(exported, sensors_fmus, vessel_fmu, tmp_path):
     paper, relative = exported["paper"], exported["relative"]
     # the FMU and the metadata of different policies
-    with pytest.raises(CosimError, match=r"has the inputs \['sigma', 'u'.*lists the sensors "
-                                         r"\['goal_distance'"):  # fmt: skip
+    with pytest.raises(
+        CosimError,
+        match=r"has the inputs \['sigma', 'u'.*lists the sensors "
+        r"\['goal_distance'",
+    ):
         ClosedLoopSystem(vessel_fmu, sensors_fmus["relative"], paper.fmus[2], relative.metadata)
     # a relative-mode controller on paper-mode sensors
-    with pytest.raises(CosimError, match=r"input\(s\) \['goal_distance', 'goal_bearing', "
-                                         r"'range_0'.*built for relative mode"):  # fmt: skip
+    with pytest.raises(
+        CosimError,
+        match=r"input\(s\) \['goal_distance', 'goal_bearing', "
+        r"'range_0'.*built for relative mode",
+    ):
         ClosedLoopSystem(vessel_fmu, sensors_fmus["paper"], relative.fmus[2], relative.metadata)
     # sensors built for another sonar range than the policy's
     config = replace(paper.metadata.observation_config(), sonar_range=2.5)
@@ -358,8 +400,9 @@ def test_bad_episode_arguments_are_refused(systems):
 
 def test_the_fmus_are_ours_to_close(exported, sensors_fmus, vessel_fmu):
     result = exported["paper"]
-    with ClosedLoopSystem(vessel_fmu, sensors_fmus["paper"], result.fmus[2],
-                          result.metadata) as system:  # fmt: skip
+    with ClosedLoopSystem(
+        vessel_fmu, sensors_fmus["paper"], result.fmus[2], result.metadata
+    ) as system:
         fmus = list(system.fmus.values())
         assert all(isinstance(f, FMU) and not f.closed for f in fmus)
     assert all(f.closed for f in fmus)
@@ -369,15 +412,19 @@ def test_fmi3_vessel_runs_in_our_master_but_not_in_libcosim(
     exported, sensors_fmus, vessel_fmu3, systems, tmp_path
 ):
     result = exported["paper"]
-    with ClosedLoopSystem(vessel_fmu3, sensors_fmus["paper"], result.fmus[2],
-                          result.metadata) as mixed:  # fmt: skip
+    with ClosedLoopSystem(
+        vessel_fmu3, sensors_fmus["paper"], result.fmus[2], result.metadata
+    ) as mixed:
         assert mixed.vessel.fmi_version == 3
         trace = mixed.run_episode(paper_scenario(), disturbance_gain=1.0, steps=10)
         ssp = write_ssp(mixed, paper_scenario(), tmp_path / "fmi3.ssp", disturbance_gain=1.0)
     reference = systems["paper"].run_episode(paper_scenario(), disturbance_gain=1.0, steps=10)
     _assert_same(trace, reference)
-    with pytest.raises(SSPError, match=r"Vessel \(resources/Vessel.fmu\) is an FMI 3.0 FMU; "
-                                       "libcosim runs FMI 2.0 only"):  # fmt: skip
+    with pytest.raises(
+        SSPError,
+        match=r"Vessel \(resources/Vessel.fmu\) is an FMI 3.0 FMU; "
+        "libcosim runs FMI 2.0 only",
+    ):
         run_ssp_libcosim(ssp)
 
 
@@ -385,8 +432,17 @@ def test_cli_export_ssp_runs_in_libcosim_like_our_jacobi_master(exported, vessel
     from cdrloa.cli import main as cli_main
 
     out = tmp_path / "system.ssp"
-    args = ["export-ssp", "--controller-fmu", str(exported["paper"].fmus[2]), "--fmu",
-            str(vessel_fmu), "--disturbance", "on", "--out", str(out)]  # fmt: skip
+    args = [
+        "export-ssp",
+        "--controller-fmu",
+        str(exported["paper"].fmus[2]),
+        "--fmu",
+        str(vessel_fmu),
+        "--disturbance",
+        "on",
+        "--out",
+        str(out),
+    ]
     assert cli_main([*args, "--check-libcosim"]) == 0
     assert read_ssd(out)  # a readable SSP
     assert cli_main([*args, "--scenario", "random:2"]) == 2  # one scenario only

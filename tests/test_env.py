@@ -302,9 +302,12 @@ def test_step_and_reset_after_close_say_the_env_is_closed(vessel_fmu):
 
 @pytest.mark.parametrize(
     ("weights", "message"),
-    [(5, "reward_weights = 5 must be a mapping"), ("x", "must be a mapping"),
-     ({"distance": "a"}, "reward weight distance = 'a' must be a number")],
-)  # fmt: skip
+    [
+        (5, "reward_weights = 5 must be a mapping"),
+        ("x", "must be a mapping"),
+        ({"distance": "a"}, "reward weight distance = 'a' must be a number"),
+    ],
+)
 def test_reward_weights_of_the_wrong_type_are_named(vessel_fmu, weights, message):
     with pytest.raises(ValueError, match=message):
         VesselAvoidEnv(fmu_path=str(vessel_fmu), reward_weights=weights)

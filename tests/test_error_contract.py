@@ -370,12 +370,21 @@ def model_driver(tmp_path_factory):
     exe = out / "driver"
     subprocess.run(
         [
-            find_compiler(), "-std=c99", "-O2", "-Wall", f"-I{src / 'glue'}",
-            f"-I{src / 'vessel'}", str(out / "driver.c"), str(src / "vessel" / "vessel.c"),
-            str(src / "vessel" / "vessel_binding.c"), "-o", str(exe), "-lm",
+            find_compiler(),
+            "-std=c99",
+            "-O2",
+            "-Wall",
+            f"-I{src / 'glue'}",
+            f"-I{src / 'vessel'}",
+            str(out / "driver.c"),
+            str(src / "vessel" / "vessel.c"),
+            str(src / "vessel" / "vessel_binding.c"),
+            "-o",
+            str(exe),
+            "-lm",
         ],
         check=True,
-    )  # fmt: skip
+    )
 
     def run(t: float, h: float, gain: float) -> tuple[int, float, bool, str]:
         out = subprocess.run(

@@ -52,9 +52,13 @@ def exports(tmp_path_factory) -> dict:
 def _env(mode: str, vessel_fmu: Path, disturbance: bool):
     # paper-mode policies see other layouts too: the parity checks want varied states
     return gym.make(
-        "cdrloa/VesselAvoid-v0", scenario="random", obs_mode=mode, disturbance=disturbance,
-        reward="basic", fmu_path=str(vessel_fmu),
-    )  # fmt: skip
+        "cdrloa/VesselAvoid-v0",
+        scenario="random",
+        obs_mode=mode,
+        disturbance=disturbance,
+        reward="basic",
+        fmu_path=str(vessel_fmu),
+    )
 
 
 def _epsilon_greedy(policy, seed: int, epsilon: float = 0.25):

@@ -47,10 +47,12 @@ def observations(ensemble, vessel_fmu) -> np.ndarray:
     config = load_run(MEMBERS[0]).config
     parts = []
     for disturbance in (False, True):
-        env = gym.make(ENV_ID, **{**config.env, "disturbance": disturbance},
-                       fmu_path=str(vessel_fmu))  # fmt: skip
-        parts.append(record_episodes(env, OnnxPolicy(ensemble.onnx_path), range(20))
-                     .all_observations())  # fmt: skip
+        env = gym.make(
+            ENV_ID, **{**config.env, "disturbance": disturbance}, fmu_path=str(vessel_fmu)
+        )
+        parts.append(
+            record_episodes(env, OnnxPolicy(ensemble.onnx_path), range(20)).all_observations()
+        )
         env.close()
     return np.concatenate(parts)
 
@@ -90,17 +92,23 @@ def test_the_ensemble_carries_the_members_contract_and_names_them(ensemble):
     read = PolicyMetadata.from_props(props)
     member = metadata_for(load_run(MEMBERS[0]))
     assert read == ensemble.metadata
-    assert read.run_name == ("Q-mean ensemble of 3: generalise-long-sonar seed 0, "
-                             "generalise-long-sonar seed 1, "
-                             "generalise-long-sonar seed 0 (last_policy.pt)")  # fmt: skip
+    assert read.run_name == (
+        "Q-mean ensemble of 3: generalise-long-sonar seed 0, "
+        "generalise-long-sonar seed 1, "
+        "generalise-long-sonar seed 0 (last_policy.pt)"
+    )
     hashes = "\n".join(load_run(run).config_sha256 for run in MEMBERS)
     assert read.config_sha256 == hashlib.sha256(hashes.encode()).hexdigest()
     assert read.n_beams == 32 and read.sonar_range == 5.0
     assert (read.features, read.sensors, read.actions) == (
-        member.features, member.sensors, member.actions)  # fmt: skip
+        member.features,
+        member.sensors,
+        member.actions,
+    )
     manifest = json.loads((ensemble.out_dir / "export.json").read_text())
     assert [(m["run"], m["policy"]) for m in manifest["members"]] == [
-        (str(f.parent), f.name) for f in POLICY_FILES]  # fmt: skip
+        (str(f.parent), f.name) for f in POLICY_FILES
+    ]
     for entry, policy in zip(manifest["members"], POLICY_FILES, strict=True):
         assert entry["policy_sha256"] == hashlib.sha256(policy.read_bytes()).hexdigest()
     assert manifest["fmus"] == {"2": "Controller.fmu"}
@@ -155,8 +163,10 @@ def test_validate_takes_a_runs_policy_file_as_its_torch_policy(tmp_path, vessel_
     last = validate(run=MEMBERS[2], report=tmp_path / "last", **common).results[0]
     kept = validate(run=MEMBERS[0], **common).results[0]
     assert "last_policy.pt" in (tmp_path / "last" / "report.md").read_text()
-    assert any(not np.array_equal(a.actions, b.actions)
-               for a, b in zip(last.traces, kept.traces, strict=True))  # fmt: skip
+    assert any(
+        not np.array_equal(a.actions, b.actions)
+        for a, b in zip(last.traces, kept.traces, strict=True)
+    )
 
 
 def test_a_single_policy_file_exports_alone_and_says_which(tmp_path):

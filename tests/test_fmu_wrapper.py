@@ -285,8 +285,12 @@ def test_two_instances_keep_their_log_messages_apart(any_fmu, caplog):
 
 
 def dead_pid() -> int:
-    child = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                           capture_output=True, text=True, check=True)  # fmt: skip
+    child = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     return int(child.stdout)
 
 
@@ -398,8 +402,10 @@ def test_an_fmu_instantiable_once_per_process_gets_an_extraction_per_instance(ve
         for item in zin.infolist():
             data = zin.read(item.filename)
             if item.filename == "modelDescription.xml":
-                data = data.replace(b'canBeInstantiatedOnlyOncePerProcess="false"',
-                                    b'canBeInstantiatedOnlyOncePerProcess="true"')  # fmt: skip
+                data = data.replace(
+                    b'canBeInstantiatedOnlyOncePerProcess="false"',
+                    b'canBeInstantiatedOnlyOncePerProcess="true"',
+                )
                 assert b'canBeInstantiatedOnlyOncePerProcess="true"' in data
             zout.writestr(item, data)
     before = own_extraction_dirs()

@@ -27,9 +27,12 @@ from cdrloa.world.scenario import Scenario
 pytestmark = pytest.mark.usefixtures("library_fmu")
 
 GOAL_ENV = dict(
-    scenario="random", obs_mode="relative", reward="goal", terminate_on_goal=True,
+    scenario="random",
+    obs_mode="relative",
+    reward="goal",
+    terminate_on_goal=True,
     terminate_on_collision=True,
-)  # fmt: skip
+)
 
 
 def episode_terms(env, seed, gamma, actions):
@@ -108,8 +111,9 @@ def test_ez_greedy_holds_exploratory_actions():
     # uniform one-step actions change 3 times in 4 (mean run 4/3); ez-greedy holds them
     assert np.mean(plain_runs) < 1.6 < 2.5 < np.mean(runs)
     # segments of one step are uniform one-step exploration again
-    one = DQN.from_env(env, DQNConfig(eps_start=1.0, eps_end=1.0, explore_repeat="zeta",
-                                      repeat_max=1))  # fmt: skip
+    one = DQN.from_env(
+        env, DQNConfig(eps_start=1.0, eps_end=1.0, explore_repeat="zeta", repeat_max=1)
+    )
     ones = [one._act(obs, 1.0) for _ in range(2000)]
     assert np.mean(np.diff(np.flatnonzero(np.diff(ones) != 0))) < 1.6
     env.close()
@@ -136,9 +140,12 @@ def test_the_long_sonar_preset_is_generalise_with_a_longer_finer_sonar():
     assert long.replace(name="generalise", env=base.env) == base
 
     def obstacle_at(distance, bearing):
-        return Scenario("one", start=(0.0, 0.0, 0.0), goal=(20.0, 0.0),
-                        obstacles=((distance * math.cos(bearing),
-                                    distance * math.sin(bearing), 0.8),))  # fmt: skip
+        return Scenario(
+            "one",
+            start=(0.0, 0.0, 0.0),
+            goal=(20.0, 0.0),
+            obstacles=((distance * math.cos(bearing), distance * math.sin(bearing), 0.8),),
+        )
 
     ahead = obstacle_at(5.0, 0.0)  # its surface 4.2 m dead ahead
     assert np.all(sonar_readings(base.env, ahead) == 1.0)
@@ -150,10 +157,13 @@ def test_the_long_sonar_preset_is_generalise_with_a_longer_finer_sonar():
 
 
 SMALL = preset("generalise").replace(
-    episodes=8, eval_every=2, checkpoint_every=4,
-    eval_seeds=[1_000_000_000, 1_000_000_001], selection_seeds=[1_000_000_000, 1_000_000_001],
+    episodes=8,
+    eval_every=2,
+    checkpoint_every=4,
+    eval_seeds=[1_000_000_000, 1_000_000_001],
+    selection_seeds=[1_000_000_000, 1_000_000_001],
     agent={**preset("generalise").agent, "learning_starts": 50, "eps_decay": 200},
-)  # fmt: skip
+)
 
 
 def read(path):
@@ -165,8 +175,9 @@ def test_selection_keeps_the_best_evaluated_policy_and_resumes_to_the_same(tmp_p
     run = train(SMALL, tmp_path / "a", progress=False).run_dir
     evaluations = read(run / "evaluations.csv")
     assert "selection_success_rate" in evaluations[0]
-    scores = [(float(r["selection_success_rate"]), float(r["selection_mean_return"]))
-              for r in evaluations]  # fmt: skip
+    scores = [
+        (float(r["selection_success_rate"]), float(r["selection_mean_return"])) for r in evaluations
+    ]
     best = int(evaluations[scores.index(max(scores))]["episode"])
     summary = json.loads((run / "summary.json").read_text())
     assert summary["selected_episode"] == best
@@ -196,9 +207,13 @@ def test_a_best_policy_newer_than_the_checkpoint_is_not_kept(tmp_path):
 
 
 def test_selection_on_perturbed_starts_of_the_paper_scenario(tmp_path):
-    config = preset("smoke").replace(episodes=4, eval_every=2, checkpoint_every=2,
-                                     selection_seeds=[0, 1, 2],
-                                     selection_start_noise=[0.3, 0.2])  # fmt: skip
+    config = preset("smoke").replace(
+        episodes=4,
+        eval_every=2,
+        checkpoint_every=2,
+        selection_seeds=[0, 1, 2],
+        selection_start_noise=[0.3, 0.2],
+    )
     run = train(config, tmp_path / "p", progress=False).run_dir
     assert len(read(run / "evaluations.csv")) == 2
     assert json.loads((run / "summary.json").read_text())["selected_episode"] in (2, 4)
@@ -270,8 +285,9 @@ def test_a_robust_kept_policy_ends_the_run_at_the_budget(tmp_path, monkeypatch):
     assert len(read(run / "metrics.csv")) == 4
 
 
-VERIFIED = preset("smoke").replace(selection_seeds=[0, 1, 2], selection_start_noise=[0.3, 0.2],
-                                   verification_starts=2)  # fmt: skip
+VERIFIED = preset("smoke").replace(
+    selection_seeds=[0, 1, 2], selection_start_noise=[0.3, 0.2], verification_starts=2
+)
 
 
 class IdlePolicy:
@@ -305,7 +321,7 @@ class IdlePolicy:
             ],
             1.0,
             False,
-        ),  # fmt: skip
+        ),
     ],
 )
 def test_a_policy_is_verified_when_it_could_be_kept(tmp_path, kept, success, verified):
@@ -380,22 +396,35 @@ def test_until_goal_judges_the_mission_up_to_the_goal():
     collided = np.array([0, 0, 0, 0, 0, 1, 0], bool)
     states = np.zeros((n + 1, 6))
     states[:, 0] = np.arange(n + 1)
-    trace = EpisodeTrace(states, np.zeros(n, int), np.zeros((n, 2)), collided, reached,
-                         np.ones(n + 1), np.arange(n + 1.0)[::-1])  # fmt: skip
+    trace = EpisodeTrace(
+        states,
+        np.zeros(n, int),
+        np.zeros((n, 2)),
+        collided,
+        reached,
+        np.ones(n + 1),
+        np.arange(n + 1.0)[::-1],
+    )
     whole = episode_metrics(trace, "s", 0.5)
     mission = episode_metrics(trace, "s", 0.5, until_goal=True)
     assert whole.collision and not whole.success
     assert mission.success and not mission.collision
     assert mission.steps == 2 and mission.path_length == 2.0 and mission.time_to_goal == 1.0
-    never = EpisodeTrace(states, np.zeros(n, int), np.zeros((n, 2)), collided,
-                         np.zeros(n + 1, bool), np.ones(n + 1), np.ones(n + 1))  # fmt: skip
+    never = EpisodeTrace(
+        states,
+        np.zeros(n, int),
+        np.zeros((n, 2)),
+        collided,
+        np.zeros(n + 1, bool),
+        np.ones(n + 1),
+        np.ones(n + 1),
+    )
     assert episode_metrics(never, "s", 0.5, until_goal=True).collision
 
 
 def test_novelty_bonus_counts_cells_and_resumes_with_its_counts(tmp_path):
     agent_cfg = {**preset("smoke").agent, "novelty_bonus": 2.0, "novelty_features": [4, 5]}
-    config = preset("smoke").replace(episodes=4, eval_every=2, checkpoint_every=2,
-                                     agent=agent_cfg)  # fmt: skip
+    config = preset("smoke").replace(episodes=4, eval_every=2, checkpoint_every=2, agent=agent_cfg)
     straight = train(config, tmp_path / "a", progress=False).run_dir
     half = tmp_path / "b"
     train(config.replace(episodes=2), half, progress=False)
@@ -403,8 +432,11 @@ def test_novelty_bonus_counts_cells_and_resumes_with_its_counts(tmp_path):
     assert resumed.novelty is not None and sum(resumed.novelty.counts.values()) == 100
     train(config, half, resume=True, progress=False)
     assert read(half / "metrics.csv") == read(straight / "metrics.csv")
-    plain = train(preset("smoke").replace(episodes=4, eval_every=2, checkpoint_every=2),
-                  tmp_path / "c", progress=False).run_dir  # fmt: skip
+    plain = train(
+        preset("smoke").replace(episodes=4, eval_every=2, checkpoint_every=2),
+        tmp_path / "c",
+        progress=False,
+    ).run_dir
     # the bonus is the learner's only: the logged returns are the env's, the learning differs
     losses = [r["mean_loss"] for r in read(straight / "metrics.csv")]
     assert losses != [r["mean_loss"] for r in read(plain / "metrics.csv")]

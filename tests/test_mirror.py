@@ -53,9 +53,12 @@ def test_a_scenario_reflected_in_its_start_line_is_seen_mirrored_from_the_start(
         base = random_scenario(rng)  # obstacles around the line from the origin to the goal
         heading = math.atan2(base.goal[1], base.goal[0]) + rng.uniform(-0.3, 0.3)
         start = (rng.uniform(-3, 3), rng.uniform(-3, 3), heading)
-        scenario = Scenario(name="moved", start=start, obstacles=tuple(
-            (o.x + start[0], o.y + start[1], o.radius) for o in base.obstacles),
-            goal=(base.goal[0] + start[0], base.goal[1] + start[1]))  # fmt: skip
+        scenario = Scenario(
+            name="moved",
+            start=start,
+            obstacles=tuple((o.x + start[0], o.y + start[1], o.radius) for o in base.obstacles),
+            goal=(base.goal[0] + start[0], base.goal[1] + start[1]),
+        )
         reflected = scenario.mirrored()
         assert reflected.start == scenario.start and reflected.name == "moved-mirrored"
         twice = reflected.mirrored()
@@ -78,8 +81,7 @@ def test_the_mirrored_world_driven_by_the_mirrored_actions_gives_the_mirrored_ob
     """The symmetry the augmentation relies on, on the real FMU: two envs, one in a layout and
     one in its reflection, the second given each action with the rudder swapped, observe
     mirror images of each other and get the same rewards, step for step."""
-    kwargs = dict(scenario="random", obs_mode="relative", reward="goal",
-                  thrust_range=(-10.0, 15.0))  # fmt: skip
+    kwargs = dict(scenario="random", obs_mode="relative", reward="goal", thrust_range=(-10.0, 15.0))
     env, twin = VesselAvoidEnv(**kwargs), VesselAvoidEnv(**kwargs)
     mirror = env.observation_mirror
     rng = np.random.default_rng(4)

@@ -101,9 +101,14 @@ def test_sensors_keep_psi_and_the_bearing_unwrapped():
 
 @pytest.mark.parametrize(
     "psi, wrapped",
-    [(0.3, 0.3), (1.5 * math.pi, -0.5 * math.pi), (-1.5 * math.pi, 0.5 * math.pi),
-     (math.pi, -math.pi), (4.0 * math.pi + 1.0, 1.0)],
-)  # fmt: skip
+    [
+        (0.3, 0.3),
+        (1.5 * math.pi, -0.5 * math.pi),
+        (-1.5 * math.pi, 0.5 * math.pi),
+        (math.pi, -math.pi),
+        (4.0 * math.pi + 1.0, 1.0),
+    ],
+)
 def test_paper_frame_wraps_psi_to_minus_pi_pi(psi, wrapped):
     frame = frame_from_sensors(PAPER, np.array([0, 0, 0, 0, 0, 0, psi]), 0.0, 0.0)
     assert frame[PAPER_FEATURES.index("psi")] == pytest.approx(wrapped, abs=1e-12)
@@ -123,8 +128,7 @@ def test_relative_frame_layout():
     sensors = np.array([7.0, bearing, 0.5, -0.2, 0.1, 2.0, 1.0, 0.0])
     frame = frame_from_sensors(config, sensors, 10.0, 5.0)
     assert config.features == (*RELATIVE_FEATURES, "sonar_0", "sonar_1", "sonar_2")
-    expected = [7.0, math.sin(bearing), math.cos(bearing), 0.5, -0.2, 0.1, 10.0, 5.0,
-                1.0, 0.5, 0.0]  # fmt: skip
+    expected = [7.0, math.sin(bearing), math.cos(bearing), 0.5, -0.2, 0.1, 10.0, 5.0, 1.0, 0.5, 0.0]
     assert frame.tolist() == expected
 
 
@@ -168,15 +172,24 @@ def test_action_table():
     assert ACTIONS == ((1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0))
     assert env_module.ACTIONS is ACTIONS and env_module.PAPER_FEATURES is PAPER_FEATURES
     assert [apply_action(PAPER, a, 10.0) for a in range(4)] == [
-        (15.0, 5.0, False), (15.0, -5.0, False), (5.0, 5.0, False), (5.0, -5.0, False)
-    ]  # fmt: skip
+        (15.0, 5.0, False),
+        (15.0, -5.0, False),
+        (5.0, 5.0, False),
+        (5.0, -5.0, False),
+    ]
 
 
 @pytest.mark.parametrize(
     "action, before, after, saturated",
-    [(0, 25.0, 30.0, False), (0, 28.0, 30.0, True), (1, 30.0, 30.0, True),
-     (2, -5.0, -10.0, False), (3, -8.0, -10.0, True), (2, -10.0, -10.0, True)],
-)  # fmt: skip
+    [
+        (0, 25.0, 30.0, False),
+        (0, 28.0, 30.0, True),
+        (1, 30.0, 30.0, True),
+        (2, -5.0, -10.0, False),
+        (3, -8.0, -10.0, True),
+        (2, -10.0, -10.0, True),
+    ],
+)
 def test_thrust_saturates_at_both_limits(action, before, after, saturated):
     assert apply_action(PAPER, action, before)[::2] == (after, saturated)
 
@@ -288,9 +301,12 @@ def test_pipeline_over_an_own_plant_reproduces_the_env_bit_for_bit(kwargs):
                 assert own.dtype == obs.dtype and np.array_equal(own, obs), (episode, t)
                 np.testing.assert_array_equal(m.sensors, info["sensors"])
                 assert (m.distance_to_goal, m.min_clearance, m.collided, m.reached, m.sigma) == (
-                    info["distance_to_goal"], info["min_clearance"], info["collided"],
-                    info["reached"], info["sonar"],
-                )  # fmt: skip
+                    info["distance_to_goal"],
+                    info["min_clearance"],
+                    info["collided"],
+                    info["reached"],
+                    info["sonar"],
+                )
                 assert (pipeline.tau_u, pipeline.tau_r) == (info["tau_u"], info["tau_r"])
                 tau_u, tau_r, sat = pipeline.act(action)
                 saturated.append(sat)

@@ -24,9 +24,16 @@ from cdrloa.fmi.builder import VESSEL, BuildOptions, default_fmu_path, ensure_fm
 REPO = Path(__file__).resolve().parents[1]
 # what building the wheel reads from the checkout (the package, its metadata, the data folders)
 BUILD_INPUTS = (
-    "pyproject.toml", "setup.py", "MANIFEST.in", "README.md", "LICENSE",
-    "cdrloa", "fmu_build", "export/runtime", "modelica",
-)  # fmt: skip
+    "pyproject.toml",
+    "setup.py",
+    "MANIFEST.in",
+    "README.md",
+    "LICENSE",
+    "cdrloa",
+    "fmu_build",
+    "export/runtime",
+    "modelica",
+)
 IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc", "*.so", "*.o", "_data")
 
 
@@ -74,8 +81,11 @@ def _installed_python(site: Path, tmp_path: Path, code: str) -> subprocess.Compl
 
 
 # checkout folder -> where the wheel has it
-PACKAGED = {"fmu_build": "cdrloa/_data/fmu_build", "export/runtime": "cdrloa/_data/runtime",
-            "modelica": "cdrloa/_data/modelica"}  # fmt: skip
+PACKAGED = {
+    "fmu_build": "cdrloa/_data/fmu_build",
+    "export/runtime": "cdrloa/_data/runtime",
+    "modelica": "cdrloa/_data/modelica",
+}
 
 
 def test_the_wheel_ships_the_c_sources_the_runtime_and_the_modelica_package(wheel):

@@ -44,10 +44,12 @@ def clearance(plan, scenario) -> float:
 def ring(n: int, radius: float, goal=(12.0, 0.0)) -> Scenario:
     """``n`` obstacles evenly on a circle of ``radius`` around the goal."""
     obstacles = tuple(
-        Obstacle(goal[0] + radius * math.cos(2 * math.pi * k / n),
-                 goal[1] + radius * math.sin(2 * math.pi * k / n))
+        Obstacle(
+            goal[0] + radius * math.cos(2 * math.pi * k / n),
+            goal[1] + radius * math.sin(2 * math.pi * k / n),
+        )
         for k in range(n)
-    )  # fmt: skip
+    )
     return Scenario("ring", (0.0, 0.0, 0.0), goal, obstacles)
 
 
@@ -141,9 +143,11 @@ def test_obstacles_overlapping_the_goal_disc():
     """The goal 0.1 m outside collision discs that cover part of its disc: the path still ends
     on the rim, outside every inflated disc."""
     s = Scenario(
-        "hug", (0.0, 0.0, 0.0), (10.0, 0.0),
+        "hug",
+        (0.0, 0.0, 0.0),
+        (10.0, 0.0),
         (Obstacle(8.25, 0.0), Obstacle(8.8, 1.6), Obstacle(8.8, -1.6)),
-    )  # fmt: skip
+    )
     for margin in (0.0, 0.3):
         plan = plan_path(s, margin=margin, max_path_length=math.inf)
         assert plan.solvable
@@ -153,11 +157,15 @@ def test_obstacles_overlapping_the_goal_disc():
 
 @pytest.mark.parametrize(
     ("kwargs", "message"),
-    [({"margin": -0.1}, "margin = -0.1 must be >= 0"), ({"margin": math.nan}, "margin"),
-     ({"margin": math.inf}, "margin"), ({"margin": "0.3"}, "margin = '0.3' must be a number"),
-     ({"max_path_length": 0.0}, "max_path_length = 0.0 must be positive"),
-     ({"max_path_length": True}, "max_path_length = True must be a number")],
-)  # fmt: skip
+    [
+        ({"margin": -0.1}, "margin = -0.1 must be >= 0"),
+        ({"margin": math.nan}, "margin"),
+        ({"margin": math.inf}, "margin"),
+        ({"margin": "0.3"}, "margin = '0.3' must be a number"),
+        ({"max_path_length": 0.0}, "max_path_length = 0.0 must be positive"),
+        ({"max_path_length": True}, "max_path_length = True must be a number"),
+    ],
+)
 def test_bad_arguments_are_named(kwargs, message):
     with pytest.raises(ScenarioError, match=message):
         plan_path(paper_scenario(), **kwargs)

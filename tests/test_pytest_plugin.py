@@ -92,8 +92,9 @@ def test_marker():
 """
 
 
-def test_paper_scenario_passes_and_the_header_names_the_files(configured, pytester, policy,
-                                                              vessel_fmu):  # fmt: skip
+def test_paper_scenario_passes_and_the_header_names_the_files(
+    configured, pytester, policy, vessel_fmu
+):
     pytester.makepyfile(PAPER_TESTS)
     result = configured()
     result.assert_outcomes(passed=3)
@@ -140,9 +141,11 @@ def test_ini_paths_resolve_against_the_rootdir(run, pytester, monkeypatch, polic
     result = run()
     result.assert_outcomes(passed=3)
     result.stdout.fnmatch_lines(
-        [f"cdrloa: policy {pytester.path / 'policies' / 'policy.onnx'} (ini cdrloa_policy); "
-         f"vessel FMU {vessel_fmu} (ini cdrloa_fmu)"]
-    )  # fmt: skip
+        [
+            f"cdrloa: policy {pytester.path / 'policies' / 'policy.onnx'} (ini cdrloa_policy); "
+            f"vessel FMU {vessel_fmu} (ini cdrloa_fmu)"
+        ]
+    )
     result = run(f"--cdrloa-policy={policy}")  # the command line wins
     result.assert_outcomes(passed=3)
     result.stdout.fnmatch_lines([f"cdrloa: policy {policy} (--cdrloa-policy); *(ini cdrloa_fmu)"])
@@ -194,11 +197,14 @@ def test_marker_misuse_is_reported_on_the_test(run, pytester):
     )
     result = run("--strict-markers")
     result.assert_outcomes(errors=3)
-    result.stdout.fnmatch_lines_random([
-        "*@pytest.mark.cdrloa_closed_loop: unknown arguments [[]'scenario'[]]; known: scenarios, *",
-        "*@pytest.mark.cdrloa_closed_loop: min_success=95 must be in [[]0, 1[]]",
-        "*the cdrloa_outcome fixture needs a @pytest.mark.cdrloa_closed_loop(...) on the test*",
-    ])  # fmt: skip
+    result.stdout.fnmatch_lines_random(
+        [
+            "*@pytest.mark.cdrloa_closed_loop: unknown arguments [[]'scenario'[]]; known: "
+            "scenarios, *",
+            "*@pytest.mark.cdrloa_closed_loop: min_success=95 must be in [[]0, 1[]]",
+            "*the cdrloa_outcome fixture needs a @pytest.mark.cdrloa_closed_loop(...) on the test*",
+        ]
+    )
 
 
 def test_a_bad_scenario_spec_names_itself(configured, pytester):
@@ -238,20 +244,27 @@ def test_the_documented_example(configured, pytester):
     shutil.copy(EXAMPLE, pytester.path / EXAMPLE.name)
     result = configured("-rA")
     result.assert_outcomes(passed=2, failed=1)
-    result.stdout.fnmatch_lines_random([
-        "PASSED *::test_paper_scenario_at_every_disturbance_gain",
-        "PASSED *::test_paper_scenario_is_quick_and_keeps_clear",
-        "FAILED *::test_reaches_the_goal_in_95_percent_of_200_random_scenarios_without_collision*",
-        "closed-loop check failed: success rate * (*/200) is below the required 0.95; "
-        "collision rate * (*/200), none allowed",
-    ])  # fmt: skip
+    result.stdout.fnmatch_lines_random(
+        [
+            "PASSED *::test_paper_scenario_at_every_disturbance_gain",
+            "PASSED *::test_paper_scenario_is_quick_and_keeps_clear",
+            "FAILED *::test_reaches_the_goal_in_95_percent_of_200_random_scenarios_"
+            "without_collision*",
+            "closed-loop check failed: success rate * (*/200) is below the required 0.95; "
+            "collision rate * (*/200), none allowed",
+        ]
+    )
 
 
 def test_help_lists_the_options(run):
     run("--help").stdout.fnmatch_lines_random(
-        ["*--cdrloa-policy=PATH*", "*--cdrloa-fmu=PATH*", "*cdrloa_policy (string):*",
-         "*cdrloa_fmu (string):*"]
-    )  # fmt: skip
+        [
+            "*--cdrloa-policy=PATH*",
+            "*--cdrloa-fmu=PATH*",
+            "*cdrloa_policy (string):*",
+            "*cdrloa_fmu (string):*",
+        ]
+    )
 
 
 def test_a_plain_run_is_untouched(pytester, monkeypatch):

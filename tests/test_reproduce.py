@@ -46,8 +46,13 @@ def test_tiny_reproduction(tmp_path):
     assert all(r["learners_per_seed"] == "[3, 3]" for r in rows)
     runs = tmp_path / "runs" / "basic"
     assert sorted(p.name for p in runs.iterdir()) == [
-        "seed0", "seed0-restart1", "seed0-restart2", "seed1", "seed1-restart1", "seed1-restart2"
-    ]  # fmt: skip
+        "seed0",
+        "seed0-restart1",
+        "seed0-restart2",
+        "seed1",
+        "seed1-restart1",
+        "seed1-restart2",
+    ]
     restart = json.loads((runs / "seed1-restart2" / "summary.json").read_text())
     assert restart["seed"] == 1 + 2 * LEARNER_SEED_STRIDE
     assert "episodes trained per seed" in text and "verified on 80 more" in text
@@ -104,14 +109,19 @@ def test_an_unguided_reproduction_explores_without_the_guide(tmp_path):
         assert config.guide == "none" and config.agent["guide_fraction"] == 0.0
         assert config.agent["explore_repeat"] == "zeta" and config.agent["novelty_bonus"] == 10.0
         assert config.start_noise == preset("paper").start_noise and config.env == exp.env
-    for name, disturbed, episodes in (("paper-unguided", False, 300),
-                                      ("paper-disturbed-unguided", True, 1000)):  # fmt: skip
+    for name, disturbed, episodes in (
+        ("paper-unguided", False, 300),
+        ("paper-disturbed-unguided", True, 1000),
+    ):
         config = preset(name)
         assert config.guide == "none" and config.episodes == episodes
         assert bool(config.env.get("disturbance")) is disturbed
         assert config.agent["novelty_features"] == [4, 5]  # the observed x, y
-    exps = [e for e in experiments(calm_episodes=10, unguided=True) if e.reward == "basic"
-            and not e.disturbance]  # fmt: skip
+    exps = [
+        e
+        for e in experiments(calm_episodes=10, unguided=True)
+        if e.reward == "basic" and not e.disturbance
+    ]
     run_all(tmp_path, exps, [0], workers=1)
     report(tmp_path, exps, [0])
     assert "Exploration: unguided" in (tmp_path / "results.md").read_text()

@@ -180,8 +180,11 @@ def test_a_resume_rewrite_that_dies_midway_leaves_the_history_intact(tmp_path):
     args = ["train", "--config", str(tmp_path / "b.toml"), "--out", str(run), "--resume"]
     limited = subprocess.run(
         [sys.executable, "-c", code, *args, "--quiet"],
-        cwd=REPO, capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert limited.returncode == 1 and "File too large" in limited.stderr, limited.stderr
     assert (run / "metrics.csv").read_bytes() == metrics
     assert not [p.name for p in run.iterdir() if p.name.endswith(".tmp")]

@@ -26,10 +26,17 @@ def test_sb3_checks_and_trains_on_our_env_and_sees_its_episode_structure():
     check_env(env.unwrapped, warn=True)
     steps = env.unwrapped.max_steps  # T_c
     model = DQN(
-        "MlpPolicy", env, learning_starts=steps, buffer_size=1_000, batch_size=32,
-        train_freq=4, target_update_interval=50, seed=0, verbose=0,
+        "MlpPolicy",
+        env,
+        learning_starts=steps,
+        buffer_size=1_000,
+        batch_size=32,
+        train_freq=4,
+        target_update_interval=50,
+        seed=0,
+        verbose=0,
         policy_kwargs={"net_arch": [32]},
-    )  # fmt: skip
+    )
     model.learn(total_timesteps=EPISODES * steps)
     assert model._n_updates > 0  # SB3 really trained on it
 

@@ -542,7 +542,7 @@ def scenario_json(start_x: str = "0", goal_x: str = "9") -> str:
             "big.toml",
             f"start = {{ x = {'9' * 400}, y = 0 }}\ngoal = {{ x = 9, y = 9 }}\n",
             "start.x = 9999",
-        ),  # fmt: skip
+        ),
         ("bigger.toml", f"start = {{ x = {'9' * 5000}, y = 0 }}\n", "integer"),
         ("far.json", scenario_json(start_x="2e6"), "start.x = 2000000.0 is outside"),
         ("farther.json", scenario_json(goal_x="1e300"), "goal.x = 1e+300 is outside"),
@@ -631,10 +631,12 @@ def test_certified_gives_up_naming_the_rejections():
 
 @pytest.mark.parametrize(
     ("kwargs", "message"),
-    [({"margin": -1.0}, "margin = -1.0 must be >= 0"),
-     ({"max_path_length": -2.0}, "max_path_length = -2.0 must be positive"),
-     ({"max_draws": 0}, "max_draws = 0 must be a positive integer")],
-)  # fmt: skip
+    [
+        ({"margin": -1.0}, "margin = -1.0 must be >= 0"),
+        ({"max_path_length": -2.0}, "max_path_length = -2.0 must be positive"),
+        ({"max_draws": 0}, "max_draws = 0 must be a positive integer"),
+    ],
+)
 def test_certified_rejects_bad_arguments_before_drawing(kwargs, message):
 
     rng = np.random.default_rng(0)
@@ -669,9 +671,12 @@ def test_certification_stats_count_starts_inside_the_margin():
     """With start_clearance below the margin some layouts put an obstacle within the margin of
     the start: valid scenarios, refused by the certificate."""
     stats = certification_stats(
-        np.random.default_rng(1), 40, along=(0.0, 0.3), start_clearance=0.1,
+        np.random.default_rng(1),
+        40,
+        along=(0.0, 0.3),
+        start_clearance=0.1,
         max_path_length=math.inf,
-    )  # fmt: skip
+    )
     assert 0 < stats.start_blocked == stats.rejected < 40 and stats.too_long == 0
 
 
@@ -697,11 +702,15 @@ def test_certified_scenario_sets():
 
 @pytest.mark.parametrize(
     ("spec", "message"),
-    [("certified:x", "expected certified:N or certified:N:SEED"),
-     ("certified:1:2:3", "expected certified:N"), ("certified:0", "N must be in 1..1e6"),
-     ("certified:5:-1", "SEED >= 0"), ("random:x", "expected random:N or random:N:SEED"),
-     ("certify:5", "'certified:N[:SEED]'")],
-)  # fmt: skip
+    [
+        ("certified:x", "expected certified:N or certified:N:SEED"),
+        ("certified:1:2:3", "expected certified:N"),
+        ("certified:0", "N must be in 1..1e6"),
+        ("certified:5:-1", "SEED >= 0"),
+        ("random:x", "expected random:N or random:N:SEED"),
+        ("certify:5", "'certified:N[:SEED]'"),
+    ],
+)
 def test_bad_certified_specs_are_named(spec, message):
 
     with pytest.raises(ScenarioError, match=re.escape(message)):

@@ -92,8 +92,13 @@ BITWISE = _blas_rounds_like_the_fmu()
 
 
 def _expected(config: ObservationConfig, scenario: Scenario, pose) -> np.ndarray:
-    m = measure(config, (*pose, 0.0, 0.0, 0.0), scenario.obstacle_array(), scenario.goal,
-                scenario.goal_tolerance)  # fmt: skip
+    m = measure(
+        config,
+        (*pose, 0.0, 0.0, 0.0),
+        scenario.obstacle_array(),
+        scenario.goal,
+        scenario.goal_tolerance,
+    )
     return outputs_of(config, m)
 
 
@@ -146,8 +151,10 @@ def _poses(scenario: Scenario, rng: np.random.Generator, n: int) -> np.ndarray:
         else:
             centre, reach = goal / 2.0, rng.uniform(0.0, 0.75 * np.hypot(*goal) + 4.0)
         angle = rng.uniform(-math.pi, math.pi)
-        poses[i] = (*(centre + reach * np.array((math.cos(angle), math.sin(angle)))),
-                    rng.uniform(-4.0 * math.pi, 4.0 * math.pi))  # fmt: skip
+        poses[i] = (
+            *(centre + reach * np.array((math.cos(angle), math.sin(angle)))),
+            rng.uniform(-4.0 * math.pi, 4.0 * math.pi),
+        )
     return poses
 
 
@@ -283,9 +290,11 @@ def test_zero_one_and_max_obstacles(case, n):
     rng = np.random.default_rng(n)
     centres = rng.uniform(-6.0, 6.0, (n, 2))
     scenario = Scenario(
-        name=f"{n} obstacles", start=(20.0, 20.0, 0.0), goal=(-20.0, 20.0),
+        name=f"{n} obstacles",
+        start=(20.0, 20.0, 0.0),
+        goal=(-20.0, 20.0),
         obstacles=tuple((x, y, float(rng.uniform(0.3, 1.5))) for x, y in centres),
-    )  # fmt: skip
+    )
     with _sensors(path, scenario) as fmu:
         for pose in rng.uniform(-8.0, 8.0, (300, 3)):
             got = _read(fmu, pose)
@@ -301,8 +310,11 @@ def test_zero_one_and_max_obstacles(case, n):
 def test_only_the_first_n_obstacles_count(sensors_fmus):
     config, path = CONFIGS["relative"], sensors_fmus["relative", 2]
     scenario = paper_scenario()
-    params = sensor_parameters(scenario, MAX) | {"obstacle_3_x": 0.5, "obstacle_3_y": 0.0,
-                                                 "obstacle_3_r": 0.0}  # fmt: skip
+    params = sensor_parameters(scenario, MAX) | {
+        "obstacle_3_x": 0.5,
+        "obstacle_3_y": 0.0,
+        "obstacle_3_r": 0.0,
+    }
     with FMU(path, parameters=params) as fmu:
         fmu.reset()  # the zero radius of slot 3 is fine: only slots 0..2 count
         assert (
@@ -380,8 +392,9 @@ def test_vessel_and_sensors_fmus_close_the_loop_like_measure(sensors_fmus, vesse
             pose_port.values[:] = state[:3]
             sensors.set(pose_port)
             got = sensors.get(out_port)
-            m = measure(config, state, scenario.obstacle_array(), scenario.goal,
-                        scenario.goal_tolerance)  # fmt: skip
+            m = measure(
+                config, state, scenario.obstacle_array(), scenario.goal, scenario.goal_tolerance
+            )
             assert _mismatch(config, got, outputs_of(config, m)) == 0
             hits += np.count_nonzero(m.sensors[5:] < config.sonar_range)
             sensors.do_step(0.5)
@@ -391,9 +404,11 @@ def test_vessel_and_sensors_fmus_close_the_loop_like_measure(sensors_fmus, vesse
 
 def test_fmpy_simulation_carries_an_infinite_clearance(sensors_fmus):
     result = simulate_fmu(
-        str(sensors_fmus["paper", 3]), stop_time=1.0, output_interval=0.5,
+        str(sensors_fmus["paper", 3]),
+        stop_time=1.0,
+        output_interval=0.5,
         start_values={"n_obstacles": 0.0, "x": 1.0, "y": 2.0},
-    )  # fmt: skip
+    )
     assert np.all(np.isinf(result["min_clearance"])) and np.all(result["sigma"] == 0.0)
     assert np.all(result["distance_to_goal"] == math.hypot(9.0, 6.0))
 
@@ -405,21 +420,27 @@ def test_fmpy_simulation_carries_an_infinite_clearance(sensors_fmus):
 @pytest.mark.parametrize(
     ("values", "error", "message"),
     [
-        ({"n_obstacles": 2.5}, FMUError,
-         "ExitInitializationMode: invalid parameters: n_obstacles = 2.5 must be an integer in"
-         " [0, 16]"),
+        (
+            {"n_obstacles": 2.5},
+            FMUError,
+            "ExitInitializationMode: invalid parameters: n_obstacles = 2.5 must be an integer in"
+            " [0, 16]",
+        ),
         ({"n_obstacles": MAX + 1.0}, FMUInputError, "n_obstacles = 17 is out of range [0, 16]"),
         ({"n_obstacles": -1.0}, FMUInputError, "n_obstacles = -1 is out of range [0, 16]"),
         ({"obstacle_2_r": -0.5}, FMUInputError, "obstacle_2_r = -0.5 is out of range [0, 1e+06]"),
-        ({"obstacle_2_r": 0.0}, FMUError,
-         "invalid parameters: obstacle_2_r = 0 must be positive (slot 2 of n_obstacles = 3)"),
+        (
+            {"obstacle_2_r": 0.0},
+            FMUError,
+            "invalid parameters: obstacle_2_r = 0 must be positive (slot 2 of n_obstacles = 3)",
+        ),
         ({"goal_tolerance": 0.0}, FMUError, "goal_tolerance = 0 must be positive"),
         ({"x": math.nan}, FMUInputError, "x = nan is not a finite number"),
         ({"psi": math.inf}, FMUInputError, "psi = inf is not a finite number"),
         ({"y": 2e6}, FMUInputError, "y = 2e+06 is out of range [-1e+06, 1e+06]"),
         ({"min_clearance": 1.0}, FMUError, "min_clearance (value reference 6) is calculated"),
     ],
-)  # fmt: skip
+)
 def test_bad_values_are_errors_and_the_instance_stays_usable(
     sensors_fmus, version, values, error, message
 ):

@@ -22,8 +22,15 @@ from cdrloa.training.config import ConfigError
 
 def test_grid_is_every_combination_times_the_seeds(tmp_path):
     rewards = ["basic", "comprehensive"]
-    sweep = parse_sweep({"base": "smoke", "seeds": 3, "episodes": 4,
-                         "agent": {"lr": [1e-3, 5e-4]}, "env": {"reward": rewards}})  # fmt: skip
+    sweep = parse_sweep(
+        {
+            "base": "smoke",
+            "seeds": 3,
+            "episodes": 4,
+            "agent": {"lr": [1e-3, 5e-4]},
+            "env": {"reward": rewards},
+        }
+    )
     assert sweep.swept == ["agent.lr", "env.reward"] and len(sweep.configurations) == 4
     trials = sweep.make_trials(tmp_path)
     assert [t.id for t in trials[:4]] == ["c000-s0", "c000-s1", "c000-s2", "c001-s0"]
@@ -34,9 +41,17 @@ def test_grid_is_every_combination_times_the_seeds(tmp_path):
 
 
 def test_random_search_draws_distinct_reproducible_configurations():
-    data = {"search": "random", "samples": 5, "seed": 3, "base": "smoke",
-            "agent": {"lr": {"loguniform": [1e-4, 1e-2]}, "n_step": {"randint": [1, 3]},
-                      "gamma": [0.9, 0.95]}}  # fmt: skip
+    data = {
+        "search": "random",
+        "samples": 5,
+        "seed": 3,
+        "base": "smoke",
+        "agent": {
+            "lr": {"loguniform": [1e-4, 1e-2]},
+            "n_step": {"randint": [1, 3]},
+            "gamma": [0.9, 0.95],
+        },
+    }
     a, b = parse_sweep(data), parse_sweep(data)
     assert a.configurations == b.configurations and len(a.configurations) == 5
     assert len({json.dumps(c, sort_keys=True) for c in a.configurations}) == 5
@@ -74,9 +89,11 @@ def test_a_list_setting_is_swept_with_a_list_of_lists():
 @pytest.mark.slow
 def test_failed_trials_are_reported_not_fatal_and_finished_ones_reused(tmp_path, capsys):
     spec = tmp_path / "val.toml"
-    spec.write_text('base = "smoke"\nseeds = 1\nepisodes = 2\n'
-                    'env.reward = ["basic", "nonsense", "comprehensive"]\n'
-                    '[validation]\nscenarios = "random:4:1"\n')  # fmt: skip
+    spec.write_text(
+        'base = "smoke"\nseeds = 1\nepisodes = 2\n'
+        'env.reward = ["basic", "nonsense", "comprehensive"]\n'
+        '[validation]\nscenarios = "random:4:1"\n'
+    )
     out = tmp_path / "out"
     args = ["sweep", str(spec), "--out", str(out), "--workers", "2", "--quiet"]
     assert cli_main(args) == 1  # after the others finished
@@ -84,7 +101,10 @@ def test_failed_trials_are_reported_not_fatal_and_finished_ones_reused(tmp_path,
     assert "trial c001-s0 failed: ConfigError: [env] settings: reward = 'nonsense'" in err
     rows = list(csv.DictReader((out / "trials.csv").open()))
     assert [(r["trial"], r["status"]) for r in rows] == [
-        ("c000-s0", "ok"), ("c001-s0", "failed"), ("c002-s0", "ok")]  # fmt: skip
+        ("c000-s0", "ok"),
+        ("c001-s0", "failed"),
+        ("c002-s0", "ok"),
+    ]
     assert all(r["validation_success"] != "" for r in rows if r["status"] == "ok")
     ranked = list(csv.DictReader((out / "summary.csv").open()))
     assert ranked[-1]["configuration"] == "c001" and ranked[-1]["failed"] == "1"
@@ -170,8 +190,9 @@ def test_a_worker_killed_mid_sweep_resumes_its_trial_on_the_local_pool(local_kil
 
 
 @pytest.mark.slow
-def test_a_worker_killed_mid_sweep_resumes_its_trial_on_ray_tune(ray_started, local_killed,
-                                                                 tmp_path):  # fmt: skip
+def test_a_worker_killed_mid_sweep_resumes_its_trial_on_ray_tune(
+    ray_started, local_killed, tmp_path
+):
     out, _ = _killed_sweep(tmp_path, "ray")
     assert list((out / "tune").glob("grid-*/c000-s0"))  # the Tune experiment in the out dir
     local_out, _ = local_killed

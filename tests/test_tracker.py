@@ -115,13 +115,15 @@ def test_the_tuning_stream_is_disjoint_from_the_held_out_one():
 
 @pytest.mark.parametrize(
     ("kwargs", "message"),
-    [({"lookahead": -1.0}, "lookahead = -1.0 must be >= 0"),
-     ({"yaw_damping": float("nan")}, "yaw_damping = nan must be finite"),
-     ({"margins": ()}, "must hold at least one margin"),
-     ({"margins": (0.5, -0.1)}, "margins = -0.1 must be >= 0"),
-     ({"margins": 0.5}, "margins = 0.5 must be a sequence"),
-     ({"cruise_thrust": "20"}, "cruise_thrust = '20' must be a number")],
-)  # fmt: skip
+    [
+        ({"lookahead": -1.0}, "lookahead = -1.0 must be >= 0"),
+        ({"yaw_damping": float("nan")}, "yaw_damping = nan must be finite"),
+        ({"margins": ()}, "must hold at least one margin"),
+        ({"margins": (0.5, -0.1)}, "margins = -0.1 must be >= 0"),
+        ({"margins": 0.5}, "margins = 0.5 must be a sequence"),
+        ({"cruise_thrust": "20"}, "cruise_thrust = '20' must be a number"),
+    ],
+)
 def test_bad_settings_are_named(kwargs, message):
     env = gym.make(cdrloa.ENV_ID)
     with pytest.raises(ValueError, match=message):

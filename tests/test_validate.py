@@ -51,9 +51,13 @@ def onnx_files(tmp_path_factory) -> dict[str, Path]:
 
 def _env_episode(mode, vessel_fmu, policy, scenario, gain):
     env = gym.make(
-        "cdrloa/VesselAvoid-v0", scenario=scenario, obs_mode=mode, disturbance=gain,
-        reward="basic", fmu_path=str(vessel_fmu),
-    )  # fmt: skip
+        "cdrloa/VesselAvoid-v0",
+        scenario=scenario,
+        obs_mode=mode,
+        disturbance=gain,
+        reward="basic",
+        fmu_path=str(vessel_fmu),
+    )
     result = run_episode(env, policy, seed=0, keep_arrays=True)
     env.close()
     return result
@@ -99,8 +103,10 @@ def test_batched_and_one_at_a_time_give_identical_traces(onnx_files, vessel_fmu)
 def test_torch_run_and_onnx_policy_fly_the_same_episodes(onnx_files, vessel_fmu):
     scenarios = random_set(8, seed=11)
     traces = {}
-    for name, loaded in (("onnx", onnx_policy(onnx_files["relative"])),
-                         ("torch", torch_policy(RUNS["relative"]))):  # fmt: skip
+    for name, loaded in (
+        ("onnx", onnx_policy(onnx_files["relative"])),
+        ("torch", torch_policy(RUNS["relative"])),
+    ):
         with PolicyLoop(loaded.act, loaded.metadata, vessel_fmu) as loop:
             traces[name] = loop.run(scenarios, Conditions())
     for a, b in zip(traces["onnx"], traces["torch"], strict=True):
@@ -173,10 +179,15 @@ def test_mirrored_sets_are_the_reflections_of_the_sets_drawn_or_read(tmp_path):
 
 @pytest.mark.parametrize(
     ("spec", "message"),
-    [("random:x", "expected random:N"), ("random:0", "N must be in"), ("nope", "is not 'paper'"),
-     ("missing.toml", "no such scenario file"), ("mirrored:nope", "optionally after 'mirrored:'"),
-     ("mirrored:mirrored:paper", "mirrored twice is the set itself")],
-)  # fmt: skip
+    [
+        ("random:x", "expected random:N"),
+        ("random:0", "N must be in"),
+        ("nope", "is not 'paper'"),
+        ("missing.toml", "no such scenario file"),
+        ("mirrored:nope", "optionally after 'mirrored:'"),
+        ("mirrored:mirrored:paper", "mirrored twice is the set itself"),
+    ],
+)
 def test_bad_scenario_specs_are_named(spec, message):
     with pytest.raises(ScenarioError, match=message):
         parse_scenarios(spec)
@@ -203,19 +214,27 @@ def test_thresholds_and_disturbance_options_are_checked():
 def test_families_plan_puts_nominal_first():
     runs = plan([paper_scenario()], Conditions(), ("disturbance", "delay"))
     assert [(f, label) for f, label, _, _ in runs] == [
-        ("nominal", "nominal"), ("disturbance", "gain 0"), ("disturbance", "gain 0.5"),
-        ("disturbance", "gain 1"), ("disturbance", "gain 2"), ("delay", "1-sample delay"),
-    ]  # fmt: skip
+        ("nominal", "nominal"),
+        ("disturbance", "gain 0"),
+        ("disturbance", "gain 0.5"),
+        ("disturbance", "gain 1"),
+        ("disturbance", "gain 2"),
+        ("delay", "1-sample delay"),
+    ]
     with pytest.raises(ValueError, match="unknown families \\['wind'\\]"):
         plan([paper_scenario()], Conditions(), ("wind",))
 
 
 def test_report_files(onnx_files, vessel_fmu, tmp_path):
     validate(
-        policy=onnx_files["relative"], fmu=vessel_fmu, scenarios="random:12:1",
-        families=("paper", "noise"), report=tmp_path / "rep", figures=False,
+        policy=onnx_files["relative"],
+        fmu=vessel_fmu,
+        scenarios="random:12:1",
+        families=("paper", "noise"),
+        report=tmp_path / "rep",
+        figures=False,
         thresholds=Thresholds(min_success=0.0),
-    )  # fmt: skip
+    )
     summary = json.loads((tmp_path / "rep" / "summary.json").read_text())
     assert summary["verdict"] == "pass" and summary["coupling"] == "gauss-seidel"
     assert [r["label"] for r in summary["runs"]] == ["nominal", "paper scenario", "sensor noise ×1"]
@@ -229,13 +248,31 @@ def test_report_files(onnx_files, vessel_fmu, tmp_path):
 
 
 def test_cli_exit_codes(onnx_files, vessel_fmu, tmp_path, capsys):
-    base = ["validate", "--policy", str(onnx_files["paper"]), "--fmu", str(vessel_fmu),
-            "--scenarios", "paper", "--quiet"]  # fmt: skip
+    base = [
+        "validate",
+        "--policy",
+        str(onnx_files["paper"]),
+        "--fmu",
+        str(vessel_fmu),
+        "--scenarios",
+        "paper",
+        "--quiet",
+    ]
     assert cli_main([*base, "--min-success", "0.5"]) == 0
     assert "verdict: pass" in capsys.readouterr().out
     assert cli_main([*base, "--families", "delay", "--max-collision", "0.0"]) == 0  # nominal only
-    assert cli_main([*base, "--disturbance", "on", "--min-success", "1.0", "--report",
-                     str(tmp_path / "r"), "--no-figures"]) in (0, 1)  # fmt: skip
+    assert cli_main(
+        [
+            *base,
+            "--disturbance",
+            "on",
+            "--min-success",
+            "1.0",
+            "--report",
+            str(tmp_path / "r"),
+            "--no-figures",
+        ]
+    ) in (0, 1)
     assert cli_main([*base, "--min-success", "1.5"]) == 2
     assert "must be in [0, 1]" in capsys.readouterr().err
     missing = ["validate", "--policy", str(tmp_path / "none.onnx"), "--scenarios", "paper"]
@@ -245,8 +282,18 @@ def test_cli_exit_codes(onnx_files, vessel_fmu, tmp_path, capsys):
 
 
 def test_cli_fails_when_thresholds_fail(onnx_files, vessel_fmu, capsys):
-    args = ["validate", "--policy", str(onnx_files["paper"]), "--fmu", str(vessel_fmu),
-            "--scenarios", "random:20:3", "--quiet", "--min-success", "0.99"]  # fmt: skip
+    args = [
+        "validate",
+        "--policy",
+        str(onnx_files["paper"]),
+        "--fmu",
+        str(vessel_fmu),
+        "--scenarios",
+        "random:20:3",
+        "--quiet",
+        "--min-success",
+        "0.99",
+    ]
     assert cli_main(args) == 1  # the paper-mode policy does not generalise
     assert "verdict: FAIL: success" in capsys.readouterr().out
 
@@ -257,8 +304,16 @@ def test_policy_whose_actuators_do_not_fit_the_plant_is_refused(onnx_files, vess
         if prop.key == "cdrloa.thrust_range":
             prop.value = "[-10.0, 3000.0]"
     onnx.save(model, tmp_path / "wide.onnx")
-    args = ["validate", "--policy", str(tmp_path / "wide.onnx"), "--fmu", str(vessel_fmu),
-            "--scenarios", "paper", "--quiet"]  # fmt: skip
+    args = [
+        "validate",
+        "--policy",
+        str(tmp_path / "wide.onnx"),
+        "--fmu",
+        str(vessel_fmu),
+        "--scenarios",
+        "paper",
+        "--quiet",
+    ]
     assert cli_main(args) == 2
 
 
@@ -272,9 +327,13 @@ def test_lane_batch_is_measure_and_pipeline_bit_for_bit(obs_mode):
     lanes = LaneBatch(config, scenarios)
     pipelines = [ObservationPipeline(config) for _ in scenarios]
     for _ in range(30):
-        states = np.column_stack([rng.uniform(-2, 14, (len(scenarios), 2)),
-                                  rng.uniform(-40, 40, len(scenarios)),
-                                  rng.normal(0, 1, (len(scenarios), 3))])  # fmt: skip
+        states = np.column_stack(
+            [
+                rng.uniform(-2, 14, (len(scenarios), 2)),
+                rng.uniform(-40, 40, len(scenarios)),
+                rng.normal(0, 1, (len(scenarios), 3)),
+            ]
+        )
         sensors, outcome = lanes.measure(states)
         stacks = lanes.observe(sensors)
         actions = rng.integers(4, size=len(scenarios))

@@ -52,8 +52,9 @@ def steer(waypoints=(), thrust: float = 20.0):
         while route and np.hypot(route[0][0] - x, route[0][1] - y) < 1.5:
             route.pop(0)
         tx, ty = route[0] if route else goal
-        bearing = np.arctan2(np.sin(np.arctan2(ty - y, tx - x) - psi),
-                             np.cos(np.arctan2(ty - y, tx - x) - psi))  # fmt: skip
+        bearing = np.arctan2(
+            np.sin(np.arctan2(ty - y, tx - x) - psi), np.cos(np.arctan2(ty - y, tx - x) - psi)
+        )
         port = bearing > 0
         up = tau_u < thrust
         return {(True, True): 0, (True, False): 1, (False, True): 2, (False, False): 3}[(up, port)]
@@ -67,8 +68,9 @@ def closed_loop(plant: Plant, scenario: Scenario, helm, gain: float = 0.0) -> Ep
     disturbance gain (explicit: the FMU's own default is 1)."""
     obstacles = scenario.obstacle_array()
     x, y, psi = scenario.start
-    state = plant.reset(initial_state={"x": x, "y": y, "psi": psi},
-                        parameters={"disturbance_gain": gain})  # fmt: skip
+    state = plant.reset(
+        initial_state={"x": x, "y": y, "psi": psi}, parameters={"disturbance_gain": gain}
+    )
     states, actions, taus, outcomes = [np.array(state)], [], [], []
 
     def observe(s):
@@ -86,9 +88,15 @@ def closed_loop(plant: Plant, scenario: Scenario, helm, gain: float = 0.0) -> Ep
         states.append(np.array(state))
         observe(state)
     out = np.array(outcomes, dtype=float)
-    return EpisodeTrace(states=np.array(states), actions=np.array(actions, dtype=np.int64),
-                        taus=np.array(taus), collided=out[:, 0] > 0, reached=out[:, 1] > 0,
-                        min_clearance=out[:, 2], distance_to_goal=out[:, 3])  # fmt: skip
+    return EpisodeTrace(
+        states=np.array(states),
+        actions=np.array(actions, dtype=np.int64),
+        taus=np.array(taus),
+        collided=out[:, 0] > 0,
+        reached=out[:, 1] > 0,
+        min_clearance=out[:, 2],
+        distance_to_goal=out[:, 3],
+    )
 
 
 def run_result(family: str, label: str, pairs, conditions: Conditions | None = None) -> RunResult:
@@ -100,8 +108,9 @@ def run_result(family: str, label: str, pairs, conditions: Conditions | None = N
 
 
 # a straight run at x = 6 hits this; the open water one has no obstacles (clearance +inf)
-BLOCKED = Scenario("blocked", start=(0.0, 0.0, 0.0), goal=(14.0, 0.0),
-                   obstacles=(Obstacle(6.0, 0.3),))  # fmt: skip
+BLOCKED = Scenario(
+    "blocked", start=(0.0, 0.0, 0.0), goal=(14.0, 0.0), obstacles=(Obstacle(6.0, 0.3),)
+)
 OPEN_WATER = Scenario("open water", start=(0.0, 0.0, 0.0), goal=(9.0, 0.0))
 
 
@@ -180,8 +189,19 @@ def test_trajectory_grid_puts_failures_first(results):
 
 def test_ordering_on_constructed_metrics():
     def ep(name, *, success=False, collision=False, clearance=1.0, final=5.0):
-        return EpisodeMetrics(name, success, collision, not (success or collision), np.nan,
-                              10.0, clearance, final, 0.0, 0.0, 50)  # fmt: skip
+        return EpisodeMetrics(
+            name,
+            success,
+            collision,
+            not (success or collision),
+            np.nan,
+            10.0,
+            clearance,
+            final,
+            0.0,
+            0.0,
+            50,
+        )
 
     episodes = [
         ep("ok far", success=True, clearance=2.0),
@@ -193,8 +213,15 @@ def test_ordering_on_constructed_metrics():
         ep("ok open", success=True, clearance=np.inf),
     ]
     names = [episodes[i].scenario for i in trajectory_order(episodes)]
-    assert names == ["hit deep", "hit", "timeout far", "timeout near", "ok close", "ok far",
-                     "ok open"]  # fmt: skip
+    assert names == [
+        "hit deep",
+        "hit",
+        "timeout far",
+        "timeout near",
+        "ok close",
+        "ok far",
+        "ok open",
+    ]
     worst = [episodes[i].scenario for i in worst_episodes(episodes, 3)]
     assert worst == ["hit deep", "hit", "ok close"]
     assert worst_episodes(episodes, 0) == []
@@ -228,8 +255,9 @@ def test_empty_inputs_draw_nothing(results, tmp_path):
 def test_limits_and_parameters(results, tmp_path):
     written = write_figures(tmp_path, results[:1], max_trajectories=0, worst=0)
     assert list(written) == ["Success and collision by family", "Minimum clearance"]
-    written = write_figures(tmp_path, results[:1], max_trajectories=1, worst=1,
-                            control_interval=0.1)  # fmt: skip
+    written = write_figures(
+        tmp_path, results[:1], max_trajectories=1, worst=1, control_interval=0.1
+    )
     assert list(written) == list(FIGURES)
     with pytest.raises(ValueError, match="control_interval"):
         write_figures(tmp_path, results, control_interval=0.0)
@@ -248,6 +276,10 @@ def test_a_thousand_episodes_draw_in_seconds(results, tmp_path):
 
 def _subset(run: RunResult, indices: list[int]) -> RunResult:
     episodes = [run.episodes[i] for i in indices]
-    return replace(run, scenarios=[run.scenarios[i] for i in indices],
-                   traces=[run.traces[i] for i in indices], episodes=episodes,
-                   summary=aggregate(episodes))  # fmt: skip
+    return replace(
+        run,
+        scenarios=[run.scenarios[i] for i in indices],
+        traces=[run.traces[i] for i in indices],
+        episodes=episodes,
+        summary=aggregate(episodes),
+    )

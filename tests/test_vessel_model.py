@@ -28,9 +28,13 @@ def _episodes(plant: Plant, rng: np.random.Generator, n: int):
     """``n`` episodes from varied states under varied thrusts: (state, tau_u, tau_r, next)."""
     for _ in range(n):
         start = {
-            "x": rng.uniform(-5, 5), "y": rng.uniform(-5, 5), "psi": rng.uniform(-3, 3),
-            "u": rng.uniform(-0.5, 1.5), "v": rng.uniform(-0.3, 0.3), "r": rng.uniform(-0.5, 0.5),
-        }  # fmt: skip
+            "x": rng.uniform(-5, 5),
+            "y": rng.uniform(-5, 5),
+            "psi": rng.uniform(-3, 3),
+            "u": rng.uniform(-0.5, 1.5),
+            "v": rng.uniform(-0.3, 0.3),
+            "r": rng.uniform(-0.5, 0.5),
+        }
         state = plant.reset(start).copy()
         tau_u, steps = 0.0, []
         for _ in range(STEPS):
@@ -45,8 +49,9 @@ def _episodes(plant: Plant, rng: np.random.Generator, n: int):
 @pytest.mark.parametrize("parameters", [{}, SET_A], ids=["set-B", "set-A"])
 def test_the_model_steps_as_the_fmu_does(vessel_fmu, parameters):
     rng = np.random.default_rng(0)
-    with Plant(vessel_fmu, step_size=INTERVAL,
-               parameters={"disturbance_gain": 0.0, **parameters}) as plant:  # fmt: skip
+    with Plant(
+        vessel_fmu, step_size=INTERVAL, parameters={"disturbance_gain": 0.0, **parameters}
+    ) as plant:
         model = VesselModel.from_plant(plant)
         assert model.p["X_u"] == float(plant.parameters.get("X_u", plant.variables["X_u"].start))
         worst = {"interval": 0.0, "episode": 0.0, "coarse": 0.0}
@@ -72,8 +77,9 @@ def test_with_the_eq11_disturbance_too(vessel_fmu):
         for steps in _episodes(plant, rng, 3):
             alone, t = tuple(steps[0][0]), 0.0
             for _, tau_u, tau_r, after in steps:
-                alone = model.advance(alone, tau_u, tau_r, INTERVAL, disturbance=eq11_disturbance,
-                                      t=t)  # fmt: skip
+                alone = model.advance(
+                    alone, tau_u, tau_r, INTERVAL, disturbance=eq11_disturbance, t=t
+                )
                 t += INTERVAL
                 assert np.max(np.abs(np.array(alone) - after)) <= 1e-9
 

@@ -165,11 +165,12 @@ class DQN:
         self.optimizer = FlatAdam(self._online.flat, lr=cfg.lr)
         replay = dict(n_step=cfg.n_step, gamma=cfg.gamma, seed=cfg.seed)
         self.replay = (
-            PrioritizedReplayBuffer(cfg.buffer_size, self.obs_shape, alpha=cfg.priority_alpha,
-                                    **replay)
+            PrioritizedReplayBuffer(
+                cfg.buffer_size, self.obs_shape, alpha=cfg.priority_alpha, **replay
+            )
             if cfg.prioritized_replay
             else ReplayBuffer(cfg.buffer_size, self.obs_shape, **replay)
-        )  # fmt: skip
+        )
         # Separate streams: exploration must not shift when predict() is used for evaluation.
         self.rng = np.random.default_rng([cfg.seed, 1])
         self.predict_rng = np.random.default_rng([cfg.seed, 2])

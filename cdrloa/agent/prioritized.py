@@ -76,8 +76,9 @@ class PrioritizedReplayBuffer(ReplayBuffer):
     draw in each of ``batch_size`` equal slices of the total) and returns their loss weights;
     ``update_priorities`` takes the batch's new TD errors."""
 
-    def __init__(self, capacity: int, obs_shape: tuple[int, ...], *, alpha: float = 0.6,
-                 **kwargs) -> None:  # fmt: skip
+    def __init__(
+        self, capacity: int, obs_shape: tuple[int, ...], *, alpha: float = 0.6, **kwargs
+    ) -> None:
         super().__init__(capacity, obs_shape, **kwargs)
         if not (np.isfinite(alpha) and alpha >= 0):
             raise ValueError(f"alpha must be a finite number >= 0, got {alpha}")
@@ -98,8 +99,9 @@ class PrioritizedReplayBuffer(ReplayBuffer):
         total = self.tree.total
         mass = (np.arange(batch_size) + self.rng.random(batch_size)) * (total / batch_size)
         # rounding can put the last draw on the total itself, or a leaf past the filled slots
-        indices = np.minimum(self.tree.find(np.minimum(mass, np.nextafter(total, 0))),
-                             self.size - 1)  # fmt: skip
+        indices = np.minimum(
+            self.tree.find(np.minimum(mass, np.nextafter(total, 0))), self.size - 1
+        )
         probabilities = self.tree.get(indices) / total
         weights = (self.size * probabilities) ** -beta
         return self.get(indices), (weights / weights.max()).astype(np.float32)

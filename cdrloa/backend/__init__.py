@@ -78,8 +78,9 @@ def make_backend(
 
 
 @contextmanager
-def using_backend(name: str | Backend = "local", workers: int | None = None,
-                  **options: Any) -> Iterator[Backend]:  # fmt: skip
+def using_backend(
+    name: str | Backend = "local", workers: int | None = None, **options: Any
+) -> Iterator[Backend]:
     """``make_backend(name, workers, **options)`` for a ``with`` block, closed at its end,
     unless ``name`` is a ``Backend``: whoever made that one closes it."""
     backend = make_backend(name, workers, **options)

@@ -116,8 +116,9 @@ def worker_info(load_torch: bool = False, modules: Sequence[str] = ()) -> dict:
 
 
 def check_workers(workers: int | None, flag: str = "--workers") -> int | None:
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
-                                or workers < 1):  # fmt: skip
+    if workers is not None and (
+        isinstance(workers, bool) or not isinstance(workers, int) or workers < 1
+    ):
         raise BackendError(f"{flag} = {workers!r} must be a positive integer")
     return workers
 

@@ -147,8 +147,9 @@ class LocalBackend(Backend):
         start_method: str | None = None,
         preload: Sequence[str] | None = None,
     ):
-        if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
-                                    or workers < 1):  # fmt: skip
+        if workers is not None and (
+            isinstance(workers, bool) or not isinstance(workers, int) or workers < 1
+        ):
             raise BackendError(f"workers = {workers!r} must be a positive integer")
         if max_retries < 0:
             raise BackendError(f"max_retries = {max_retries} must be >= 0")
@@ -239,8 +240,11 @@ class LocalBackend(Backend):
                     busy = [w for w in self._pool if w.task is not None]
                     if self._closing and not self._pending and not busy:
                         break
-                    waitables = [self._wake_r, *(w.conn for w in busy),
-                                 *(w.process.sentinel for w in self._pool)]  # fmt: skip
+                    waitables = [
+                        self._wake_r,
+                        *(w.conn for w in busy),
+                        *(w.process.sentinel for w in self._pool),
+                    ]
                 ready = set(connection.wait(waitables))
                 if self._wake_r in ready:
                     os.read(self._wake_r, 4096)
@@ -329,9 +333,12 @@ class LocalBackend(Backend):
                 how = f"signal {signal.Signals(-code).name}"
             except ValueError:
                 how = f"signal {-code}"
-        task.future.set_exception(WorkerDied(
-            f"{task.label}: its worker process {w.process.pid} died ({how}) on each of its "
-            f"{task.attempts} attempts"))  # fmt: skip
+        task.future.set_exception(
+            WorkerDied(
+                f"{task.label}: its worker process {w.process.pid} died ({how}) on each of its "
+                f"{task.attempts} attempts"
+            )
+        )
 
     def _shutdown(self) -> None:
         with self._lock:

@@ -183,8 +183,10 @@ class RayBackend(Backend):
         warm_up = () if tune else tuple(preload)
         self.warmed: list[int] = []  # pids of the workers that imported the preload
         if warm_up:
-            warm = [self._remote.remote(_import, (warm_up,), {})
-                    for _ in range(self.workers or self.cluster_cpus)]  # fmt: skip
+            warm = [
+                self._remote.remote(_import, (warm_up,), {})
+                for _ in range(self.workers or self.cluster_cpus)
+            ]
             try:
                 self.warmed = sorted(set(ray.get(warm)))
             except Exception as exc:  # a module that does not import: its own error
@@ -208,8 +210,9 @@ class RayBackend(Backend):
         started here: the thread environment goes with the job (``runtime_env``), and its
         nodes import what they are told when they start (``RAY_preload_python_modules``)."""
         ray = self.ray
-        kwargs: dict[str, Any] = dict(include_dashboard=False, configure_logging=True,
-                                      logging_level="warning")  # fmt: skip
+        kwargs: dict[str, Any] = dict(
+            include_dashboard=False, configure_logging=True, logging_level="warning"
+        )
         if not os.environ.get("RAY_ADDRESS"):
             here = {**THREAD_ENV, **(TUNE_ACTOR_ENV if tune else {})}
             # a _system_config, even one naming no module, is refused by a cluster found on this
@@ -304,9 +307,11 @@ class RayBackend(Backend):
             except AttributeError:  # pragma: no cover - an exception type without __dict__
                 pass
             return cause
-        dead = tuple(getattr(rx, n) for n in ("WorkerCrashedError", "NodeDiedError",
-                                              "ActorDiedError", "OutOfMemoryError")
-                     if hasattr(rx, n))  # fmt: skip
+        dead = tuple(
+            getattr(rx, n)
+            for n in ("WorkerCrashedError", "NodeDiedError", "ActorDiedError", "OutOfMemoryError")
+            if hasattr(rx, n)
+        )
         if isinstance(exc, dead):
             return WorkerDied(f"{type(exc).__name__}: {exc}")
         return exc

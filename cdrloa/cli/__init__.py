@@ -25,23 +25,31 @@ def build_parser() -> argparse.ArgumentParser:
 # Errors that mean the user's input is unusable: exit status 2, as argparse uses. Each is named
 # by the module that defines it (tests/test_cli.py checks), see _bad_input_errors.
 BAD_INPUT_ERRORS = (
-    ("cdrloa.export.errors", "ExportError"), ("cdrloa.fmi.errors", "FMUFileError"),
+    ("cdrloa.export.errors", "ExportError"),
+    ("cdrloa.fmi.errors", "FMUFileError"),
     ("cdrloa.policy.onnx_policy", "PolicyFileError"),
     ("cdrloa.policy.onnx_policy", "PolicyInputError"),
-    ("cdrloa.policy.metadata", "PolicyMetadataError"), ("cdrloa.world.scenario", "ScenarioError"),
-    ("cdrloa.validate.command", "ValidationInputError"), ("cdrloa.cosim.master", "CosimError"),
-    ("cdrloa.cosim.ssp", "SSPError"), ("cdrloa.training.config", "ConfigError"),
-    ("cdrloa.agent.dqn", "CheckpointError"), ("cdrloa.training.rundir", "RunDirectoryError"),
+    ("cdrloa.policy.metadata", "PolicyMetadataError"),
+    ("cdrloa.world.scenario", "ScenarioError"),
+    ("cdrloa.validate.command", "ValidationInputError"),
+    ("cdrloa.cosim.master", "CosimError"),
+    ("cdrloa.cosim.ssp", "SSPError"),
+    ("cdrloa.training.config", "ConfigError"),
+    ("cdrloa.agent.dqn", "CheckpointError"),
+    ("cdrloa.training.rundir", "RunDirectoryError"),
     ("cdrloa.backend.base", "BackendError"),
-)  # fmt: skip
+)
 
 
 def _bad_input_errors() -> tuple[type[Exception], ...]:
     """The classes of BAD_INPUT_ERRORS whose modules are imported: an exception can only come
     from a module that ran, and importing the others (torch among them) would take seconds on
     the way out of a light command such as a failing ``cdrloa build-fmu``."""
-    return tuple(getattr(sys.modules[module], name) for module, name in BAD_INPUT_ERRORS
-                 if module in sys.modules)  # fmt: skip
+    return tuple(
+        getattr(sys.modules[module], name)
+        for module, name in BAD_INPUT_ERRORS
+        if module in sys.modules
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -82,10 +82,14 @@ def _demo(args: argparse.Namespace) -> int:
         )
     inner = env.unwrapped
     figure = plot_episode(
-        out / "trajectory.png", obstacles=inner.scenario.obstacle_array(),
-        goal=inner.scenario.goal, goal_tolerance=inner.scenario.goal_tolerance,
-        trajectory=learned.trajectory, sonar_range=inner.sonar_range, title="DQN, paper scenario",
-    )  # fmt: skip
+        out / "trajectory.png",
+        obstacles=inner.scenario.obstacle_array(),
+        goal=inner.scenario.goal,
+        goal_tolerance=inner.scenario.goal_tolerance,
+        trajectory=learned.trajectory,
+        sonar_range=inner.sonar_range,
+        title="DQN, paper scenario",
+    )
     print(f"trajectory figure: {figure}")
     env.close()
     if args.no_export:
@@ -95,12 +99,19 @@ def _demo(args: argparse.Namespace) -> int:
 
     print("validating the exported policy.onnx in closed loop with the vessel FMU")
     outcome = validate(
-        policy=out / "export" / "policy.onnx", fmu=fmu, scenarios="paper", disturbance="off",
-        families=DEMO_FAMILIES, report=out / "validation", progress=not args.quiet,
-    )  # fmt: skip
+        policy=out / "export" / "policy.onnx",
+        fmu=fmu,
+        scenarios="paper",
+        disturbance="off",
+        families=DEMO_FAMILIES,
+        report=out / "validation",
+        progress=not args.quiet,
+    )
     for r in outcome.results:
         s = r.summary
-        print(f"  {r.label:<16} {s['episodes']:>3} episodes: success {s['success']['rate']:.2f},"
-              f" collision {s['collision']['rate']:.2f}")  # fmt: skip
+        print(
+            f"  {r.label:<16} {s['episodes']:>3} episodes: success {s['success']['rate']:.2f},"
+            f" collision {s['collision']['rate']:.2f}"
+        )
     print(f"validation report: {outcome.report}")
     return 0

@@ -19,15 +19,26 @@ def add_parsers(sub) -> None:
     p.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per experiment")
     p.add_argument("--calm-episodes", type=int, default=300)
     p.add_argument("--disturbed-episodes", type=int, default=1000)
-    p.add_argument("--workers", type=int,
-                   help="training runs at once (default 2; ray: the cluster's CPUs)")  # fmt: skip
-    p.add_argument("--backend", choices=("local", "ray"), default="local",
-                   help="local process pool, or Ray tasks (RAY_ADDRESS: a cluster)")  # fmt: skip
-    p.add_argument("--unguided", action="store_true",
-                   help="explore without the rule-based guide (paper-unguided preset)")  # fmt: skip
-    p.add_argument("--learners", type=int,
-                   help="learners per seed at most: a fresh one while none has kept a verified "
-                        "policy (default 3; 1: no restarts)")  # fmt: skip
+    p.add_argument(
+        "--workers", type=int, help="training runs at once (default 2; ray: the cluster's CPUs)"
+    )
+    p.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="local process pool, or Ray tasks (RAY_ADDRESS: a cluster)",
+    )
+    p.add_argument(
+        "--unguided",
+        action="store_true",
+        help="explore without the rule-based guide (paper-unguided preset)",
+    )
+    p.add_argument(
+        "--learners",
+        type=int,
+        help="learners per seed at most: a fresh one while none has kept a verified "
+        "policy (default 3; 1: no restarts)",
+    )
     p.set_defaults(func=_reproduce)
 
     p = sub.add_parser("sweep", help="grid or random search over config keys x seeds")
@@ -39,8 +50,9 @@ def add_parsers(sub) -> None:
         default="local",
         help="local process pool, or a Ray Tune grid (RAY_ADDRESS: a cluster)",
     )
-    p.add_argument("--workers", type=int,
-                   help="trials at once (default: one per core; ray: cluster CPUs)")  # fmt: skip
+    p.add_argument(
+        "--workers", type=int, help="trials at once (default: one per core; ray: cluster CPUs)"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_sweep)
 
@@ -55,8 +67,16 @@ def _reproduce(args: argparse.Namespace) -> int:
             raise ConfigError(f"{flag} = {value} must be at least 1")
     seeds = list(range(args.seeds))
     workers = args.workers or (2 if args.backend == "local" else None)
-    reproduce(args.out, seeds, args.calm_episodes, args.disturbed_episodes, workers,
-              args.backend, unguided=args.unguided, learners=args.learners or LEARNERS)  # fmt: skip
+    reproduce(
+        args.out,
+        seeds,
+        args.calm_episodes,
+        args.disturbed_episodes,
+        workers,
+        args.backend,
+        unguided=args.unguided,
+        learners=args.learners or LEARNERS,
+    )
     print(f"results: {args.out / 'results.md'}, figures in {args.out / 'figures'}")
     return 0
 
@@ -66,14 +86,20 @@ def _sweep(args: argparse.Namespace) -> int:
 
     sweep = load_sweep(args.sweep_file)
     out = args.out or Path("runs") / "sweeps" / sweep.name
-    outcome = run_sweep(sweep, out, backend=args.backend, workers=args.workers,
-                        progress=not args.quiet)  # fmt: skip
+    outcome = run_sweep(
+        sweep, out, backend=args.backend, workers=args.workers, progress=not args.quiet
+    )
     for row in outcome.ranking[:5]:
-        validation = (f", validation success {row['validation_success']:.3f}"
-                      if sweep.validation is not None else "")  # fmt: skip
-        print(f"#{row['rank']} {row['configuration']} ({row['finished']}/{row['seeds']} seeds): "
-              f"reliable success median {row['reliable_success_median']:g}, final success rate "
-              f"{row['final_success_rate']:.2f}{validation}")  # fmt: skip
+        validation = (
+            f", validation success {row['validation_success']:.3f}"
+            if sweep.validation is not None
+            else ""
+        )
+        print(
+            f"#{row['rank']} {row['configuration']} ({row['finished']}/{row['seeds']} seeds): "
+            f"reliable success median {row['reliable_success_median']:g}, final success rate "
+            f"{row['final_success_rate']:.2f}{validation}"
+        )
     print(f"summary: {out / 'summary.md'} ({len(outcome.results)} trials)")
     for trial, result in outcome.failed:
         print(f"cdrloa sweep: trial {trial.id} failed: {result['error']}", file=sys.stderr)

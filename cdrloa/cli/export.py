@@ -12,15 +12,19 @@ def add_parsers(sub) -> None:
         "export", help="export a trained run: policy.onnx, generated C, Controller.fmu"
     )
     p.add_argument(
-        "run_dir", type=Path, nargs="+",
+        "run_dir",
+        type=Path,
+        nargs="+",
         help="a finished run (config.toml + policy.pt), or a .pt policy file in one "
-             "(e.g. RUN/last_policy.pt); several: their Q-mean ensemble",
-    )  # fmt: skip
+        "(e.g. RUN/last_policy.pt); several: their Q-mean ensemble",
+    )
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument(
-        "--fmi", choices=tuple(FMI_CHOICES), default="both",
+        "--fmi",
+        choices=tuple(FMI_CHOICES),
+        default="both",
         help="controller FMU versions: Controller.fmu (2.0), Controller3.fmu (3.0)",
-    )  # fmt: skip
+    )
     p.add_argument("--no-c", action="store_true", help="only policy.onnx (implies --fmi none)")
     p.set_defaults(func=_export)
 
@@ -42,11 +46,15 @@ def export_run(
     result = export(run_dir, out, c_code=c_code, fmu_versions=fmu_versions)
     if len(result.members) > 1:
         print(f"{result.metadata.run_name}: one network, the mean of the members' Q-values")
-    print(f"policy.onnx: {result.onnx_path} (torch vs onnxruntime: max relative difference "
-          f"{result.self_check_max_rel:.2g})")  # fmt: skip
+    print(
+        f"policy.onnx: {result.onnx_path} (torch vs onnxruntime: max relative difference "
+        f"{result.self_check_max_rel:.2g})"
+    )
     if result.c is not None:
-        print(f"C: {result.c.directory} (network {result.c.network_symbol}; emx-onnx-cgen verify "
-              f"OK, max ULP {result.c.verify_max_ulp})")  # fmt: skip
+        print(
+            f"C: {result.c.directory} (network {result.c.network_symbol}; emx-onnx-cgen verify "
+            f"OK, max ULP {result.c.verify_max_ulp})"
+        )
     for version, path in result.fmus.items():
         print(f"controller FMU (FMI {version}.0): {path}")
     print(f"manifest (files, hashes, checks): {result.out_dir / 'export.json'}")

@@ -13,8 +13,9 @@ LIBCOSIM_TOLERANCE = 1e-9  # states, libcosim vs our Jacobi master
 
 
 def add_parsers(sub) -> None:
-    p = sub.add_parser("export-ssp", help="write the FMU closed loop as an SSP 1.0 file",
-                       description=__doc__)  # fmt: skip
+    p = sub.add_parser(
+        "export-ssp", help="write the FMU closed loop as an SSP 1.0 file", description=__doc__
+    )
     p.add_argument("--controller-fmu", type=Path, required=True, help="Controller.fmu (FMI 2)")
     p.add_argument("--fmu", type=Path, help="vessel FMU (default: the built Vessel.fmu)")
     p.add_argument("--scenario", default="paper", help="paper | a .toml/.json scenario file")
@@ -22,9 +23,10 @@ def add_parsers(sub) -> None:
     p.add_argument("--steps", type=int, default=50, help="communication steps (default 50)")
     p.add_argument("--out", type=Path, default=Path("system.ssp"), help="default system.ssp")
     p.add_argument(
-        "--check-libcosim", action="store_true",
+        "--check-libcosim",
+        action="store_true",
         help="run the file in libcosimpy and compare with our Jacobi master (exit 1 if apart)",
-    )  # fmt: skip
+    )
     p.set_defaults(func=run_export_ssp)
 
 
@@ -44,19 +46,24 @@ def run_export_ssp(args: argparse.Namespace) -> int:
     system, _, close = open_fmu_loop(args.controller_fmu, plant)
     try:
         path = write_ssp(system, scenarios[0], args.out, disturbance_gain=gain, steps=args.steps)
-        print(f"wrote {path}: Vessel + Sensors + Controller FMUs, scenario "
-              f"{scenarios[0].name!r}, disturbance gain {gain:g}, {args.steps} steps")  # fmt: skip
+        print(
+            f"wrote {path}: Vessel + Sensors + Controller FMUs, scenario "
+            f"{scenarios[0].name!r}, disturbance gain {gain:g}, {args.steps} steps"
+        )
         if not args.check_libcosim:
             return 0
         from ..cosim.ssp import run_ssp_libcosim
 
-        ours = system.run_episode(scenarios[0], disturbance_gain=gain, steps=args.steps,
-                                  order="jacobi")  # fmt: skip
+        ours = system.run_episode(
+            scenarios[0], disturbance_gain=gain, steps=args.steps, order="jacobi"
+        )
     finally:
         close()
     theirs = run_ssp_libcosim(path)
     gap = float(np.max(np.abs(ours.states - theirs.states)))
     same_actions = bool(np.array_equal(ours.actions, theirs.actions))
-    print(f"libcosim vs our Jacobi master: max state difference {gap:.3g}, "
-          f"same actions: {same_actions}")  # fmt: skip
+    print(
+        f"libcosim vs our Jacobi master: max state difference {gap:.3g}, "
+        f"same actions: {same_actions}"
+    )
     return 0 if same_actions and gap <= LIBCOSIM_TOLERANCE else 1

@@ -19,31 +19,43 @@ def add_parsers(sub) -> None:
     controller.add_argument("--policy", type=Path, help="policy.onnx (onnxruntime in the loop)")
     controller.add_argument("--controller-fmu", type=Path, help="Controller.fmu (co-simulation)")
     controller.add_argument(
-        "--run", type=Path,
+        "--run",
+        type=Path,
         help="a training run (its kept torch policy), or a .pt policy file in one",
-    )  # fmt: skip
+    )
     p.add_argument("--fmu", type=Path, help="vessel FMU (default: the built Vessel.fmu)")
-    p.add_argument("--scenarios", default="random:200",
-                   help="paper | random:N[:SEED] | certified:N[:SEED] | FILE | DIR, each "
-                        "optionally after mirrored: (reflected port-starboard) "
-                        "(default random:200)")  # fmt: skip
+    p.add_argument(
+        "--scenarios",
+        default="random:200",
+        help="paper | random:N[:SEED] | certified:N[:SEED] | FILE | DIR, each "
+        "optionally after mirrored: (reflected port-starboard) "
+        "(default random:200)",
+    )
     p.add_argument("--disturbance", default="off", help="off | on | GAIN (default off)")
     p.add_argument(
         "--families", default="", help=f"comma list of families, or 'all': {','.join(FAMILIES)}"
     )
-    p.add_argument("--order", default="gauss-seidel", choices=("gauss-seidel", "jacobi"),
-                   help="co-simulation coupling (Controller FMU only)")  # fmt: skip
+    p.add_argument(
+        "--order",
+        default="gauss-seidel",
+        choices=("gauss-seidel", "jacobi"),
+        help="co-simulation coupling (Controller FMU only)",
+    )
     p.add_argument("--report", type=Path, help="write report.md, summary.json, episodes.csv here")
     p.add_argument("--no-figures", action="store_true", help="report without figures")
     p.add_argument("--min-success", type=float, help="fail below this success rate (0..1)")
     p.add_argument("--max-collision", type=float, help="fail above this collision rate (0..1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise streams")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--backend", choices=("local", "ray"),
-                   help="run chunks of episodes on worker processes (local) or Ray tasks (ray; "
-                   "RAY_ADDRESS: a cluster); default: all in this process")  # fmt: skip
-    p.add_argument("--workers", type=int,
-                   help="worker processes or Ray tasks at once (alone: local)")  # fmt: skip
+    p.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        help="run chunks of episodes on worker processes (local) or Ray tasks (ray; "
+        "RAY_ADDRESS: a cluster); default: all in this process",
+    )
+    p.add_argument(
+        "--workers", type=int, help="worker processes or Ray tasks at once (alone: local)"
+    )
     p.set_defaults(func=run_validate)
 
 
@@ -58,17 +70,29 @@ def run_validate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ValidationInputError(str(exc)) from None
     outcome = validate(
-        policy=args.policy, controller_fmu=args.controller_fmu, run=args.run, fmu=args.fmu,
-        scenarios=args.scenarios, disturbance=args.disturbance, families=families,
-        order=args.order, thresholds=thresholds, report=args.report,
-        figures=not args.no_figures, seed=args.seed, progress=not args.quiet,
-        backend=args.backend, workers=args.workers,
-    )  # fmt: skip
+        policy=args.policy,
+        controller_fmu=args.controller_fmu,
+        run=args.run,
+        fmu=args.fmu,
+        scenarios=args.scenarios,
+        disturbance=args.disturbance,
+        families=families,
+        order=args.order,
+        thresholds=thresholds,
+        report=args.report,
+        figures=not args.no_figures,
+        seed=args.seed,
+        progress=not args.quiet,
+        backend=args.backend,
+        workers=args.workers,
+    )
     for r in outcome.results:
         s = r.summary
-        print(f"{r.family:>11} | {r.label:<24} | {s['episodes']:>5} episodes | success "
-              f"{s['success']['rate']:.3f} | collision {s['collision']['rate']:.3f} | "
-              f"timeout {s['timeout']['rate']:.3f}")  # fmt: skip
+        print(
+            f"{r.family:>11} | {r.label:<24} | {s['episodes']:>5} episodes | success "
+            f"{s['success']['rate']:.3f} | collision {s['collision']['rate']:.3f} | "
+            f"timeout {s['timeout']['rate']:.3f}"
+        )
     print(f"coupling {outcome.info.coupling}; {outcome.info.seconds:.1f} s")
     if outcome.report is not None:
         print(f"report: {outcome.report}")

@@ -31,9 +31,14 @@ class RouteMap:
         inside = (np.hypot(nx[:, None] - self.cx, ny[:, None] - self.cy) < self.radii).any(1)
         nx, ny = np.append(nx[~inside], gx), np.append(ny[~inside], gy)
         blocked = segments_blocked(
-            nx[:, None, None], ny[:, None, None], nx[None, :, None], ny[None, :, None],
-            self.cx, self.cy, self.radii,
-        ).any(axis=2)  # fmt: skip
+            nx[:, None, None],
+            ny[:, None, None],
+            nx[None, :, None],
+            ny[None, :, None],
+            self.cx,
+            self.cy,
+            self.radii,
+        ).any(axis=2)
         edges = np.where(blocked, np.inf, np.hypot(nx[:, None] - nx, ny[:, None] - ny))
         to_goal = edges[:, -1].copy()  # the goal is the last node
         to_goal[-1] = 0.0

@@ -158,13 +158,17 @@ class ClosedLoopSystem:
         vessel_parameters: Mapping[str, float] | None = None,
     ):
         self.metadata = metadata
-        self.paths = {VESSEL: Path(vessel_fmu), SENSORS: Path(sensors_fmu),
-                      CONTROLLER: Path(controller_fmu)}  # fmt: skip
+        self.paths = {
+            VESSEL: Path(vessel_fmu),
+            SENSORS: Path(sensors_fmu),
+            CONTROLLER: Path(controller_fmu),
+        }
         self.fmus: dict[str, FMU] = {}
         try:
             for role, path in self.paths.items():
-                self.fmus[role] = FMU(path, instance_name=role.lower(),
-                                      logger_name=f"cdrloa.cosim.{role.lower()}")  # fmt: skip
+                self.fmus[role] = FMU(
+                    path, instance_name=role.lower(), logger_name=f"cdrloa.cosim.{role.lower()}"
+                )
             self._check_variables()
             self.max_obstacles = obstacle_slots(self.sensors)
             self.connections = self._connect()
@@ -264,8 +268,7 @@ class ClosedLoopSystem:
 
     def _make_ports(self) -> None:
         v, s, c = self.vessel, self.sensors, self.controller
-        from_sensors = [x.start_connector for x in self.connections
-                        if x.start_element == SENSORS]  # fmt: skip
+        from_sensors = [x.start_connector for x in self.connections if x.start_element == SENSORS]
         self._v_out, self._v_in = v.port(STATE), v.port(COMMANDS)
         self._s_in = s.port(POSE)
         self._s_out = s.port((*from_sensors, *OUTCOME))

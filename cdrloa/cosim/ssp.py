@@ -103,8 +103,10 @@ def episode_bindings(
 def _parameter_set(name: str, values: Mapping[str, float], indent: str, root: bool) -> str:
     ns = "".join(f' xmlns:{p}="{NS[p]}"' for p in ("ssv",)) if root else ""
     head = '<?xml version="1.0" encoding="UTF-8"?>\n' if root else ""
-    lines = [f'{head}{indent}<ssv:ParameterSet version="1.0" name={quoteattr(name)}{ns}>',
-             f"{indent}  <ssv:Parameters>"]  # fmt: skip
+    lines = [
+        f'{head}{indent}<ssv:ParameterSet version="1.0" name={quoteattr(name)}{ns}>',
+        f"{indent}  <ssv:Parameters>",
+    ]
     for var, value in values.items():
         lines.append(
             f"{indent}    <ssv:Parameter name={quoteattr(var)}>"
@@ -114,21 +116,26 @@ def _parameter_set(name: str, values: Mapping[str, float], indent: str, root: bo
     return "\n".join(lines)
 
 
-def _component(system: ClosedLoopSystem, role: str, values: Mapping[str, float],
-               parameter_values: str) -> tuple[str, str | None]:  # fmt: skip
+def _component(
+    system: ClosedLoopSystem, role: str, values: Mapping[str, float], parameter_values: str
+) -> tuple[str, str | None]:
     """The ``ssd:Component`` text and, for ``parameter_values="ssv"``, the ``.ssv`` text."""
     fmu = system.fmus[role]
-    lines = [f'    <ssd:Component name="{role}" type="application/x-fmu-sharedlibrary" '
-             f'source="resources/{role}.fmu" implementation="CoSimulation">',
-             "      <ssd:Connectors>"]  # fmt: skip
+    lines = [
+        f'    <ssd:Component name="{role}" type="application/x-fmu-sharedlibrary" '
+        f'source="resources/{role}.fmu" implementation="CoSimulation">',
+        "      <ssd:Connectors>",
+    ]
     for var in fmu.model_description.modelVariables:
         kind = var.causality
         if kind not in KINDS or (kind == "parameter" and var.name not in values):
             continue
         if var.type not in ("Real", "Float64"):  # FMI 2 and FMI 3 names; both ssc:Real
             raise SSPError(f"{role}.{var.name} is a {var.type} variable; only Real is supported")
-        lines.append(f'        <ssd:Connector name={quoteattr(var.name)} kind="{kind}">'
-                     "<ssc:Real/></ssd:Connector>")  # fmt: skip
+        lines.append(
+            f'        <ssd:Connector name={quoteattr(var.name)} kind="{kind}">'
+            "<ssc:Real/></ssd:Connector>"
+        )
     lines.append("      </ssd:Connectors>")
     ssv = None
     if values:
@@ -164,12 +171,14 @@ def ssd_text(
     if parameter_values not in ("inline", "ssv"):
         raise SSPError(f"parameter_values = {parameter_values!r} must be 'inline' or 'ssv'")
     ns = " ".join(f'xmlns:{p}="{uri}"' for p, uri in NS.items())
-    lines = ['<?xml version="1.0" encoding="UTF-8"?>',
-             f'<ssd:SystemStructureDescription version="1.0" name={quoteattr(name)}'
-             f' generationTool="cdrloa.cosim.ssp" {ns}>',
-             f"  <ssd:System name={quoteattr(SYSTEM_NAME)}"
-             f" description={quoteattr(description or 'vessel, sensors and policy in a loop')}>",
-             "  <ssd:Elements>"]  # fmt: skip
+    lines = [
+        '<?xml version="1.0" encoding="UTF-8"?>',
+        f'<ssd:SystemStructureDescription version="1.0" name={quoteattr(name)}'
+        f' generationTool="cdrloa.cosim.ssp" {ns}>',
+        f"  <ssd:System name={quoteattr(SYSTEM_NAME)}"
+        f" description={quoteattr(description or 'vessel, sensors and policy in a loop')}>",
+        "  <ssd:Elements>",
+    ]
     resources = {}
     for role in (VESSEL, SENSORS, CONTROLLER):
         text, ssv = _component(system, role, bindings.get(role, {}), parameter_values)
@@ -183,14 +192,20 @@ def ssd_text(
             f'{quoteattr(c.start_connector)} endElement="{c.end_element}" endConnector='
             f"{quoteattr(c.end_connector)}/>"
         )
-    lines += ["  </ssd:Connections>", "  </ssd:System>",
-              f'  <ssd:DefaultExperiment startTime="0.0" stopTime="{_number(steps * h)}">',
-              "    <ssd:Annotations>",
-              f'      <ssc:Annotation type="{OSP_ANNOTATION}">',
-              f'        <osp:Algorithm><osp:FixedStepAlgorithm baseStepSize="{_number(h)}"/>'
-              "</osp:Algorithm>",
-              "      </ssc:Annotation>", "    </ssd:Annotations>", "  </ssd:DefaultExperiment>",
-              "</ssd:SystemStructureDescription>", ""]  # fmt: skip
+    lines += [
+        "  </ssd:Connections>",
+        "  </ssd:System>",
+        f'  <ssd:DefaultExperiment startTime="0.0" stopTime="{_number(steps * h)}">',
+        "    <ssd:Annotations>",
+        f'      <ssc:Annotation type="{OSP_ANNOTATION}">',
+        f'        <osp:Algorithm><osp:FixedStepAlgorithm baseStepSize="{_number(h)}"/>'
+        "</osp:Algorithm>",
+        "      </ssc:Annotation>",
+        "    </ssd:Annotations>",
+        "  </ssd:DefaultExperiment>",
+        "</ssd:SystemStructureDescription>",
+        "",
+    ]
     return "\n".join(lines), resources
 
 
@@ -213,13 +228,18 @@ def write_ssp(
     h = system.metadata.control_interval if h is None else float(h)
     if not (math.isfinite(h) and h > 0.0):
         raise SSPError(f"h = {h!r} must be positive and finite")
-    bindings = episode_bindings(system, scenario, disturbance_gain=disturbance_gain,
-                                start_state=start_state)  # fmt: skip
+    bindings = episode_bindings(
+        system, scenario, disturbance_gain=disturbance_gain, start_state=start_state
+    )
     text, resources = ssd_text(
-        system, bindings, steps=steps, h=h, parameter_values=parameter_values,
+        system,
+        bindings,
+        steps=steps,
+        h=h,
+        parameter_values=parameter_values,
         description=f"scenario {scenario.name}, disturbance gain {disturbance_gain:g}, "
         f"policy {system.metadata.run_name} ({system.metadata.obs_mode} mode)",
-    )  # fmt: skip
+    )
     validate_ssd(text.encode())
     for ssv in resources.values():
         validate_ssd(ssv.encode(), schema="SystemStructureParameterValues.xsd")
@@ -286,8 +306,11 @@ def read_ssd(ssp_path: str | Path) -> dict:
             parameters = {}
             for binding in comp.iterfind("ssd:ParameterBindings/ssd:ParameterBinding", NS):
                 source = binding.get("source")
-                sets = ([ssv(source)] if source else
-                        binding.findall("ssd:ParameterValues/ssv:ParameterSet", NS))  # fmt: skip
+                sets = (
+                    [ssv(source)]
+                    if source
+                    else binding.findall("ssd:ParameterValues/ssv:ParameterSet", NS)
+                )
                 for pset in sets:
                     for p in pset.iterfind("ssv:Parameters/ssv:Parameter", NS):
                         real = p.find("ssv:Real", NS)
@@ -295,8 +318,10 @@ def read_ssd(ssp_path: str | Path) -> dict:
                             raise SSPError(f"parameter {p.get('name')} is not an ssv:Real")
                         parameters[p.get("name")] = float(real.get("value"))
             components[comp.get("name")] = {
-                "source": comp.get("source"), "connectors": connectors, "parameters": parameters,
-            }  # fmt: skip
+                "source": comp.get("source"),
+                "connectors": connectors,
+                "parameters": parameters,
+            }
     connections = [
         tuple(c.get(a) for a in ("startElement", "startConnector", "endElement", "endConnector"))
         for c in root.iterfind("ssd:System/ssd:Connections/ssd:Connection", NS)
@@ -308,11 +333,17 @@ def read_ssd(ssp_path: str | Path) -> dict:
         stop = float(experiment.get("stopTime")) if experiment.get("stopTime") else None
         fixed = experiment.find(
             f"ssd:Annotations/ssc:Annotation[@type='{OSP_ANNOTATION}']/osp:Algorithm/"
-            "osp:FixedStepAlgorithm", NS,
-        )  # fmt: skip
+            "osp:FixedStepAlgorithm",
+            NS,
+        )
         step = float(fixed.get("baseStepSize")) if fixed is not None else None
-    return {"components": components, "connections": connections, "start_time": start,
-            "stop_time": stop, "step_size": step}  # fmt: skip
+    return {
+        "components": components,
+        "connections": connections,
+        "start_time": start,
+        "stop_time": stop,
+        "step_size": step,
+    }
 
 
 def _steps_and_h(info: dict, steps: int | None, h: float | None) -> tuple[int, float]:
@@ -435,8 +466,9 @@ def _initial_sample(series, slave: int, ref: int) -> float:
     it read as there are step numbers equal to 0 (its "unfilled" marker), so a read of two
     samples from step 0 returns just the first; taking the sample whose step number is 0 works
     with the bug and without it."""
-    _, step_numbers, values = series.time_series_real_samples(slave, ref, from_step=0,
-                                                              sample_count=2)  # fmt: skip
+    _, step_numbers, values = series.time_series_real_samples(
+        slave, ref, from_step=0, sample_count=2
+    )
     if not step_numbers or step_numbers[0] != 0:
         raise SSPError(f"libcosim has no step-0 sample of variable {ref} of slave {slave}")
     return float(values[0])
@@ -483,5 +515,10 @@ def run_ssp_fmpy(ssp_path: str | Path, steps: int | None = None, h: float | None
 
     info = read_ssd(ssp_path)
     steps, h = _steps_and_h(info, steps, h)
-    return simulate_ssp(str(ssp_path), start_time=0.0, stop_time=steps * h, step_size=h,
-                        parameter_set=fmpy_parameter_set(ssp_path))  # fmt: skip
+    return simulate_ssp(
+        str(ssp_path),
+        start_time=0.0,
+        stop_time=steps * h,
+        step_size=h,
+        parameter_set=fmpy_parameter_set(ssp_path),
+    )

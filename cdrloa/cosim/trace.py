@@ -23,6 +23,12 @@ class EpisodeTrace:
         """The first ``steps`` steps of the episode (the mission ended there)."""
         n = steps + 1
         return EpisodeTrace(
-            self.states[:n], self.actions[:steps], self.taus[:steps], self.collided[:n],
-            self.reached[:n], self.min_clearance[:n], self.distance_to_goal[:n], self.order,
-        )  # fmt: skip
+            self.states[:n],
+            self.actions[:steps],
+            self.taus[:steps],
+            self.collided[:n],
+            self.reached[:n],
+            self.min_clearance[:n],
+            self.distance_to_goal[:n],
+            self.order,
+        )

@@ -24,8 +24,9 @@ class ObservationMirror:
     action_order: tuple[int, ...]
 
     def __post_init__(self) -> None:
-        order, signs, actions = (tuple(x) for x in (self.feature_order, self.feature_signs,
-                                                    self.action_order))  # fmt: skip
+        order, signs, actions = (
+            tuple(x) for x in (self.feature_order, self.feature_signs, self.action_order)
+        )
         n = len(order)
         problems = []
         if sorted(order) != list(range(n)):
@@ -73,9 +74,11 @@ class ObservationMirror:
         return self._actions[np.asarray(actions, dtype=np.int64)]
 
     def to_dict(self) -> dict[str, list]:
-        return {"feature_order": list(self.feature_order),
-                "feature_signs": list(self.feature_signs),
-                "action_order": list(self.action_order)}  # fmt: skip
+        return {
+            "feature_order": list(self.feature_order),
+            "feature_signs": list(self.feature_signs),
+            "action_order": list(self.action_order),
+        }
 
     @classmethod
     def from_dict(cls, data: dict) -> ObservationMirror:

@@ -41,8 +41,16 @@ from .mirror import ObservationMirror
 # rudder, 1 = more thrust + starboard rudder, 2 = less thrust + port, 3 = less thrust + starboard
 ACTIONS = ((1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0))
 PAPER_FEATURES = ("sigma", "u", "v", "r", "x", "y", "psi", "tau_u_prev", "tau_r_prev")
-RELATIVE_FEATURES = ("goal_distance", "goal_bearing_sin", "goal_bearing_cos", "u", "v", "r",
-                     "tau_u_prev", "tau_r_prev")  # fmt: skip  # + sonar_0..sonar_{K-1}
+RELATIVE_FEATURES = (
+    "goal_distance",
+    "goal_bearing_sin",
+    "goal_bearing_cos",
+    "u",
+    "v",
+    "r",
+    "tau_u_prev",
+    "tau_r_prev",
+)  # + sonar_0..sonar_{K-1}
 # psi as the plant gives it, not wrapped: the frame wraps it
 PAPER_SENSORS = ("sigma", "u", "v", "r", "x", "y", "psi")
 # goal_bearing = atan2(goal_y - y, goal_x - x) - psi, not wrapped (only its sin and cos are used);
@@ -139,8 +147,10 @@ class ObservationConfig:
         flipped = {"goal_bearing_sin", "v", "r", "tau_r_prev"}
         index = {name: j for j, name in enumerate(self.features)}
         k = self.n_beams
-        order = [index[f"sonar_{(k - int(name[6:])) % k}"] if name.startswith("sonar_") else j
-                 for j, name in enumerate(self.features)]  # fmt: skip
+        order = [
+            index[f"sonar_{(k - int(name[6:])) % k}"] if name.startswith("sonar_") else j
+            for j, name in enumerate(self.features)
+        ]
         signs = [-1.0 if name in flipped else 1.0 for name in self.features]
         actions = [ACTIONS.index((thrust, -rudder)) for thrust, rudder in ACTIONS]
         return ObservationMirror(tuple(order), tuple(signs), tuple(actions))
@@ -165,8 +175,9 @@ class ObservationConfig:
             "tau_r_prev": (-f_r, f_r, f_r),
             **{f"sonar_{k}": (0.0, 1.0, 1.0) for k in range(self.n_beams)},
         }
-        low, high, scale = (np.array([table[f][i] for f in self.features], np.float32)
-                            for i in range(3))  # fmt: skip
+        low, high, scale = (
+            np.array([table[f][i] for f in self.features], np.float32) for i in range(3)
+        )
         return low, high, scale
 
 

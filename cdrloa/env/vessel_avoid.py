@@ -79,9 +79,14 @@ class VesselAvoidEnv(gym.Env):
         gamma_s = 1.0 if shaping_gamma is None else shaping_gamma
         self.reward_fn = make_reward(reward, reward_weights, end_speed_floor, gamma_s)
         config = ObservationConfig(
-            obs_mode=obs_mode, history=history, sonar_range=sonar_range, n_beams=n_beams,
-            delta_thrust=delta_thrust, rudder_moment=rudder_moment, thrust_range=thrust_range,
-        )  # fmt: skip
+            obs_mode=obs_mode,
+            history=history,
+            sonar_range=sonar_range,
+            n_beams=n_beams,
+            delta_thrust=delta_thrust,
+            rudder_moment=rudder_moment,
+            thrust_range=thrust_range,
+        )
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode = {render_mode!r} must be None or 'rgb_array'")
         self.observation_config, self.render_mode = config, render_mode
@@ -109,9 +114,10 @@ class VesselAvoidEnv(gym.Env):
         self.observation_mirror = config.mirror() if config.obs_mode == "relative" else None
 
         self.plant = Plant(
-            fmu_path, step_size=self.control_interval,
+            fmu_path,
+            step_size=self.control_interval,
             parameters={"disturbance_gain": self.disturbance_gain},
-        )  # fmt: skip
+        )
         self._check_actuator_limits()
         self._pipeline = ObservationPipeline(config)
         self._renderer = None
@@ -119,8 +125,10 @@ class VesselAvoidEnv(gym.Env):
 
     def _check_actuator_limits(self) -> None:
         """Fail at construction, not mid-episode, when the actions exceed the FMU's inputs."""
-        for name, lo, hi in (("tau_u", *self.thrust_range),
-                             ("tau_r", -self.rudder_moment, self.rudder_moment)):  # fmt: skip
+        for name, lo, hi in (
+            ("tau_u", *self.thrust_range),
+            ("tau_r", -self.rudder_moment, self.rudder_moment),
+        ):
             var = self.plant.variables[name]
             if lo < float(var.min) or hi > float(var.max):
                 setting = "thrust_range" if name == "tau_u" else "rudder_moment"
@@ -171,9 +179,14 @@ class VesselAvoidEnv(gym.Env):
         previous = self._distance, self._clearance
         obs, info = self._observe(state)
         terms = self.reward_fn.terms(
-            info["distance_to_goal"], info["collided"], info["reached"], state[3], state[4],
-            clearance=info["min_clearance"], previous=previous,
-        )  # fmt: skip
+            info["distance_to_goal"],
+            info["collided"],
+            info["reached"],
+            state[3],
+            state[4],
+            clearance=info["min_clearance"],
+            previous=previous,
+        )
         reward = self.reward_fn.total(terms)
         info.update(
             reward_terms=terms,
@@ -191,9 +204,12 @@ class VesselAvoidEnv(gym.Env):
         """Measures ``state``, pushes its frame; returns the observation and the measured part
         of info."""
         m = measure(
-            self.observation_config, state, self._obstacles, self._goal,
+            self.observation_config,
+            state,
+            self._obstacles,
+            self._goal,
             self.scenario.goal_tolerance,
-        )  # fmt: skip
+        )
         obs = self._pipeline.observe(m.sensors)
         self._sonar_flags.append(m.sigma)
         # the shaping terms' state before the next step

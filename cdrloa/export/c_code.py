@@ -25,16 +25,28 @@ RUNTIME_DIR = resource_dir("runtime")  # export/runtime/ in a checkout; installe
 RUNTIME_FILES = ("cdrloa_policy.h", "cdrloa_policy.c")
 CONFIG_HEADER = "cdrloa_policy_config.h"
 GENERATOR_FLAGS = ("--large-temp-threshold", "0", "--large-weight-threshold", "0")
-SENSOR_UNITS = {"sigma": None, "u": "m/s", "v": "m/s", "r": "rad/s", "x": "m", "y": "m",
-                "psi": "rad", "goal_distance": "m", "goal_bearing": "rad"}  # fmt: skip
+SENSOR_UNITS = {
+    "sigma": None,
+    "u": "m/s",
+    "v": "m/s",
+    "r": "rad/s",
+    "x": "m",
+    "y": "m",
+    "psi": "rad",
+    "goal_distance": "m",
+    "goal_bearing": "rad",
+}
 SENSOR_DESCRIPTIONS = {
     "sigma": "sonar flag: 1 when an obstacle surface is within sonar_range",
-    "u": "surge velocity", "v": "sway velocity", "r": "yaw rate",
-    "x": "earth-fixed x position", "y": "earth-fixed y position",
+    "u": "surge velocity",
+    "v": "sway velocity",
+    "r": "yaw rate",
+    "x": "earth-fixed x position",
+    "y": "earth-fixed y position",
     "psi": "heading (any branch; wrapped inside)",
     "goal_distance": "distance to the goal",
     "goal_bearing": "goal direction minus heading (any branch; only sin/cos are used)",
-}  # fmt: skip
+}
 
 
 @dataclass(frozen=True)
@@ -57,24 +69,45 @@ def generate_c(
     out_dir.mkdir(parents=True, exist_ok=True)
     symbol = network_symbol(onnx_sha256)
     network_c = out_dir / f"{symbol}.c"
-    _generator(["compile", str(onnx_path), str(network_c), "--model-name", symbol,
-                *GENERATOR_FLAGS, "--input-dim", "obs:0=1"], "compile")  # fmt: skip
+    _generator(
+        [
+            "compile",
+            str(onnx_path),
+            str(network_c),
+            "--model-name",
+            symbol,
+            *GENERATOR_FLAGS,
+            "--input-dim",
+            "obs:0=1",
+        ],
+        "compile",
+    )
     for name in RUNTIME_FILES:
         shutil.copyfile(RUNTIME_DIR / name, out_dir / name)
     write_text_atomic(out_dir / CONFIG_HEADER, config_header(metadata, symbol, onnx_sha256))
-    verify = _generator(["verify", str(onnx_path), *GENERATOR_FLAGS, "--input-dim", "obs:0=1"],
-                        "verify", check=False)  # fmt: skip
+    verify = _generator(
+        ["verify", str(onnx_path), *GENERATOR_FLAGS, "--input-dim", "obs:0=1"],
+        "verify",
+        check=False,
+    )
     text = verify.stdout + verify.stderr
     write_text_atomic(out_dir / "verify.txt", text)
     return GeneratedC(
-        out_dir, symbol, (network_c.name, "cdrloa_policy.c"), verify.returncode == 0,
+        out_dir,
+        symbol,
+        (network_c.name, "cdrloa_policy.c"),
+        verify.returncode == 0,
         _max_ulp(text),
-    )  # fmt: skip
+    )
 
 
 def _generator(args: list[str], what: str, check: bool = True) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-c", "import sys; from emx_onnx_cgen.cli import main; sys.exit(main())",
-           *args]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-c",
+        "import sys; from emx_onnx_cgen.cli import main; sys.exit(main())",
+        *args,
+    ]
     try:
         result = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     except subprocess.TimeoutExpired:

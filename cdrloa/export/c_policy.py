@@ -20,8 +20,15 @@ C_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-O2", "-fPIC", "-shared")
 
 
 def compile_shared_library(c_dir: Path, output: Path, sources: tuple[str, ...]) -> Path:
-    cmd = [find_compiler(), *C_FLAGS, f"-I{c_dir}", *(str(c_dir / s) for s in sources),
-           "-o", str(output), "-lm"]  # fmt: skip
+    cmd = [
+        find_compiler(),
+        *C_FLAGS,
+        f"-I{c_dir}",
+        *(str(c_dir / s) for s in sources),
+        "-o",
+        str(output),
+        "-lm",
+    ]
     result = subprocess.run(cmd, capture_output=True, text=True)
     if result.returncode != 0:
         raise ExportError(f"compiling the C policy failed ({' '.join(cmd)}):\n{result.stderr}")

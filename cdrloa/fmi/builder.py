@@ -181,13 +181,20 @@ def _compile_describe(
     describe = tmp / "describe"
     _run(
         [
-            compiler, "-std=c99", "-O0", *(f"-D{d}" for d in model.defines), *model.cflags,
-            f"-I{staged}", str(source_dir / "tools" / "describe.c"),
+            compiler,
+            "-std=c99",
+            "-O0",
+            *(f"-D{d}" for d in model.defines),
+            *model.cflags,
+            f"-I{staged}",
+            str(source_dir / "tools" / "describe.c"),
             *(str(staged / s) for s in (*GLUE_SOURCES, *model.sources)),
-            "-o", str(describe), "-lm",
+            "-o",
+            str(describe),
+            "-lm",
         ],
         "compiling the model-description generator",
-    )  # fmt: skip
+    )
     return describe
 
 
@@ -242,12 +249,19 @@ def build_fmu(
         flags = [*BASE_FLAGS, *(SANITIZER_FLAGS if options.sanitize else ())]
         _run(
             [
-                compiler, *flags, *(f"-D{d}" for d in model.defines), *model.cflags,
-                "-shared", f"-I{staged}", *(str(staged / s) for s in sources),
-                "-o", str(library), "-lm",
+                compiler,
+                *flags,
+                *(f"-D{d}" for d in model.defines),
+                *model.cflags,
+                "-shared",
+                f"-I{staged}",
+                *(str(staged / s) for s in sources),
+                "-o",
+                str(library),
+                "-lm",
             ],
             f"compiling the FMI {version}.0 binary",
-        )  # fmt: skip
+        )
 
         # a temp file beside the target, then a replace: concurrent builds never see a
         # partial FMU (the mode is what the umask gives, as for any new file)
@@ -316,8 +330,9 @@ def ensure_fmu(fmi_version: int = 2, model: ModelSpec = VESSEL) -> Path:
         newest_source = max(p.stat().st_mtime for p in _source_files(model))
         if path.stat().st_mtime >= newest_source:
             return path
-    logger.info("building %s (FMI %d.0) from the C sources in %s", path, fmi_version,
-                DEFAULT_SOURCE_DIR)  # fmt: skip
+    logger.info(
+        "building %s (FMI %d.0) from the C sources in %s", path, fmi_version, DEFAULT_SOURCE_DIR
+    )
     return build_fmu(
         path, BuildOptions(fmi_version=fmi_version, source_dir=DEFAULT_SOURCE_DIR), model
     )

@@ -133,8 +133,9 @@ def find(path: Path) -> tuple[tuple | None, Extraction | None]:
 def acquire(path: Path, key: tuple | None, model_description) -> Extraction:
     """A use of the shared extraction of ``path`` (made if there is none open), or one of its
     own if the FMU can be instantiated only once per process."""
-    once = bool(getattr(model_description.coSimulation, "canBeInstantiatedOnlyOncePerProcess",
-                        False))  # fmt: skip
+    once = bool(
+        getattr(model_description.coSimulation, "canBeInstantiatedOnlyOncePerProcess", False)
+    )
     shared = key is not None and not once
     with _EXTRACTIONS_LOCK:
         found = _EXTRACTIONS.get(key) if shared else None

@@ -72,9 +72,11 @@ STATUS_NAMES = ("OK", "Warning", "Discard", "Error", "Fatal", "Pending")
 FLOAT_TYPES = ("Real", "Float64")  # the FMI 2 and FMI 3 names of a double
 # how the glue's messages say that a value or argument was rejected (fmu_build/glue/glue.c)
 _REJECTION_PHRASES = (
-    "is not a finite number", "is out of range", "unknown value reference",
+    "is not a finite number",
+    "is out of range",
+    "unknown value reference",
     "communicationStepSize =",
-)  # fmt: skip
+)
 _FMI2_LAST_SUCCESSFUL_TIME = 2  # fmi2StatusKind
 _STALE = object()  # marks a cache to rebuild
 

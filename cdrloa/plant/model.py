@@ -72,10 +72,12 @@ class VesselModel:
             + (p["Y_r"] + p["Y_absv_r"] * av + p["Y_absr_r"] * ar) * r
         )
         yaw = (
-            tau_r + c13 * u + c23 * v
+            tau_r
+            + c13 * u
+            + c23 * v
             + (p["N_v"] + p["N_absv_v"] * av + p["N_absr_v"] * ar) * v
             + (p["N_r"] + p["N_absv_r"] * av + p["N_absr_r"] * ar) * r
-        )  # fmt: skip
+        )
         surge, sway, yaw = surge + disturbance[0], sway + disturbance[1], yaw + disturbance[2]
         c, s = np.cos(psi), np.sin(psi)
         return (
@@ -93,8 +95,12 @@ class VesselModel:
         giving one (evaluated where RK4 evaluates the derivatives, as the FMU does)."""
 
         def at(k, a):  # state + a * k, in the velocities that the derivatives read
-            return (state[2] + a * k[2], state[3] + a * k[3], state[4] + a * k[4],
-                    state[5] + a * k[5])  # fmt: skip
+            return (
+                state[2] + a * k[2],
+                state[3] + a * k[3],
+                state[4] + a * k[4],
+                state[5] + a * k[5],
+            )
 
         if callable(disturbance):
             d0, d1, d2 = disturbance(t), disturbance(t + 0.5 * h), disturbance(t + h)
@@ -111,9 +117,16 @@ class VesselModel:
         )
 
     def advance(
-        self, state, tau_u, tau_r, h: float, *, sub_step: float = 0.01,
-        disturbance=(0.0, 0.0, 0.0), t: float = 0.0,
-    ):  # fmt: skip
+        self,
+        state,
+        tau_u,
+        tau_r,
+        h: float,
+        *,
+        sub_step: float = 0.01,
+        disturbance=(0.0, 0.0, 0.0),
+        t: float = 0.0,
+    ):
         """``state`` after ``h`` s from time ``t`` under constant thrusts, in the FMU's way:
         ``ceil(h / sub_step)`` equal RK4 steps (``sub_step``: the FMU's ``integrator_step``)."""
         n = max(1, math.ceil(h / sub_step - 1e-9))

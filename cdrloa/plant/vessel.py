@@ -33,19 +33,36 @@ from ..fmi import builder as fmu_builder
 from ..fmi.fmu import FMU, STATUS_NAMES, FMUDiverged, FMUError, FMUInputError
 
 __all__ = [
-    "INPUTS", "OUTPUTS", "SET_A", "STATUS_NAMES", "Plant", "PlantDiverged", "PlantError",
+    "INPUTS",
+    "OUTPUTS",
+    "SET_A",
+    "STATUS_NAMES",
+    "Plant",
+    "PlantDiverged",
+    "PlantError",
     "PlantInputError",
-]  # fmt: skip
+]
 
 # CyberShip II damping identified by Skjetne et al. (2004), "Nonlinear ship manoeuvering model:
 # identification and adaptive control with experiments for a model ship", MIC 25(1). The FMU's
 # defaults are "Set B"; pass ``parameters=SET_A`` for this alternative (the same masses).
 SET_A = {
-    "X_u": -0.72253, "X_absu_u": -1.32742, "X_uuu": -5.86643, "Y_v": -0.88965,
-    "Y_absv_v": -36.47287, "Y_absr_v": -0.805, "Y_r": -7.250, "Y_absv_r": -0.845,
-    "Y_absr_r": -3.450, "N_v": 0.03130, "N_absv_v": 3.95645, "N_absr_v": 0.130,
-    "N_r": -1.900, "N_absv_r": 0.080, "N_absr_r": -0.750,
-}  # fmt: skip
+    "X_u": -0.72253,
+    "X_absu_u": -1.32742,
+    "X_uuu": -5.86643,
+    "Y_v": -0.88965,
+    "Y_absv_v": -36.47287,
+    "Y_absr_v": -0.805,
+    "Y_r": -7.250,
+    "Y_absv_r": -0.845,
+    "Y_absr_r": -3.450,
+    "N_v": 0.03130,
+    "N_absv_v": 3.95645,
+    "N_absr_v": 0.130,
+    "N_r": -1.900,
+    "N_absv_r": 0.080,
+    "N_absr_r": -0.750,
+}
 
 OUTPUTS = ("x", "y", "psi", "u", "v", "r")
 INPUTS = ("tau_u", "tau_r")

@@ -49,8 +49,7 @@ if TYPE_CHECKING:  # annotations only: importing these here would load numpy and
 
 MARKER = "cdrloa_closed_loop"
 # marker keyword -> what it becomes in the run (validate() keywords are passed through)
-_MARKER_RUN_KEYS = ("scenarios", "disturbance", "families", "order", "steps", "seed",
-                    "batch_size")  # fmt: skip
+_MARKER_RUN_KEYS = ("scenarios", "disturbance", "families", "order", "steps", "seed", "batch_size")
 _MARKER_KEYS = (*_MARKER_RUN_KEYS, "min_success", "max_collision")
 _BOUND = ("policy", "controller_fmu", "run", "fmu")
 _NO_POLICY = (
@@ -93,15 +92,19 @@ _OUTCOME = pytest.StashKey["ValidationOutcome"]()
 def pytest_addoption(parser: pytest.Parser) -> None:
     group = parser.getgroup("cdrloa", "cdrloa closed-loop checks (policy against the vessel FMU)")
     group.addoption(
-        "--cdrloa-policy", metavar="PATH", default=None,
+        "--cdrloa-policy",
+        metavar="PATH",
+        default=None,
         help="policy.onnx or Controller.fmu flown by the cdrloa fixtures and marker "
         "(ini: cdrloa_policy)",
-    )  # fmt: skip
+    )
     group.addoption(
-        "--cdrloa-fmu", metavar="PATH", default=None,
+        "--cdrloa-fmu",
+        metavar="PATH",
+        default=None,
         help="vessel FMU for the cdrloa fixtures and marker (default: the library's own "
         "Vessel.fmu, built on first use; ini: cdrloa_fmu)",
-    )  # fmt: skip
+    )
     parser.addini(
         "cdrloa_policy",
         "policy.onnx or Controller.fmu for cdrloa closed-loop checks (relative to the rootdir)",
@@ -372,8 +375,14 @@ class ClosedLoop:
 
         where = {"controller_fmu" if self.kind == "controller-fmu" else "policy": self.policy}
         try:
-            return validate(**where, fmu=self.fmu, scenarios=scenarios, disturbance=disturbance,
-                            families=families, **kwargs)  # fmt: skip
+            return validate(
+                **where,
+                fmu=self.fmu,
+                scenarios=scenarios,
+                disturbance=disturbance,
+                families=families,
+                **kwargs,
+            )
         except _input_errors() as exc:  # the message names the file or option
             pytest.fail(f"cdrloa closed loop ({self.kind} {self.policy}): {exc}", pytrace=False)
 
@@ -381,8 +390,11 @@ class ClosedLoop:
 def _with_thresholds(outcome: ValidationOutcome, thresholds) -> ValidationOutcome:
     from dataclasses import replace
 
-    info = replace(outcome.info, thresholds=thresholds,
-                   failures=thresholds.failures(outcome.results[0].summary))  # fmt: skip
+    info = replace(
+        outcome.info,
+        thresholds=thresholds,
+        failures=thresholds.failures(outcome.results[0].summary),
+    )
     return replace(outcome, info=info)
 
 
@@ -395,8 +407,15 @@ def _input_errors() -> tuple[type[BaseException], ...]:
     from ..validate.command import ValidationInputError
     from ..world.scenario import ScenarioError
 
-    return (BuildError, FMUFileError, PolicyFileError, PolicyInputError, PolicyMetadataError,
-            ScenarioError, ValidationInputError)  # fmt: skip
+    return (
+        BuildError,
+        FMUFileError,
+        PolicyFileError,
+        PolicyInputError,
+        PolicyMetadataError,
+        ScenarioError,
+        ValidationInputError,
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -445,16 +464,20 @@ def format_outcome(outcome: ValidationOutcome, run: int | str = 0, worst: int = 
     for name in ("success", "collision", "timeout"):
         rate = s[name]
         lo, hi = rate["ci95"]
-        lines.append(f"  {name:<9} {rate['rate']:.3f} ({rate['count']}/{rate['n']}), "
-                     f"95 % CI [{lo:.3f}, {hi:.3f}]")  # fmt: skip
+        lines.append(
+            f"  {name:<9} {rate['rate']:.3f} ({rate['count']}/{rate['n']}), "
+            f"95 % CI [{lo:.3f}, {hi:.3f}]"
+        )
     bad = _worst(result)
     if bad and worst > 0:
         lines.append(f"worst scenarios ({min(worst, len(bad))} of {len(bad)} unsuccessful):")
         width = max(len(e.scenario) for e in bad[:worst])
         for e in bad[:worst]:
             what = "collision" if e.collision else "timeout  "
-            lines.append(f"  {e.scenario:<{width}}  {what}  min clearance {e.min_clearance:.2f} m, "
-                         f"final distance to goal {e.final_distance:.2f} m")  # fmt: skip
+            lines.append(
+                f"  {e.scenario:<{width}}  {what}  min clearance {e.min_clearance:.2f} m, "
+                f"final distance to goal {e.final_distance:.2f} m"
+            )
     elif not bad:
         lines.append("every episode reached the goal without a collision")
     return "\n".join(lines)
@@ -489,12 +512,16 @@ def _verdict(outcome, run, min_success, max_collision) -> list[str]:
     problems = []
     success, collision = s["success"], s["collision"]
     if min_success is not None and success["rate"] < min_success:
-        problems.append(f"success rate {success['rate']:.3f} ({success['count']}/{success['n']})"
-                        f" is below the required {min_success:g}")  # fmt: skip
+        problems.append(
+            f"success rate {success['rate']:.3f} ({success['count']}/{success['n']})"
+            f" is below the required {min_success:g}"
+        )
     if max_collision is not None and collision["rate"] > max_collision:
         allowed = "none allowed" if max_collision == 0 else f"at most {max_collision:g} allowed"
-        problems.append(f"collision rate {collision['rate']:.3f} ({collision['count']}/"
-                        f"{collision['n']}), {allowed}")  # fmt: skip
+        problems.append(
+            f"collision rate {collision['rate']:.3f} ({collision['count']}/"
+            f"{collision['n']}), {allowed}"
+        )
     return problems
 
 

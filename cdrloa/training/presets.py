@@ -43,8 +43,9 @@ UNGUIDED_AGENT: dict[str, Any] = {
 
 
 def _unguided(name: str, episodes: int, env: dict[str, Any]) -> TrainConfig:
-    return _preset(name, episodes, env=env, agent=dict(UNGUIDED_AGENT), guide="none",
-                   **_paper_robustness())  # fmt: skip
+    return _preset(
+        name, episodes, env=env, agent=dict(UNGUIDED_AGENT), guide="none", **_paper_robustness()
+    )
 
 
 # Not the paper: a policy for layouts it has never seen (README "Training"). The mission
@@ -91,7 +92,7 @@ def _generalise(name: str, **sonar: Any) -> TrainConfig:
         success_threshold=0.9,
         reliable_window=3,
         checkpoint_every=250,
-    )  # fmt: skip
+    )
 
 
 PRESETS = {
@@ -111,7 +112,7 @@ PRESETS = {
         1000,
         env={"reward": "basic", "disturbance": True},
         **_paper_robustness(),
-    ),  # fmt: skip
+    ),
     "random-relative": lambda: _preset(
         "random-relative",
         1500,
@@ -126,7 +127,7 @@ PRESETS = {
         eval_seeds=list(range(10_000, 10_020)),
         success_threshold=0.8,
         reliable_window=3,
-    ),  # fmt: skip
+    ),
     "generalise": lambda: _generalise("generalise"),
     # Not the paper's sensor either: the sonar reaches 5 m instead of r_d = 3 m, on 32 beams
     # so that an obstacle is on a beam anywhere within that reach (README "Layouts never seen")
@@ -139,7 +140,7 @@ PRESETS = {
         agent={**AGENT_DEFAULTS, "learning_starts": 100},
         eval_every=2,
         checkpoint_every=2,
-    ),  # fmt: skip
+    ),
 }
 
 

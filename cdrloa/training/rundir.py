@@ -58,9 +58,17 @@ TENSORBOARD = "tb"
 LOCK_FILE = ".lock"
 
 METRIC_FIELDS = (
-    "episode", "return", "steps", "reached", "collided", "final_distance", "path_length",
-    "epsilon", "mean_loss", *(f"term_{t}" for t in PAPER_TERMS),
-)  # fmt: skip
+    "episode",
+    "return",
+    "steps",
+    "reached",
+    "collided",
+    "final_distance",
+    "path_length",
+    "epsilon",
+    "mean_loss",
+    *(f"term_{t}" for t in PAPER_TERMS),
+)
 SELECTION_FIELDS = ("selection_success_rate", "selection_mean_return")
 # With verification_starts: the perturbed starts an evaluation's policy was judged on
 # (selection alone, or selection + verification) and its success and return over them.
@@ -84,9 +92,16 @@ def metric_fields(config: TrainConfig) -> tuple[str, ...]:
 
 
 EVAL_FIELDS = (
-    "episode", "success_rate", "reached_rate", "collided_rate", "mean_return",
-    "mean_final_distance", "mean_path_length", "mean_terminal_speed", "mean_drift_fraction",
-)  # fmt: skip
+    "episode",
+    "success_rate",
+    "reached_rate",
+    "collided_rate",
+    "mean_return",
+    "mean_final_distance",
+    "mean_path_length",
+    "mean_terminal_speed",
+    "mean_drift_fraction",
+)
 
 
 class RunDirectoryError(ValueError):
@@ -112,9 +127,19 @@ def _reward_of(env: dict) -> Reward | None:
 # depend on them, so a continued run equals one started with the new values.
 BUDGET_KEYS = ("episodes", "extra_episodes", "selection_target")
 # Settings added after runs were written: a saved config without one ran as this value.
-ADDED_SETTINGS = {f"agent.{name}": getattr(DQNConfig(), name) for name in (
-    "prioritized_replay", "priority_alpha", "priority_beta", "priority_beta_steps",
-    "lr_end", "lr_decay_steps", "policy_average", "mirror_augment")}  # fmt: skip
+ADDED_SETTINGS = {
+    f"agent.{name}": getattr(DQNConfig(), name)
+    for name in (
+        "prioritized_replay",
+        "priority_alpha",
+        "priority_beta",
+        "priority_beta_steps",
+        "lr_end",
+        "lr_decay_steps",
+        "policy_average",
+        "mirror_augment",
+    )
+}
 
 
 def check_same_run(run_dir: Path, config: TrainConfig, context: str, hint: str = "") -> None:

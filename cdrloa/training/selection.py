@@ -85,9 +85,16 @@ class PolicySelector:
         if position == 0 and heading == 0:
             return None
         base = fixed_scenario(self.config, "selection_start_noise")
-        return [perturbed_start(base, np.random.default_rng([seed, tag]), position, heading,
-                                f"{base.name}-{label}-{seed}")
-                for seed in seeds]  # fmt: skip
+        return [
+            perturbed_start(
+                base,
+                np.random.default_rng([seed, tag]),
+                position,
+                heading,
+                f"{base.name}-{label}-{seed}",
+            )
+            for seed in seeds
+        ]
 
     def evaluate(self, agent: DQN, env: gym.Env, ev: dict, results) -> dict[str, float]:
         """The selection columns of evaluation row ``ev`` (whose episodes are ``results``);
@@ -98,8 +105,10 @@ class PolicySelector:
         elif self._scenarios is None:
             chosen = evaluate(env, agent.predict, seeds)
         else:
-            chosen = [run_episode(env, agent.predict, seed, scenario=sc)
-                      for seed, sc in zip(seeds, self._scenarios, strict=True)]  # fmt: skip
+            chosen = [
+                run_episode(env, agent.predict, seed, scenario=sc)
+                for seed, sc in zip(seeds, self._scenarios, strict=True)
+            ]
         row = {
             "selection_success_rate": float(np.mean([r.success for r in chosen])),
             "selection_mean_return": float(np.mean([r.episode_return for r in chosen])),
@@ -107,8 +116,10 @@ class PolicySelector:
         if self.config.verification_starts:
             screen = (ev["success_rate"], row["selection_success_rate"])
             if screen[0] >= self.config.success_threshold and screen >= self.best_score[:2]:
-                chosen = chosen + [run_episode(env, agent.predict, seed, scenario=sc)
-                                   for seed, sc in enumerate(self._verification)]  # fmt: skip
+                chosen = chosen + [
+                    run_episode(env, agent.predict, seed, scenario=sc)
+                    for seed, sc in enumerate(self._verification)
+                ]
             row["robust_starts"] = len(chosen)
             row["robust_success_rate"] = float(np.mean([r.success for r in chosen]))
             row["robust_mean_return"] = float(np.mean([r.episode_return for r in chosen]))

@@ -149,13 +149,20 @@ def _history(
     evaluation rows among them; ``RunDirectoryError`` when a log lacks rows it covers."""
     claim, every = f"{run_dir / CHECKPOINT} holds {done} episodes", config.eval_every
     metrics_prefix, _ = read_history(
-        run_dir / METRICS, metric_fields(config), list(range(1, done + 1)), claim,
+        run_dir / METRICS,
+        metric_fields(config),
+        list(range(1, done + 1)),
+        claim,
         required=resume,
-    )  # fmt: skip
+    )
     eval_prefix, evaluations = read_history(
-        run_dir / EVALUATIONS, eval_fields(config), list(range(every, done + 1, every)),
-        claim, every, required=resume,
-    )  # fmt: skip
+        run_dir / EVALUATIONS,
+        eval_fields(config),
+        list(range(every, done + 1, every)),
+        claim,
+        every,
+        required=resume,
+    )
     return metrics_prefix, eval_prefix, evaluations
 
 
@@ -213,8 +220,9 @@ class _Session:
         self.started = time.perf_counter()
         self.steps_before = self.agent.num_timesteps
         if not (self.done and self.ended(self.done)):  # a resumed run that had ended: no more
-            self.agent.learn(self.env, self.limit - self.done, callback=self.on_episode,
-                             guide=self.guide)  # fmt: skip
+            self.agent.learn(
+                self.env, self.limit - self.done, callback=self.on_episode, guide=self.guide
+            )
         self.elapsed = time.perf_counter() - self.started
 
     def ended(self, episode: int) -> bool:
@@ -238,20 +246,26 @@ class _Session:
         self.bar.update(1)
         success = self.evaluations[-1]["success_rate"] if self.evaluations else None
         self.bar.set_postfix(
-            ret=f"{stats.episode_return:.0f}", eps=f"{stats.epsilon:.2f}",
+            ret=f"{stats.episode_return:.0f}",
+            eps=f"{stats.epsilon:.2f}",
             success="-" if success is None else f"{success:.2f}",
-        )  # fmt: skip
+        )
         return not last
 
     def _log_episode(self, episode: int, stats: EpisodeStats) -> None:
         env, info = self.env, self.env.last_info
         row = {
-            "episode": episode, "return": stats.episode_return, "steps": stats.length,
-            "reached": int(env.reached), "collided": int(env.collided),
-            "final_distance": info["distance_to_goal"], "path_length": info["path_length"],
-            "epsilon": stats.epsilon, "mean_loss": stats.mean_loss,
+            "episode": episode,
+            "return": stats.episode_return,
+            "steps": stats.length,
+            "reached": int(env.reached),
+            "collided": int(env.collided),
+            "final_distance": info["distance_to_goal"],
+            "path_length": info["path_length"],
+            "epsilon": stats.epsilon,
+            "mean_loss": stats.mean_loss,
             **{f"term_{k}": v for k, v in env.terms.items()},
-        }  # fmt: skip
+        }
         self.metrics.write(row)
         _scalars(self.writer, "train", row, episode)
 
@@ -269,8 +283,9 @@ class _Session:
         self.metrics.sync()  # the rows the checkpoint claims reach the disk before it does
         self.eval_log.sync()
         attachments = self.selector.attachments() if self.selector is not None else None
-        self.agent.save_checkpoint(self.run_dir / CHECKPOINT, run_config=self.config_text,
-                                   attachments=attachments)  # fmt: skip
+        self.agent.save_checkpoint(
+            self.run_dir / CHECKPOINT, run_config=self.config_text, attachments=attachments
+        )
 
 
 def _save_policies(run_dir: Path, agent: DQN, selector: PolicySelector | None) -> None:
@@ -291,14 +306,19 @@ def _finish(config: TrainConfig, run_dir: Path, session: _Session) -> TrainResul
     final = evaluations[-1]["success_rate"] if evaluations else 0.0
     elapsed, steps = session.elapsed, agent.num_timesteps - session.steps_before
     summary = {
-        "name": config.name, "seed": config.seed, "episodes": config.episodes,
-        "extra_episodes": config.extra_episodes, "selection_target": config.selection_target,
+        "name": config.name,
+        "seed": config.seed,
+        "episodes": config.episodes,
+        "extra_episodes": config.extra_episodes,
+        "selection_target": config.selection_target,
         "episodes_trained": agent.num_episodes,
-        "first_success_episode": first, "reliable_success_episode": reliable,
-        "final_success_rate": final, "env_steps": agent.num_timesteps,
+        "first_success_episode": first,
+        "reliable_success_episode": reliable,
+        "final_success_rate": final,
+        "env_steps": agent.num_timesteps,
         "wall_seconds_this_session": round(elapsed, 2),
         "env_steps_per_second": round(steps / max(elapsed, 1e-9), 1),
-    }  # fmt: skip
+    }
     if selector is not None:
         kept = selector.best_row
         summary["selected_episode"] = selector.best_episode

@@ -44,8 +44,7 @@ class StartNoise(gym.Wrapper):
         self.scenario, self.position, self.heading = scenario, position, heading
 
     def _draw(self, rng) -> Scenario:
-        return perturbed_start(self.scenario, rng, self.position, self.heading,
-                               self.scenario.name)  # fmt: skip
+        return perturbed_start(self.scenario, rng, self.position, self.heading, self.scenario.name)
 
     def reset(self, *, seed=None, options=None):
         options = {"scenario": self._draw, **(options or {})}

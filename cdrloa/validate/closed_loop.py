@@ -28,8 +28,17 @@ BatchPolicy = Callable[[np.ndarray], np.ndarray]  # (B, frames, features) float3
 DEFAULT_STEPS = 50  # T_c: the paper's control sequence length
 # Standard deviation of each sensor's Gaussian noise at sensor_noise = 1 (sigma, a binary flag,
 # stays exact)
-SENSOR_NOISE_STD = {"sigma": 0.0, "u": 0.02, "v": 0.02, "r": 0.02, "x": 0.05, "y": 0.05,
-                    "psi": 0.02, "goal_distance": 0.05, "goal_bearing": 0.02}  # fmt: skip
+SENSOR_NOISE_STD = {
+    "sigma": 0.0,
+    "u": 0.02,
+    "v": 0.02,
+    "r": 0.02,
+    "x": 0.05,
+    "y": 0.05,
+    "psi": 0.02,
+    "goal_distance": 0.05,
+    "goal_bearing": 0.02,
+}
 RANGE_NOISE_STD = 0.05  # every range_k [m]
 START_RETRIES = 100
 
@@ -77,8 +86,12 @@ def perturbed_start(scenario: Scenario, conditions: Conditions, index: int) -> S
 
 
 def sensor_noise_std(metadata: PolicyMetadata) -> np.ndarray:
-    return np.array([RANGE_NOISE_STD if n.startswith("range_") else SENSOR_NOISE_STD[n]
-                     for n in metadata.sensors])  # fmt: skip
+    return np.array(
+        [
+            RANGE_NOISE_STD if n.startswith("range_") else SENSOR_NOISE_STD[n]
+            for n in metadata.sensors
+        ]
+    )
 
 
 class PolicyLoop:
@@ -104,15 +117,22 @@ class PolicyLoop:
 
     def _plant(self, lane: int) -> Plant:
         while len(self._plants) <= lane:
-            plant = Plant(self.fmu_path, step_size=self.metadata.control_interval,
-                          instance_name=f"lane{len(self._plants)}")  # fmt: skip
+            plant = Plant(
+                self.fmu_path,
+                step_size=self.metadata.control_interval,
+                instance_name=f"lane{len(self._plants)}",
+            )
             self._plants.append(plant)
         return self._plants[lane]
 
     def run(
-        self, scenarios: Sequence[Scenario], conditions: Conditions = Conditions(),
-        progress: Callable[[int], None] | None = None, *, offset: int = 0,
-    ) -> list[EpisodeTrace]:  # fmt: skip
+        self,
+        scenarios: Sequence[Scenario],
+        conditions: Conditions = Conditions(),
+        progress: Callable[[int], None] | None = None,
+        *,
+        offset: int = 0,
+    ) -> list[EpisodeTrace]:
         """One trace per scenario. ``offset``: the index of ``scenarios[0]`` in its run, which
         seeds the start and sensor noise of each episode (a chunk of a run gives exactly the
         episodes of the whole run; to batch them alike too, start chunks at multiples of
@@ -161,7 +181,7 @@ class PolicyLoop:
                 min_clearance=outcome[i, :, 2],
                 distance_to_goal=outcome[i, :, 3],
                 order="gauss-seidel",
-            )  # fmt: skip
+            )
             for i in range(n)
         ]
 

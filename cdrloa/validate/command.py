@@ -109,12 +109,25 @@ def validate(
         # its own chunks; a file or the paper scenario is read now
         scenario_list = parse_scenarios(scenarios, lazy=True)
         return _validate_on_backend(
-            backend or "local", workers, policy=policy,
-            controller_fmu=controller_fmu, run=run, plant_fmu=plant_fmu, scenarios=scenarios,
-            scenario_list=scenario_list, base=base, families=families, order=order,
-            thresholds=thresholds, report=report, figures=figures, batch_size=batch_size,
-            steps=steps, progress=progress, chunk_episodes=chunk_episodes,
-        )  # fmt: skip
+            backend or "local",
+            workers,
+            policy=policy,
+            controller_fmu=controller_fmu,
+            run=run,
+            plant_fmu=plant_fmu,
+            scenarios=scenarios,
+            scenario_list=scenario_list,
+            base=base,
+            families=families,
+            order=order,
+            thresholds=thresholds,
+            report=report,
+            figures=figures,
+            batch_size=batch_size,
+            steps=steps,
+            progress=progress,
+            chunk_episodes=chunk_episodes,
+        )
     runs = plan(parse_scenarios(scenarios), base, families)
     total = sum(len(r[2]) for r in runs)
     bar = _progress(total, progress)
@@ -138,25 +151,50 @@ def validate(
         closer = loop.close
         controller = f"{loaded.kind} policy {loaded.source}"
     try:
-        results = validate_runs(runner, runs, metadata.control_interval,
-                                until_goal=metadata.ends_at_goal)  # fmt: skip
+        results = validate_runs(
+            runner, runs, metadata.control_interval, until_goal=metadata.ends_at_goal
+        )
     finally:
         closer()
         bar.close()
-    return _outcome(results, metadata, controller=controller, plant_fmu=plant_fmu, order=order,
-                    scenarios=scenarios, thresholds=thresholds, started=started, report=report,
-                    figures=figures)  # fmt: skip
+    return _outcome(
+        results,
+        metadata,
+        controller=controller,
+        plant_fmu=plant_fmu,
+        order=order,
+        scenarios=scenarios,
+        thresholds=thresholds,
+        started=started,
+        report=report,
+        figures=figures,
+    )
 
 
-def _outcome(results, metadata, *, controller, plant_fmu, order, scenarios, thresholds, started,
-             report, figures) -> ValidationOutcome:  # fmt: skip
+def _outcome(
+    results,
+    metadata,
+    *,
+    controller,
+    plant_fmu,
+    order,
+    scenarios,
+    thresholds,
+    started,
+    report,
+    figures,
+) -> ValidationOutcome:
     """The verdict on the nominal run, the report written if asked for."""
     info = ValidationInfo(
-        controller=controller, plant_fmu=str(plant_fmu), coupling=order, scenarios=scenarios,
-        policy=_policy_summary(metadata), thresholds=thresholds,
+        controller=controller,
+        plant_fmu=str(plant_fmu),
+        coupling=order,
+        scenarios=scenarios,
+        policy=_policy_summary(metadata),
+        thresholds=thresholds,
         failures=thresholds.failures(results[0].summary),
         seconds=time.perf_counter() - started,
-    )  # fmt: skip
+    )
     path = write_report(Path(report), info, results, figures) if report is not None else None
     return ValidationOutcome(info, results, path)
 
@@ -182,8 +220,10 @@ def _check_plant(metadata: PolicyMetadata, plant_fmu: Path) -> None:
     missing = [n for n in ("x", "y", "psi", "u", "v", "r", "tau_u", "tau_r") if n not in variables]
     if missing:
         raise ValidationInputError(f"--fmu {plant_fmu} lacks the vessel variables {missing}")
-    for name, lo, hi in (("tau_u", *metadata.thrust_range),
-                         ("tau_r", -metadata.rudder_moment, metadata.rudder_moment)):  # fmt: skip
+    for name, lo, hi in (
+        ("tau_u", *metadata.thrust_range),
+        ("tau_r", -metadata.rudder_moment, metadata.rudder_moment),
+    ):
         var = variables[name]
         vmin = float(var.min) if var.min is not None else -math.inf
         vmax = float(var.max) if var.max is not None else math.inf
@@ -231,9 +271,15 @@ def _fmu_runner(controller_fmu: Path, plant_fmu: Path, order: str, steps: int, b
         traces = []
         for i, scenario in enumerate(scenarios):
             scenario = perturbed_start(scenario, conditions, offset + i)
-            traces.append(system.run_episode(
-                scenario, disturbance_gain=conditions.disturbance_gain, steps=steps,
-                h=metadata.control_interval, order=order))  # fmt: skip
+            traces.append(
+                system.run_episode(
+                    scenario,
+                    disturbance_gain=conditions.disturbance_gain,
+                    steps=steps,
+                    h=metadata.control_interval,
+                    order=order,
+                )
+            )
             if bar is not None:
                 bar.update(1)
         return traces
@@ -286,13 +332,15 @@ def _worker_runner(spec: LoopSpec):
     _close_worker_loop()
     plant_fmu = Path(spec.plant_fmu)
     if spec.kind == "fmu":
-        runner, metadata, close = _fmu_runner(Path(spec.source), plant_fmu, spec.order,
-                                              spec.steps, None)  # fmt: skip
+        runner, metadata, close = _fmu_runner(
+            Path(spec.source), plant_fmu, spec.order, spec.steps, None
+        )
     else:
         loaded = onnx_policy(spec.source) if spec.kind == "onnx" else torch_policy(spec.source)
         metadata = loaded.metadata
-        loop = PolicyLoop(loaded.act, metadata, plant_fmu, batch_size=spec.batch_size,
-                          steps=spec.steps)  # fmt: skip
+        loop = PolicyLoop(
+            loaded.act, metadata, plant_fmu, batch_size=spec.batch_size, steps=spec.steps
+        )
 
         def runner(scenarios, conditions, offset=0):
             return loop.run(scenarios, conditions, offset=offset)
@@ -324,8 +372,9 @@ def run_chunk(spec: LoopSpec, scenarios: Sequence, conditions: Conditions, offse
     scenarios = drawn if drawn is not None else scenarios
     runner, metadata = _worker_runner(spec)
     traces = runner(scenarios, conditions, offset)
-    episodes = measure_episodes(traces, scenarios, metadata.control_interval,
-                                until_goal=metadata.ends_at_goal)  # fmt: skip
+    episodes = measure_episodes(
+        traces, scenarios, metadata.control_interval, until_goal=metadata.ends_at_goal
+    )
     return pack(traces), episodes, drawn
 
 
@@ -360,8 +409,9 @@ def unpack(traces: PackedTraces | list) -> list:
     if not isinstance(traces, PackedTraces):
         return traces
     arrays = [traces.arrays[name] for name in _TRACE_ARRAYS]
-    return [EpisodeTrace(*(a[i] for a in arrays), order=order)
-            for i, order in enumerate(traces.orders)]  # fmt: skip
+    return [
+        EpisodeTrace(*(a[i] for a in arrays), order=order) for i, order in enumerate(traces.orders)
+    ]
 
 
 def chunks(runs, size: int) -> list[tuple[int, int, Sequence]]:
@@ -384,11 +434,26 @@ def chunk_size(total: int, parallel: int, batch_size: int, requested: int | None
 
 
 def _validate_on_backend(
-    backend: str | Backend, workers: int | None, *, policy, controller_fmu, run, plant_fmu: Path,
-    scenarios: str, scenario_list: Sequence, base: Conditions, families: Sequence[str],
-    order: str, thresholds: Thresholds, report, figures: bool, batch_size: int, steps: int,
-    progress: bool, chunk_episodes: int | None,
-) -> ValidationOutcome:  # fmt: skip
+    backend: str | Backend,
+    workers: int | None,
+    *,
+    policy,
+    controller_fmu,
+    run,
+    plant_fmu: Path,
+    scenarios: str,
+    scenario_list: Sequence,
+    base: Conditions,
+    families: Sequence[str],
+    order: str,
+    thresholds: Thresholds,
+    report,
+    figures: bool,
+    batch_size: int,
+    steps: int,
+    progress: bool,
+    chunk_episodes: int | None,
+) -> ValidationOutcome:
     """The workers start and open their loops (``open_loop``, one task each); then the chunks
     run on them, each worker drawing the scenarios of its chunks of a ``DrawnSet``."""
     with using_backend(backend, workers, preload=WORKER_PRELOAD) as backend:
@@ -415,8 +480,9 @@ def _validate_on_backend(
             if batch_size < 1:
                 raise ValueError(f"batch_size = {batch_size} must be >= 1")
         source, plant = Path(source).resolve(), plant_fmu.resolve()
-        spec = LoopSpec(kind, str(source), str(plant), batch_size, steps, order,
-                        _stamp(source, plant))  # fmt: skip
+        spec = LoopSpec(
+            kind, str(source), str(plant), batch_size, steps, order, _stamp(source, plant)
+        )
         parallel = backend.workers or getattr(backend, "cluster_cpus", 1)
         # not waited for: a worker that is up takes a chunk at once; a loop that cannot open
         # fails its chunks with the same error
@@ -431,10 +497,13 @@ def _validate_on_backend(
         bar = _progress(total, progress)
         try:
             done = backend.map(
-                run_chunk, [spec] * len(pieces), [p[2] for p in pieces],
-                [runs[p[0]][3] for p in pieces], [p[1] for p in pieces],
+                run_chunk,
+                [spec] * len(pieces),
+                [p[2] for p in pieces],
+                [runs[p[0]][3] for p in pieces],
+                [p[1] for p in pieces],
                 on_result=lambda i, _: bar.update(len(pieces[i][2])),
-            )  # fmt: skip
+            )
         finally:
             bar.close()
     traces: list[list] = [[] for _ in runs]
@@ -444,12 +513,23 @@ def _validate_on_backend(
         traces[r] += unpack(packed)
         episodes[r] += measured
         drawn[r] += scenarios_drawn or []
-    runs = [(f, label, drawn[r] if isinstance(s, DrawnSet) else s, c)
-            for r, (f, label, s, c) in enumerate(runs)]  # fmt: skip
+    runs = [
+        (f, label, drawn[r] if isinstance(s, DrawnSet) else s, c)
+        for r, (f, label, s, c) in enumerate(runs)
+    ]
     results = [run_result(run, traces[r], episodes[r]) for r, run in enumerate(runs)]
-    return _outcome(results, metadata, controller=controller, plant_fmu=plant_fmu, order=order,
-                    scenarios=scenarios, thresholds=thresholds, started=started, report=report,
-                    figures=figures)  # fmt: skip
+    return _outcome(
+        results,
+        metadata,
+        controller=controller,
+        plant_fmu=plant_fmu,
+        order=order,
+        scenarios=scenarios,
+        thresholds=thresholds,
+        started=started,
+        report=report,
+        figures=figures,
+    )
 
 
 def _progress(total: int, enabled: bool):

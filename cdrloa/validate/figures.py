@@ -192,8 +192,9 @@ def _finite_prefix(states: np.ndarray) -> np.ndarray:
 
 def _trajectories(run: RunResult, max_panels: int) -> Figure | None:
     rows = _episode_rows(run)
-    chosen = [i for i in trajectory_order(run.episodes)
-              if len(_finite_prefix(rows[i][1].states))][: max(0, max_panels)]  # fmt: skip
+    chosen = [i for i in trajectory_order(run.episodes) if len(_finite_prefix(rows[i][1].states))][
+        : max(0, max_panels)
+    ]
     if not chosen:
         return None
     cols = min(6, len(chosen))
@@ -221,8 +222,9 @@ def _trajectories(run: RunResult, max_panels: int) -> Figure | None:
         f"(showing {len(chosen)}, failures first)"
     )
     figure.suptitle(_wrap(title, figure), fontsize="medium")
-    figure.legend(handles=legend, loc="outside lower center", ncol=ncol, fontsize="small",
-                  frameon=False)  # fmt: skip
+    figure.legend(
+        handles=legend, loc="outside lower center", ncol=ncol, fontsize="small", frameon=False
+    )
     return figure
 
 
@@ -242,14 +244,24 @@ def _trajectory_panel(ax, scenario, trace: EpisodeTrace, episode: EpisodeMetrics
     )
     _square_view(ax)  # every panel the same size, whatever the layout's extent
     ax.plot(states[:, 0], states[:, 1], color=OUTCOME_COLORS[kind], lw=1.4, zorder=4.5)
-    ax.plot(*states[0, :2], ls="none", marker="o", ms=3.5, mfc="white",
-            mec=COLORS["vessel_edge"], mew=0.8, zorder=6)  # fmt: skip
+    ax.plot(
+        *states[0, :2],
+        ls="none",
+        marker="o",
+        ms=3.5,
+        mfc="white",
+        mec=COLORS["vessel_edge"],
+        mew=0.8,
+        zorder=6,
+    )
     hit = _first(trace.collided[: len(states)])
     if hit is not None:
         ax.plot(*states[hit, :2], ls="none", marker="x", ms=6, mew=1.6, color="black", zorder=6)
-    ax.set_title(f"{_episode_name(scenario.name, i)}\n{kind}, "
-                 f"{_clearance_text(episode.min_clearance)}",
-                 fontsize="small", color=OUTCOME_COLORS[kind])  # fmt: skip
+    ax.set_title(
+        f"{_episode_name(scenario.name, i)}\n{kind}, {_clearance_text(episode.min_clearance)}",
+        fontsize="small",
+        color=OUTCOME_COLORS[kind],
+    )
     ax.tick_params(labelsize="x-small")
     ax.locator_params(nbins=4)  # few ticks: readable at this size, and ticks dominate draw time
     ax.xaxis.label.set_size("small")
@@ -267,8 +279,9 @@ def _square_view(ax) -> None:
 
 def _trajectory_legend() -> list[Line2D]:
     def marker(label, color, shape="o", edge="none", size=8, **kw):
-        return Line2D([], [], ls="none", marker=shape, ms=size, mfc=color, mec=edge, label=label,
-                      **kw)  # fmt: skip
+        return Line2D(
+            [], [], ls="none", marker=shape, ms=size, mfc=color, mec=edge, label=label, **kw
+        )
 
     paths = [Line2D([], [], color=c, lw=2, label=k) for k, c in OUTCOME_COLORS.items()]
     return [
@@ -282,7 +295,7 @@ def _trajectory_legend() -> list[Line2D]:
             ls="--",
             lw=1,
             label="collision distance (2 r)",
-        ),  # fmt: skip
+        ),
         marker("destination", COLORS["goal"]),
         marker("start", "white", edge=COLORS["vessel_edge"], size=5),
         marker("first contact", "black", shape="x", edge="black", size=6, mew=1.6),
@@ -315,8 +328,16 @@ def _rates(results: list[RunResult]) -> Figure | None:
         lo = np.array([s["ci95"][0] for s in rates], dtype=float)
         hi = np.array([s["ci95"][1] for s in rates], dtype=float)
         yerr = np.vstack([value - lo, hi - value]).clip(min=0.0)
-        ax.bar(x + offset * width, value, width, color=OUTCOME_COLORS[key], label=f"{key} rate",
-               yerr=yerr, capsize=3, error_kw={"lw": 1.0, "ecolor": "#333333"})  # fmt: skip
+        ax.bar(
+            x + offset * width,
+            value,
+            width,
+            color=OUTCOME_COLORS[key],
+            label=f"{key} rate",
+            yerr=yerr,
+            capsize=3,
+            error_kw={"lw": 1.0, "ecolor": "#333333"},
+        )
     for boundary in np.flatnonzero(
         [a.family != b.family for a, b in zip(runs[:-1], runs[1:], strict=True)]
     ):
@@ -348,18 +369,38 @@ def _clearance(results: list[RunResult]) -> Figure | None:
     if edges[0] == edges[-1]:  # one distinct value
         edges = np.linspace(edges[0] - 0.5, edges[0] + 0.5, 9)
     if len(nominal):
-        ax.hist(nominal, bins=edges, weights=np.full(len(nominal), 1 / len(nominal)),
-                color=COLORS["sonar"], edgecolor=COLORS["goal"], lw=0.6,
-                label=f"{results[0].label} ({len(nominal)} episodes)")  # fmt: skip
+        ax.hist(
+            nominal,
+            bins=edges,
+            weights=np.full(len(nominal), 1 / len(nominal)),
+            color=COLORS["sonar"],
+            edgecolor=COLORS["goal"],
+            lw=0.6,
+            label=f"{results[0].label} ({len(nominal)} episodes)",
+        )
     if others and len(combined):
-        ax.hist(combined, bins=edges, weights=np.full(len(combined), 1 / len(combined)),
-                histtype="step", color="#636363", lw=1.2, alpha=0.8,
-                label=f"all runs ({len(combined)} episodes)")  # fmt: skip
+        ax.hist(
+            combined,
+            bins=edges,
+            weights=np.full(len(combined), 1 / len(combined)),
+            histtype="step",
+            color="#636363",
+            lw=1.2,
+            alpha=0.8,
+            label=f"all runs ({len(combined)} episodes)",
+        )
     x0, x1 = ax.get_xlim()  # keep the boundary in view even when every episode is clear of it
     x0, x1 = min(x0, -0.05 * (x1 - x0)), max(x1, 0.05 * (x1 - x0))
     ax.set_xlim(x0, x1)
-    ax.axvspan(x0, 0.0, color=COLORS["obstacle"], alpha=0.07, lw=0, zorder=0,
-               label="inside a collision disc")  # fmt: skip
+    ax.axvspan(
+        x0,
+        0.0,
+        color=COLORS["obstacle"],
+        alpha=0.07,
+        lw=0,
+        zorder=0,
+        label="inside a collision disc",
+    )
     ax.axvline(0.0, color=COLORS["obstacle"], lw=1.4, ls="--", label="collision boundary")
     ax.set_xlabel("minimum clearance to the nearest collision disc [m]  (< 0: inside)")
     ax.set_ylabel("share of episodes")
@@ -380,8 +421,10 @@ def _clearance(results: list[RunResult]) -> Figure | None:
 
 
 def _action_note() -> str:
-    words = [f"{k} = thrust {'+' if du > 0 else '−'}, {'port' if dr > 0 else 'starboard'}"
-             for k, (du, dr) in enumerate(ACTIONS)]  # fmt: skip
+    words = [
+        f"{k} = thrust {'+' if du > 0 else '−'}, {'port' if dr > 0 else 'starboard'}"
+        for k, (du, dr) in enumerate(ACTIONS)
+    ]
     return "actions: " + "; ".join(words)
 
 
@@ -400,9 +443,14 @@ def _controls(run: RunResult, n: int, h: float) -> Figure | None:
         ax_u, ax_r, ax_a = grid[:, c]
         taus = np.asarray(trace.taus, dtype=float)
         kind = outcome(episode)
-        plot_controls((ax_u, ax_r), taus[:, 0], taus[:, 1], h,
-                      title=f"{_episode_name(scenario.name, i)}\n{kind}, "
-                      f"{_clearance_text(episode.min_clearance)}")  # fmt: skip
+        plot_controls(
+            (ax_u, ax_r),
+            taus[:, 0],
+            taus[:, 1],
+            h,
+            title=f"{_episode_name(scenario.name, i)}\n{kind}, "
+            f"{_clearance_text(episode.min_clearance)}",
+        )
         ax_u.title.set_color(OUTCOME_COLORS[kind])
         ax_u.title.set_fontsize("small")
         actions = np.asarray(trace.actions)

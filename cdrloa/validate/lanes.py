@@ -97,10 +97,18 @@ class LaneBatch:
             )
         else:
             b = sensors[:, 1]
-            frame = np.concatenate([
-                sensors[:, :1], np.sin(b)[:, None], np.cos(b)[:, None], sensors[:, 2:5],
-                self.tau_u[:, None], self.tau_r[:, None], sensors[:, 5:] / cfg.sonar_range,
-            ], 1)  # fmt: skip
+            frame = np.concatenate(
+                [
+                    sensors[:, :1],
+                    np.sin(b)[:, None],
+                    np.cos(b)[:, None],
+                    sensors[:, 2:5],
+                    self.tau_u[:, None],
+                    self.tau_r[:, None],
+                    sensors[:, 5:] / cfg.sonar_range,
+                ],
+                1,
+            )
         self.stack[:, 1:] = self.stack[:, :-1]
         self.stack[:, 0] = frame
         return self.stack

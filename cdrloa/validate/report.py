@@ -48,7 +48,7 @@ def summary_dict(info: ValidationInfo, results: list[RunResult]) -> dict:
                 "label": r.label,
                 "conditions": r.conditions.describe(),
                 **_finite(r.summary),
-            }  # fmt: skip
+            }
             for r in results
         ],
     }
@@ -88,9 +88,11 @@ def _num(x: float, digits: int = 2) -> str:
 
 
 def _thresholds_text(t: Thresholds) -> str:
-    parts = [f"{label} {value:g}" for label, value in
-             (("min success", t.min_success), ("max collision", t.max_collision))
-             if value is not None]  # fmt: skip
+    parts = [
+        f"{label} {value:g}"
+        for label, value in (("min success", t.min_success), ("max collision", t.max_collision))
+        if value is not None
+    ]
     return "thresholds on the nominal run: " + ", ".join(parts) if parts else "no thresholds set"
 
 

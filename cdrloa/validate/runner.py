@@ -87,13 +87,17 @@ def plan(
             runs.append((family, "paper scenario", [paper_scenario()], base))
         elif family == "random":
             seed = base.seed + 1
-            held_out = (DrawnSet("random", seed, range(HELD_OUT_RANDOM)) if lazy
-                        else random_set(HELD_OUT_RANDOM, seed=seed))  # fmt: skip
+            held_out = (
+                DrawnSet("random", seed, range(HELD_OUT_RANDOM))
+                if lazy
+                else random_set(HELD_OUT_RANDOM, seed=seed)
+            )
             runs.append((family, f"held-out random ×{HELD_OUT_RANDOM}", held_out, base))
         elif family == "disturbance":
             for gain in GAIN_SWEEP:
-                runs.append((family, f"gain {gain:g}", scenarios,
-                             replace(base, disturbance_gain=gain)))  # fmt: skip
+                runs.append(
+                    (family, f"gain {gain:g}", scenarios, replace(base, disturbance_gain=gain))
+                )
         elif family == "start":
             start = replace(base, start_noise=START_NOISE)
             runs.append((family, "perturbed start", repeated, start))
@@ -105,20 +109,26 @@ def plan(
 
 
 def measure_episodes(
-    traces: Sequence[EpisodeTrace], scenarios: Sequence[Scenario], control_interval: float, *,
+    traces: Sequence[EpisodeTrace],
+    scenarios: Sequence[Scenario],
+    control_interval: float,
+    *,
     until_goal: bool = False,
-) -> list[EpisodeMetrics]:  # fmt: skip
+) -> list[EpisodeMetrics]:
     """Each trace's metrics, scenario by scenario (what a distributed validation's workers
     compute for their own chunks, so that the caller only merges)."""
-    return [episode_metrics(t, s.name, control_interval, until_goal=until_goal)
-            for t, s in zip(traces, scenarios, strict=True)]  # fmt: skip
+    return [
+        episode_metrics(t, s.name, control_interval, until_goal=until_goal)
+        for t, s in zip(traces, scenarios, strict=True)
+    ]
 
 
 def run_result(run, traces: list[EpisodeTrace], episodes: list[EpisodeMetrics]) -> RunResult:
     """The ``RunResult`` of ``run`` (a ``plan`` entry) from its traces and their metrics."""
     family, label, scenarios, conditions = run
-    return RunResult(family, label, conditions, list(scenarios), traces, episodes,
-                     aggregate(episodes))  # fmt: skip
+    return RunResult(
+        family, label, conditions, list(scenarios), traces, episodes, aggregate(episodes)
+    )
 
 
 def validate_runs(

@@ -32,7 +32,11 @@ def layout_generator(level: float) -> Callable[[np.random.Generator], Scenario]:
     if level == 1.0:
         return random_scenario
     lo, hi = (round(level * n) for n in FULL_OBSTACLES)
-    distance = tuple(e + level * (f - e) for e, f in zip(EASY_DISTANCE, FULL_DISTANCE,
-                                                           strict=True))  # fmt: skip
-    return partial(random_scenario, n_obstacles=(lo, hi), goal_distance=distance,
-                   blocking=int(level >= 0.5), name="curriculum")  # fmt: skip
+    distance = tuple(e + level * (f - e) for e, f in zip(EASY_DISTANCE, FULL_DISTANCE, strict=True))
+    return partial(
+        random_scenario,
+        n_obstacles=(lo, hi),
+        goal_distance=distance,
+        blocking=int(level >= 0.5),
+        name="curriculum",
+    )

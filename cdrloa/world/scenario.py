@@ -158,9 +158,11 @@ class Scenario:
             return x0 + c * dx + s * dy, y0 + s * dx - c * dy
 
         return dataclasses.replace(
-            self, name=f"{self.name}-mirrored", goal=reflect(*self.goal),
+            self,
+            name=f"{self.name}-mirrored",
+            goal=reflect(*self.goal),
             obstacles=tuple((*reflect(o.x, o.y), o.radius) for o in self.obstacles),
-        )  # fmt: skip
+        )
 
     def to_dict(self) -> dict:
         """The file schema as plain dicts, lists and floats (JSON- and TOML-serialisable)."""

@@ -24,9 +24,15 @@ def perturbed_starts(n: int = CHECK_STARTS) -> list:
     """The paper scenario from ``n`` starts uniform within +-0.3 m (x, y) and +-0.2 rad."""
     from ...world.scenario import paper_scenario, perturbed_start
 
-    return [perturbed_start(paper_scenario(), np.random.default_rng([i, CHECK_TAG]),
-                            *CHECK_NOISE, f"paper-check-{i}")
-            for i in range(n)]  # fmt: skip
+    return [
+        perturbed_start(
+            paper_scenario(),
+            np.random.default_rng([i, CHECK_TAG]),
+            *CHECK_NOISE,
+            f"paper-check-{i}",
+        )
+        for i in range(n)
+    ]
 
 
 def perturbed_success(policy_path: Path, exp: Experiment) -> float:
@@ -34,8 +40,9 @@ def perturbed_success(policy_path: Path, exp: Experiment) -> float:
     env = gym.make(ENV_ID, **exp.env)
     try:
         agent = DQN.load(policy_path)
-        results = [run_episode(env, agent.predict, seed=0, scenario=sc)
-                   for sc in perturbed_starts()]  # fmt: skip
+        results = [
+            run_episode(env, agent.predict, seed=0, scenario=sc) for sc in perturbed_starts()
+        ]
         return float(np.mean([r.success for r in results]))
     finally:
         env.close()

@@ -41,10 +41,14 @@ class Experiment:
 
     def config(self, seed: int, learner: int = 0) -> TrainConfig:
         return preset(self.base).replace(
-            name=self.name, episodes=self.episodes, seed=seed + learner * LEARNER_SEED_STRIDE,
-            env=self.env, verification_starts=VERIFICATION_STARTS,
-            selection_target=VERIFIED_TARGET, extra_episodes=self.episodes,
-        )  # fmt: skip
+            name=self.name,
+            episodes=self.episodes,
+            seed=seed + learner * LEARNER_SEED_STRIDE,
+            env=self.env,
+            verification_starts=VERIFICATION_STARTS,
+            selection_target=VERIFIED_TARGET,
+            extra_episodes=self.episodes,
+        )
 
     def run_dir(self, out: Path, seed: int, learner: int = 0) -> Path:
         """Learner 0's run is ``seed<s>``, a fresh learner k's ``seed<s>-restart<k>``."""

@@ -96,13 +96,26 @@ def episode_figures(figures: Path, exp: Experiment, greedy, baseline, seed: int)
         goal_tolerance=inner.scenario.goal_tolerance,
         sonar_range=inner.sonar_range,
     )
-    plot_episode(figures / f"trajectory_{exp.name}.png", trajectory=greedy.trajectory,
-                 title=f"DQN, {exp.name} (seed {seed})", **scene)  # fmt: skip
-    plot_episode(figures / f"trajectory_{exp.name}_rule_based.png", trajectory=baseline.trajectory,
-                 title=f"rule-based controller, {exp.name}", **scene)  # fmt: skip
+    plot_episode(
+        figures / f"trajectory_{exp.name}.png",
+        trajectory=greedy.trajectory,
+        title=f"DQN, {exp.name} (seed {seed})",
+        **scene,
+    )
+    plot_episode(
+        figures / f"trajectory_{exp.name}_rule_based.png",
+        trajectory=baseline.trajectory,
+        title=f"rule-based controller, {exp.name}",
+        **scene,
+    )
     controls = greedy.controls
-    plot_controls(figures / f"controls_{exp.name}.png", controls[:, 0], controls[:, 1],
-                  inner.control_interval, title=f"DQN control sequence, {exp.name}")  # fmt: skip
+    plot_controls(
+        figures / f"controls_{exp.name}.png",
+        controls[:, 0],
+        controls[:, 1],
+        inner.control_interval,
+        title=f"DQN control sequence, {exp.name}",
+    )
     env.close()
 
 
@@ -116,8 +129,10 @@ def band_figure(path: Path, runs: dict[str, list[list[dict]]]) -> None:
     training, the median over seeds and the interquartile band, one line per label."""
     fig = Figure(figsize=(10, 4))
     axes = fig.subplots(1, 2)
-    panels = ((axes[0], "mean_return", "greedy return"),
-              (axes[1], "mean_final_distance", "final distance to goal [m]"))  # fmt: skip
+    panels = (
+        (axes[0], "mean_return", "greedy return"),
+        (axes[1], "mean_final_distance", "final distance to goal [m]"),
+    )
     for ax, metric, label in panels:
         for name, curves in runs.items():
             n = min(len(c) for c in curves)

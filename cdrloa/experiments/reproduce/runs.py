@@ -49,7 +49,11 @@ def _train_all(jobs: list[tuple[TrainConfig, Path]], workers, backend: str, labe
     bar = tqdm(total=len(jobs), unit="run", desc=label)
     try:
         with using_backend(backend, workers) as runner:
-            runner.map(train_or_reuse, [c for c, _ in jobs], [d.resolve() for _, d in jobs],
-                       on_result=lambda i, r: bar.update(1))  # fmt: skip
+            runner.map(
+                train_or_reuse,
+                [c for c, _ in jobs],
+                [d.resolve() for _, d in jobs],
+                on_result=lambda i, r: bar.update(1),
+            )
     finally:
         bar.close()

@@ -40,8 +40,9 @@ def run_trial(trial: Trial) -> dict:
         if trial.validation is not None:
             out.update(_validate_trial(trial))
     except Exception as exc:
-        out.update(status="failed", error=f"{type(exc).__name__}: {exc}",
-                   traceback=traceback.format_exc())  # fmt: skip
+        out.update(
+            status="failed", error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc()
+        )
     return out
 
 
@@ -62,13 +63,22 @@ def _validate_trial(trial: Trial) -> dict:
         except (OSError, ValueError, KeyError):
             pass
     outcome = validate(
-        run=trial.run_dir, fmu=trial.plant_fmu, scenarios=v.scenarios, disturbance=v.disturbance,
-        families=v.families, seed=v.seed, batch_size=v.batch_size, steps=v.steps,
-        report=trial.run_dir / "validation", figures=False,
-    )  # fmt: skip
+        run=trial.run_dir,
+        fmu=trial.plant_fmu,
+        scenarios=v.scenarios,
+        disturbance=v.disturbance,
+        families=v.families,
+        seed=v.seed,
+        batch_size=v.batch_size,
+        steps=v.steps,
+        report=trial.run_dir / "validation",
+        figures=False,
+    )
     nominal = outcome.results[0].summary
-    result = {"validation_success": nominal["success"]["rate"],
-              "validation_collision": nominal["collision"]["rate"]}  # fmt: skip
+    result = {
+        "validation_success": nominal["success"]["rate"],
+        "validation_collision": nominal["collision"]["rate"],
+    }
     write_text_atomic(cache, json.dumps({"stamp": stamp, "result": result}, indent=2) + "\n")
     return result
 
@@ -87,8 +97,11 @@ class SweepOutcome:
 
     @property
     def failed(self) -> list[tuple[Trial, dict]]:
-        return [(t, r) for t, r in zip(self.sweep.trials, self.results, strict=True)
-                if r.get("status") != "ok"]  # fmt: skip
+        return [
+            (t, r)
+            for t, r in zip(self.sweep.trials, self.results, strict=True)
+            if r.get("status") != "ok"
+        ]
 
 
 def run_sweep(
@@ -112,8 +125,9 @@ def run_sweep(
     plant = str(ensure_fmu().resolve())  # once here: the workers do not race to build it
     trials = sweep.make_trials(out, plant if sweep.validation else None)
     for t in trials:  # before any training: never reuse runs with other settings
-        check_same_run(t.run_dir, t.config, "sweep",
-                       hint=f"Use another --out, or delete {t.run_dir}")  # fmt: skip
+        check_same_run(
+            t.run_dir, t.config, "sweep", hint=f"Use another --out, or delete {t.run_dir}"
+        )
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "sweep.json", json.dumps(_sweep_json(sweep), indent=2) + "\n")
     retries = DEFAULT_MAX_RETRIES if max_retries is None else max_retries
@@ -123,21 +137,33 @@ def run_sweep(
         with using_backend(backend, workers, max_retries=retries, tune=True) as runner:
             if runner.name == "ray":
                 results = runner.tune_map(
-                    run_trial, trials, storage_path=out / "tune",
+                    run_trial,
+                    trials,
+                    storage_path=out / "tune",
                     trial_names=[t.id for t in trials],
-                    checkpoint_files=trial_checkpoint_files, on_result=on_result,
-                )  # fmt: skip
+                    checkpoint_files=trial_checkpoint_files,
+                    on_result=on_result,
+                )
                 # a restored experiment keeps its finished trials: their runs must still be there
-                gone = [i for i, r in enumerate(results) if isinstance(r, dict)
-                        and r.get("status") == "ok"
-                        and not (trials[i].run_dir / "summary.json").exists()]  # fmt: skip
-                for i, r in zip(gone, runner.map(run_trial, [trials[i] for i in gone]),
-                                strict=True):  # fmt: skip
+                gone = [
+                    i
+                    for i, r in enumerate(results)
+                    if isinstance(r, dict)
+                    and r.get("status") == "ok"
+                    and not (trials[i].run_dir / "summary.json").exists()
+                ]
+                for i, r in zip(
+                    gone, runner.map(run_trial, [trials[i] for i in gone]), strict=True
+                ):
                     results[i] = r
             else:
                 order = sorted(range(len(trials)), key=lambda i: -trials[i].config.episodes)
-                done = runner.map(run_trial, [trials[i] for i in order], return_exceptions=True,
-                                  on_result=lambda k, r: on_result(order[k], r))  # fmt: skip
+                done = runner.map(
+                    run_trial,
+                    [trials[i] for i in order],
+                    return_exceptions=True,
+                    on_result=lambda k, r: on_result(order[k], r),
+                )
                 results = [None] * len(trials)
                 for k, i in enumerate(order):
                     results[i] = done[k]
@@ -197,5 +223,5 @@ def _sweep_json(sweep: Sweep) -> dict:
                 "run_dir": f"trials/{t.id}",
             }
             for t in sweep.trials
-        ],  # fmt: skip
+        ],
     }

@@ -31,22 +31,25 @@ def rank(sweep: Sweep, results: list[dict]) -> list[dict]:
         censored = [x if x is not None else budget + 1 for x in reliable]
         firsts = [r["first_success_episode"] for _, r in ok if r["first_success_episode"]]
         validation = [r["validation_success"] for _, r in ok if r["validation_success"] is not None]
-        rows.append({
-            "configuration": f"c{i:03d}",
-            "params": {k: params[k] for k in sweep.swept},
-            "seeds": len(pairs),
-            "finished": len(ok),
-            "failed": len(pairs) - len(ok),
-            "budget": budget,
-            "reliable_success_median": median(censored),
-            "reliable_success_iqm": iqm(censored),
-            "reliable_per_seed": [None if x is None else int(x) for x in reliable],
-            "first_success_median": median(firsts),
-            "final_success_rate": float(np.mean([r["final_success_rate"] for _, r in ok]))
-            if ok else math.nan,
-            "validation_success": float(np.mean(validation)) if validation else math.nan,
-            "validation_per_seed": validation,
-        })  # fmt: skip
+        rows.append(
+            {
+                "configuration": f"c{i:03d}",
+                "params": {k: params[k] for k in sweep.swept},
+                "seeds": len(pairs),
+                "finished": len(ok),
+                "failed": len(pairs) - len(ok),
+                "budget": budget,
+                "reliable_success_median": median(censored),
+                "reliable_success_iqm": iqm(censored),
+                "reliable_per_seed": [None if x is None else int(x) for x in reliable],
+                "first_success_median": median(firsts),
+                "final_success_rate": float(np.mean([r["final_success_rate"] for _, r in ok]))
+                if ok
+                else math.nan,
+                "validation_success": float(np.mean(validation)) if validation else math.nan,
+                "validation_per_seed": validation,
+            }
+        )
 
     def key(row: dict) -> tuple:
         def low(x: float) -> float:  # NaN (nothing finished) sorts last
@@ -97,18 +100,30 @@ def write_summary(out: Path, sweep: Sweep, results: list[dict]) -> list[dict]:
     out = Path(out)
     remove_stale_temp_files(out)
     ranking = rank(sweep, results)
-    columns = [c for c in SUMMARY_COLUMNS
-               if sweep.validation is not None or c[0] != "validation_success"]  # fmt: skip
+    columns = [
+        c for c in SUMMARY_COLUMNS if sweep.validation is not None or c[0] != "validation_success"
+    ]
     # per trial
     buffer = io.StringIO()
-    fields = ["trial", "configuration", "seed", *sweep.swept,
-              *(k for k in RESULT_KEYS if k != "traceback")]  # fmt: skip
+    fields = [
+        "trial",
+        "configuration",
+        "seed",
+        *sweep.swept,
+        *(k for k in RESULT_KEYS if k != "traceback"),
+    ]
     writer = csv.DictWriter(buffer, fieldnames=fields, lineterminator="\n")
     writer.writeheader()
     for t, r in zip(sweep.trials, results, strict=True):
-        writer.writerow({"trial": t.id, "configuration": f"c{t.index:03d}", "seed": t.seed,
-                         **{k: _csv_value(t.params[k]) for k in sweep.swept},
-                         **{k: r[k] for k in RESULT_KEYS if k != "traceback"}})  # fmt: skip
+        writer.writerow(
+            {
+                "trial": t.id,
+                "configuration": f"c{t.index:03d}",
+                "seed": t.seed,
+                **{k: _csv_value(t.params[k]) for k in sweep.swept},
+                **{k: r[k] for k in RESULT_KEYS if k != "traceback"},
+            }
+        )
     write_text_atomic(out / "trials.csv", buffer.getvalue())
     # per configuration, ranked
     buffer = io.StringIO()
@@ -118,8 +133,11 @@ def write_summary(out: Path, sweep: Sweep, results: list[dict]) -> list[dict]:
     for row in ranking:
         writer.writerow({k: _csv_value(row[k]) for k in keys})
     write_text_atomic(out / "summary.csv", buffer.getvalue())
-    by = ("mean closed-loop validation success on " + sweep.validation.scenarios
-          if sweep.validation else "the median episode of reliable success")  # fmt: skip
+    by = (
+        "mean closed-loop validation success on " + sweep.validation.scenarios
+        if sweep.validation
+        else "the median episode of reliable success"
+    )
     lines = [
         f"# Sweep {sweep.name}",
         "",
@@ -141,11 +159,15 @@ def write_summary(out: Path, sweep: Sweep, results: list[dict]) -> list[dict]:
         lines += ["", f"## Failed trials ({len(failed)} of {len(sweep.trials)})", ""]
         for t, r in failed:
             swept = {k: t.params[k] for k in sweep.swept}
-            lines.append(f"- `{t.id}` ({_cell('{}', swept)}): {r['error']} "
-                         f"(traceback: `errors/{t.id}.txt`)")  # fmt: skip
+            lines.append(
+                f"- `{t.id}` ({_cell('{}', swept)}): {r['error']} (traceback: `errors/{t.id}.txt`)"
+            )
             write_text_atomic(errors / f"{t.id}.txt", (r.get("traceback") or r["error"]) + "\n")
-    lines += ["", "Files: `trials.csv` (every trial), `summary.csv` (this table), "
-              "`summary.png`, `trials/<trial>/` (the run directories)."]  # fmt: skip
+    lines += [
+        "",
+        "Files: `trials.csv` (every trial), `summary.csv` (this table), "
+        "`summary.png`, `trials/<trial>/` (the run directories).",
+    ]
     write_text_atomic(out / "summary.md", "\n".join(lines) + "\n")
     plot_ranking(out / "summary.png", sweep, ranking)
     return ranking
@@ -174,8 +196,15 @@ def plot_ranking(path: Path, sweep: Sweep, ranking: list[dict]) -> None:
         seeds = [(x if x is not None else r["budget"] + 1) for x in r[per_seed]]
         ax.plot(seeds, [yi] * len(seeds), "o", color="black", ms=3)
         if r["failed"]:
-            ax.annotate(f"{r['failed']} failed", (0, yi), xytext=(3, 0), va="center",
-                        textcoords="offset points", color="tab:red", fontsize=7)  # fmt: skip
+            ax.annotate(
+                f"{r['failed']} failed",
+                (0, yi),
+                xytext=(3, 0),
+                va="center",
+                textcoords="offset points",
+                color="tab:red",
+                fontsize=7,
+            )
     ax.set_yticks(y, labels, fontsize=7)
     ax.set_xlabel(
         "validation success rate (mean; dots: seeds)"

@@ -84,7 +84,7 @@ class Sweep:
                 out / "trials" / trial_id(i, s),
                 self.validation,
                 plant_fmu,
-            )  # fmt: skip
+            )
             for i, params in enumerate(self.configurations)
             for s in self.seeds
         ]
@@ -155,8 +155,9 @@ def parse_sweep(data: dict, default_name: str = "sweep", folder: Path = Path("."
         if samples is not None:
             raise ConfigError('samples is for search = "random"')
         keys = list(candidates)
-        configurations = [dict(zip(keys, combo, strict=True))
-                          for combo in itertools.product(*candidates.values())]  # fmt: skip
+        configurations = [
+            dict(zip(keys, combo, strict=True)) for combo in itertools.product(*candidates.values())
+        ]
     else:
         if _not_int(samples) or samples < 1:
             raise ConfigError(f"samples = {samples!r} must be a positive integer (random search)")
@@ -167,8 +168,18 @@ def parse_sweep(data: dict, default_name: str = "sweep", folder: Path = Path("."
             "trials"
         )
     swept = [k for k in candidates if len({_key(c[k]) for c in configurations}) > 1]
-    sweep = Sweep(name, base, base_spec, seeds, search, configurations, swept, validation,
-                  samples, sample_seed)  # fmt: skip
+    sweep = Sweep(
+        name,
+        base,
+        base_spec,
+        seeds,
+        search,
+        configurations,
+        swept,
+        validation,
+        samples,
+        sample_seed,
+    )
     for i, params in enumerate(configurations):  # every configuration valid before any run
         trial_config(base, params, seeds[0], f"{name}-c{i:03d}")
     return sweep
@@ -183,8 +194,12 @@ def _seeds(value: Any) -> list[int]:
         if value < 1:
             raise ConfigError(f"seeds = {value} must be at least 1")
         return list(range(value))
-    if (isinstance(value, list) and value and all(not _not_int(s) and s >= 0 for s in value)
-            and len(set(value)) == len(value)):  # fmt: skip
+    if (
+        isinstance(value, list)
+        and value
+        and all(not _not_int(s) and s >= 0 for s in value)
+        and len(set(value)) == len(value)
+    ):
         return list(value)
     raise ConfigError(f"seeds = {value!r} must be a count or a list of distinct integers >= 0")
 
@@ -279,10 +294,13 @@ def _draw(candidates: dict[str, list], samples: int, seed: int) -> list[dict]:
 
 def _sample(candidates: list, rng: np.random.Generator) -> Any:
     if len(candidates) == 1 and _is_distribution(candidates[0]):
-        (kind, bounds), = candidates[0].items()  # fmt: skip
-        if not (isinstance(bounds, list) and len(bounds) == 2
-                and all(isinstance(b, int | float) and not isinstance(b, bool) for b in bounds)
-                and bounds[0] <= bounds[1]):  # fmt: skip
+        ((kind, bounds),) = candidates[0].items()
+        if not (
+            isinstance(bounds, list)
+            and len(bounds) == 2
+            and all(isinstance(b, int | float) and not isinstance(b, bool) for b in bounds)
+            and bounds[0] <= bounds[1]
+        ):
             raise ConfigError(f"{{ {kind} = {bounds!r} }}: the bounds must be [low, high]")
         lo, hi = bounds
         if kind == "uniform":
@@ -315,6 +333,15 @@ def trial_config(base: TrainConfig, params: dict, seed: int, name: str) -> Train
 
 
 # what a trial's outcome holds (run_trial's dict, trials.csv's columns)
-RESULT_KEYS = ("status", "first_success_episode", "reliable_success_episode",
-               "final_success_rate", "episodes", "env_steps", "validation_success",
-               "validation_collision", "error", "traceback")  # fmt: skip
+RESULT_KEYS = (
+    "status",
+    "first_success_episode",
+    "reliable_success_episode",
+    "final_success_rate",
+    "episodes",
+    "env_steps",
+    "validation_success",
+    "validation_collision",
+    "error",
+    "traceback",
+)
