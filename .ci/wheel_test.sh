@@ -6,7 +6,7 @@
 set -euo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 PYTHON="${PYTHON:-python3}"
-RUN="${RUN:-results/reproduction/runs/basic/seed0}"  # a committed run (config.toml + policy.pt)
+RUN="${RUN:-research/results/reproduction/runs/basic/seed0}"  # a committed run (config.toml + policy.pt)
 
 if [ $# -ge 1 ]; then
     WORK="$(mkdir -p "$1" && cd "$1" && pwd)"

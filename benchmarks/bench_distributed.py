@@ -56,7 +56,7 @@ from report import update_section  # noqa: E402
 # cdrloa is imported inside the functions: a worker process (forkserver, spawn) imports this
 # file again, and should find it as light as the `cdrloa` command is.
 
-RUN = Path(__file__).resolve().parent.parent / "results" / "generalisation" / "seed0"
+RUN = Path(__file__).resolve().parent.parent / "research" / "results" / "generalisation" / "seed0"
 SWEEP = """
 name = "bench"
 base = "paper"

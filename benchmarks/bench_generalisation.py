@@ -5,14 +5,14 @@ ceiling on the same held-out certified random scenarios, calm and with the paper
   `cdrloa validate` (onnxruntime in the loop with the vessel FMU; the mission ends at the goal);
   and the Q-mean ensemble of every committed seed's kept and last policies, exported as one
   ONNX network (`cdrloa export seed0 ... seed0/last_policy.pt ...`) and validated the same way
-  (the rule chosen on a tuning stream of layouts, `results/generalisation/levers.md`);
+  (the rule chosen on a tuning stream of layouts, `research/results/generalisation/levers.md`);
 - the model-predictive controller and the rule-based controller (the policy's own sensors and
   actions) and the planner + tracker (privileged: it plans on the true map and tracks the true
   pose; the ceiling), each in the env with the same episode rules, on the same scenarios.
 
 Run: `python benchmarks/bench_generalisation.py [--preset generalise-long-sonar]` on the runs
-committed under results/generalisation/PRESET/seed*; the controllers fly the preset's sensors and
-actuators (`--baseline-episodes` bounds the slow model-predictive controller's share).
+committed under research/results/generalisation/PRESET/seed*; the controllers fly the preset's
+sensors and actuators (`--baseline-episodes` bounds the slow model-predictive controller's share).
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from cdrloa.util.stats import wilson_interval  # noqa: E402
 from cdrloa.world.sets import parse_scenarios  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
-OUT = ROOT / "results" / "generalisation"
+OUT = ROOT / "research" / "results" / "generalisation"
 CONDITIONS = (("calm", 0.0), ("disturbance gain 1", 1.0))  # (label, disturbance gain)
 
 
@@ -83,9 +83,11 @@ def learning_curve(runs: list[Path], path: Path) -> str:
 
     from matplotlib.figure import Figure
 
+    from cdrloa.training.rundir import EVALUATIONS, open_log
+
     curves = []
     for run in runs:
-        with open(run / "evaluations.csv") as f:
+        with open_log(run / EVALUATIONS) as f:  # the plain file or its .gz
             rows = list(csv.DictReader(f))
         curves.append([(int(r["episode"]), float(r["success_rate"])) for r in rows])
     n = min(len(c) for c in curves)
@@ -186,7 +188,8 @@ def main() -> None:
         "--preset",
         default="generalise",
         choices=("generalise", "generalise-long-sonar"),
-        help="the preset whose runs (results/generalisation/PRESET/seed*) and sensors are measured",
+        help="the preset whose runs (research/results/generalisation/PRESET/seed*) and sensors "
+        "are measured",
     )
     parser.add_argument(
         "--run",

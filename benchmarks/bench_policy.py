@@ -48,8 +48,8 @@ IMPLEMENTATIONS = (
 )
 HOST_FLAGS = ("-O3", "-march=native")  # what a host deployment would compile with; ORT uses AVX too
 RUNS = {
-    "paper": REPO / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0",
-    "relative": REPO / "results" / "generalisation" / "seed0",
+    "paper": REPO / "research" / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0",
+    "relative": REPO / "research" / "results" / "generalisation" / "seed0",
 }
 
 

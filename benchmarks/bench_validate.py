@@ -40,7 +40,7 @@ from cdrloa.world.sets import random_set
 sys.path.insert(0, str(Path(__file__).parent))
 from report import update_section  # noqa: E402
 
-RUN = Path(__file__).resolve().parent.parent / "results" / "generalisation" / "seed0"
+RUN = Path(__file__).resolve().parent.parent / "research" / "results" / "generalisation" / "seed0"
 
 
 def timed(fn) -> tuple[float, object]:
@@ -130,8 +130,8 @@ def main() -> None:
             "",
             f"{args.episodes} episodes × 50 steps of 0.5 s on held-out random scenarios "
             f"(`random:{args.episodes}:7`), relative-mode committed policy "
-            "(`results/generalisation/seed0`, exported), disturbance gain 1, figures off; one run, "
-            "side by side.",
+            "(`research/results/generalisation/seed0`, exported), disturbance gain 1, figures "
+            "off; one run, side by side.",
             "",
             "| path | seconds | per episode ms |",
             "|---|---|---|",

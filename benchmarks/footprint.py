@@ -1,9 +1,9 @@
 """Memory footprint of an exported policy on a Cortex-M4F, from the image export/Makefile builds.
 
-For the committed paper-mode run (results/reproduction/runs/basic/seed0) and relative-mode run
-(results/generalisation/seed0): export it, record one closed-loop episode, build the QEMU
-mps2-an386 harness (`make -C export m4`: -O2, hard-float FPv4-SP, newlib-nano, --gc-sections)
-and report
+For the committed paper-mode run (research/results/reproduction/runs/basic/seed0) and
+relative-mode run (research/results/generalisation/seed0): export it, record one closed-loop
+episode, build the QEMU mps2-an386 harness (`make -C export m4`: -O2, hard-float FPv4-SP,
+newlib-nano, --gc-sections) and report
 
 - flash (.text + .rodata) and RAM (.data + .bss) of the policy alone - the network and runtime
   objects, as linked (from the map file) - plus the libm/libgcc code the policy calls, and of
@@ -47,8 +47,8 @@ from report import update_section  # noqa: E402
 REPO = Path(__file__).resolve().parent.parent
 KIT = REPO / "export"
 RUNS = {  # mode -> (run directory, scenario of the recorded episode, seed)
-    "paper": (REPO / "results/reproduction/runs/basic/seed0", "paper", 0),
-    "relative": (REPO / "results/generalisation/seed0", "random", 10000),
+    "paper": (REPO / "research/results/reproduction/runs/basic/seed0", "paper", 0),
+    "relative": (REPO / "research/results/generalisation/seed0", "random", 10000),
 }
 CROSS = "arm-none-eabi-"
 M4_ARCH = ["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16"]
@@ -441,11 +441,11 @@ def report(results: list[Footprint], toolchain: str) -> str:
         "",
         f"`make -C export m4` ({toolchain}; `-O2 -mcpu=cortex-m4 -mthumb -mfloat-abi=hard "
         "-mfpu=fpv4-sp-d16`, newlib-nano, `-ffunction-sections -fdata-sections "
-        "-Wl,--gc-sections`) for the committed paper-mode run (`results/reproduction/runs/"
-        "basic/seed0`) and relative-mode run (`results/generalisation/seed0`). Flash = `.text` "
-        "+ `.rodata`, RAM = `.data` + `.bss`, as linked (from the map file). The policy = the "
-        "network (`cdrloa_qnet_<hash>.c`, weights as `const float` in `.rodata`) and the runtime "
-        "(`cdrloa_policy.c`); it has no static RAM: its state is the caller's "
+        "-Wl,--gc-sections`) for the committed paper-mode run (`research/results/reproduction/runs/"
+        "basic/seed0`) and relative-mode run (`research/results/generalisation/seed0`). Flash = "
+        "`.text` + `.rodata`, RAM = `.data` + `.bss`, as linked (from the map file). The policy = "
+        "the network (`cdrloa_qnet_<hash>.c`, weights as `const float` in `.rodata`) and the "
+        "runtime (`cdrloa_policy.c`); it has no static RAM: its state is the caller's "
         "`cdrloa_policy_state`.",
         "",
         "| policy | network flash | runtime flash | policy flash | policy RAM | "

@@ -35,7 +35,7 @@ from cdrloa.validate.command import (
 )
 
 REPO = Path(__file__).resolve().parent.parent
-RELATIVE_RUN = REPO / "results" / "generalisation" / "seed0"
+RELATIVE_RUN = REPO / "research" / "results" / "generalisation" / "seed0"
 ONE_THREAD = {
     "OMP_NUM_THREADS": "1",
     "MKL_NUM_THREADS": "1",

@@ -22,8 +22,8 @@ from cdrloa.policy.onnx_policy import OnnxPolicy
 
 REPO = Path(__file__).resolve().parent.parent
 RUNS = {
-    "paper": REPO / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0",
-    "relative": REPO / "results" / "generalisation" / "seed0",
+    "paper": REPO / "research" / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0",
+    "relative": REPO / "research" / "results" / "generalisation" / "seed0",
 }
 OUTPUTS = ("action", "tau_u", "tau_r", "q_0", "q_1", "q_2", "q_3")
 

@@ -35,8 +35,8 @@ from cdrloa.world.scenario import Obstacle, Scenario, paper_scenario
 
 REPO = Path(__file__).resolve().parent.parent
 RUNS = {
-    "paper": REPO / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0",
-    "relative": REPO / "results" / "generalisation" / "seed0",
+    "paper": REPO / "research" / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0",
+    "relative": REPO / "research" / "results" / "generalisation" / "seed0",
 }
 FIELDS = ("states", "actions", "taus", "collided", "reached", "min_clearance", "distance_to_goal")
 # the paper scenario, started off the origin so that a lost start value would show

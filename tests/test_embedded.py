@@ -38,8 +38,8 @@ from cdrloa.training.config import load_config
 REPO = Path(__file__).resolve().parents[1]
 KIT = REPO / "export"
 RUNS = {
-    "paper": REPO / "results" / "reproduction" / "runs" / "basic" / "seed0",
-    "relative": REPO / "results" / "generalisation" / "seed0",
+    "paper": REPO / "research" / "results" / "reproduction" / "runs" / "basic" / "seed0",
+    "relative": REPO / "research" / "results" / "generalisation" / "seed0",
 }
 # recording name -> (policy, [(env settings over the run's config, seeds), ...]). The paper
 # scenario and the FMU's disturbance are deterministic: the calm seeds repeat one episode (which

@@ -29,8 +29,8 @@ from cdrloa.policy.onnx_policy import OnnxPolicy, PolicyFileError, PolicyInputEr
 
 REPO = Path(__file__).resolve().parent.parent
 RUNS = {
-    "paper": REPO / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0",
-    "relative": REPO / "results" / "generalisation" / "seed0",
+    "paper": REPO / "research" / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0",
+    "relative": REPO / "research" / "results" / "generalisation" / "seed0",
 }
 # |ΔQ| <= 1e-5 * max(1, |Q|): an absolute 1e-5 is below float32 resolution for the relative-mode
 # policy, whose Q-values reach |Q| ~ 70 (one ulp at 64 is 7.6e-6; torch and onnxruntime sum

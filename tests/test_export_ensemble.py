@@ -26,12 +26,12 @@ from cdrloa.policy.metadata import PolicyMetadata
 from cdrloa.policy.onnx_policy import OnnxPolicy
 
 REPO = Path(__file__).resolve().parent.parent
-LONG_SONAR = REPO / "results" / "generalisation" / "generalise-long-sonar"
+LONG_SONAR = REPO / "research" / "results" / "generalisation" / "generalise-long-sonar"
 # two runs' kept policies and one run's last policy
 MEMBERS = [LONG_SONAR / "seed0", LONG_SONAR / "seed1", LONG_SONAR / "seed0" / "last_policy.pt"]
 POLICY_FILES = [LONG_SONAR / "seed0" / "policy.pt", LONG_SONAR / "seed1" / "policy.pt", MEMBERS[2]]
-PAPER_RUN = REPO / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0"
-GENERALISE_RUN = REPO / "results" / "generalisation" / "seed0"  # 16 beams reaching 3 m
+PAPER_RUN = REPO / "research" / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0"
+GENERALISE_RUN = REPO / "research" / "results" / "generalisation" / "seed0"  # 16 beams reaching 3 m
 # relative to max(1, |Q|), as in test_export.py: float32 sums in other orders
 Q_TOLERANCE = 1e-5
 

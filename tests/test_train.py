@@ -173,7 +173,9 @@ def test_a_run_written_before_prioritised_replay_existed_is_the_same_run_without
     schedule, policy-averaging and mirror keys: they ran with uniform replay, a constant step
     size, the online network as the policy and no mirror images, the defaults, so they match
     them; asking for any of those does not."""
-    saved = REPO / "results" / "generalisation" / "generalise" / "seed0" / "config.toml"
+    saved = (
+        REPO / "research" / "results" / "generalisation" / "generalise" / "seed0" / "config.toml"
+    )
     assert "prioritized_replay" not in saved.read_text()
     assert "lr_decay_steps" not in saved.read_text()
     (tmp_path / "config.toml").write_text(saved.read_text())
@@ -195,9 +197,9 @@ def test_a_run_written_before_prioritised_replay_existed_is_the_same_run_without
 
 @pytest.mark.parametrize("name", ["generalise", "generalise-long-sonar"])
 def test_the_committed_generalisation_runs_are_their_preset_at_their_seed(name):
-    """`cdrloa train --preset NAME --seed S` trains what results/generalisation/NAME/seedS
+    """`cdrloa train --preset NAME --seed S` trains what research/results/generalisation/NAME/seedS
     holds: the command the README gives for each committed run."""
-    runs = sorted((REPO / "results" / "generalisation" / name).glob("seed*"))
+    runs = sorted((REPO / "research" / "results" / "generalisation" / name).glob("seed*"))
     assert len(runs) >= 2
     for run in runs:
         seed = int(run.name.removeprefix("seed"))

@@ -34,8 +34,8 @@ REPO = Path(__file__).resolve().parent.parent
 # the library's own FMU is the session's, not build/Vessel.fmu in the checkout
 pytestmark = pytest.mark.usefixtures("library_fmu")
 RUNS = {
-    "paper": REPO / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0",
-    "relative": REPO / "results" / "generalisation" / "seed0",
+    "paper": REPO / "research" / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0",
+    "relative": REPO / "research" / "results" / "generalisation" / "seed0",
 }
 
 

@@ -72,7 +72,7 @@ class ModelPredictiveController:
     show only ~2 m off, and a vessel much above ~1.2 m/s can no longer turn clear of it, while
     a slower one runs out of the 50 steps.
 
-    The defaults were tuned by ``benchmarks/tune_baseline.py`` (coordinate descent, the full
+    The defaults were tuned by ``research/tune_baseline.py`` (coordinate descent, the full
     table there) on 100 random scenarios of its own stream (not training's, not validation's),
     calm and disturbed, by success (goal entered, no collision in the 50 steps):
 

@@ -34,8 +34,8 @@ hand-picked start (lookahead 1.5 m, yaw damping 0.5, margins 0.6/0.3/0.05 m, thr
 collided in 10-14 % of episodes: cutting corners into obstacles, and coasting through the goal
 disc into an obstacle beyond it. The margin chain, the approach slow-down and the station
 keeping fixed those; then one parameter at a time was swept around the defaults
-(``benchmarks/bench_planner.py --sections tune``, table in
-``results/generalisation/planner.md``): the defaults sit on a plateau of 200/200 calm and
+(``research/planner_ceiling.py --sections tune``, table in
+``research/results/generalisation/planner.md``): the defaults sit on a plateau of 200/200 calm and
 disturbed (lookahead 2.5-3 m, yaw damping 0.4-0.5, cruise 20 N; 25 N collides in 4-9 %). A
 corner slow-down (turn thrust when the path ahead bends sharply) was tried and dropped: it
 stalls the disturbed vessel. The defaults, checked on 1000 further scenarios (``[1,

@@ -2,7 +2,7 @@
 
 The greedy action of the mean is a vote weighted by how sure each member is; members trained
 from different seeds err in different layouts, so the mean errs in fewer (measured in
-``results/generalisation/levers.md``, "A Q-value ensemble, exported"). Exported as one ONNX
+``research/results/generalisation/levers.md``, "A Q-value ensemble, exported"). Exported as one ONNX
 graph: the members' subgraphs side by side, their outputs added and divided by their number,
 so the C generator, the controller FMU and the validator take it as they take one network.
 """

@@ -47,7 +47,7 @@ MAX_SEED = 2**63
 # where the paper's copy every C = 50 trails by 0-50) and a shorter, lower epsilon schedule (the
 # guide already makes early exploration useful). Against the earlier defaults (hard copies,
 # eps_decay 5000, eps_end 0.05), median episodes to reliable success over 5 seeds went from 110
-# to 90 calm and from 110 to 80 with disturbance (benchmarks/bench_defaults.py).
+# to 90 calm and from 110 to 80 with disturbance (research/agent_defaults.py).
 AGENT_DEFAULTS: dict[str, Any] = {
     "reward_scale": 0.03,
     "gamma": 0.95,

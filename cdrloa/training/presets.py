@@ -32,7 +32,7 @@ def _paper_robustness() -> dict[str, Any]:
 # Exploration without the hand-coded guide (README "Training"): ez-greedy, and a count bonus
 # beta / sqrt(visits) on the 1 m cell of the observed x, y (frame features 4, 5). With the
 # perturbed training starts it learns the paper scenario in 4 of 5 seeds calm and disturbed
-# within 300 episodes (benchmarks/bench_unguided.py).
+# within 300 episodes (research/unguided.py).
 UNGUIDED_AGENT: dict[str, Any] = {
     **AGENT_DEFAULTS,
     "guide_fraction": 0.0,

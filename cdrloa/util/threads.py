@@ -11,7 +11,7 @@ import os
 def configure_torch_threads(num_threads: int | None = None) -> int:
     """Set torch's intra-op (and, if still possible, inter-op) thread count; returns it.
 
-    Default 1, from ``benchmarks/bench_threads.py`` on the 2-core CPU target (results in
+    Default 1, from ``research/torch_threads.py`` on the 2-core CPU target (results in
     BENCHMARKS.md): with the ~22k-parameter ``QNetwork`` a second intra-op thread makes acting,
     an update and a training episode no faster (within noise), while two training processes
     with two threads each oversubscribe the cores and run ~10x slower than with one each. One

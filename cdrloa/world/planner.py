@@ -27,7 +27,7 @@ which is the point: ``random_scenario`` allows 0.5 m channels. The vessel cannot
 tuning stream the privileged ``cdrloa.control.tracker.PathTrackerController`` strays from its
 plan by 0.25 m in the median and 0.8 m at the 95th percentile (calm; 0.20 and 0.67 m disturbed). How
 narrow a gap it threads was measured head-on through a fence of discs with one gap
-(``benchmarks/bench_planner.py``, 60 runs per width, calm / disturbed): 0.6 m gaps (what
+(``research/planner_ceiling.py``, 60 runs per width, calm / disturbed): 0.6 m gaps (what
 margin 0.3 would certify) in 70 / 70 % of runs, 1.0 m gaps (margin 0.5) in 87 / 90 %, 1.2 m
 gaps (margin 0.6) in 97 / 98 %. So 0.5 m certifies only gaps the best controller here gets
 through about nine times in ten. A wider margin costs detours: at 0.8 m, 1.5 % of the default
@@ -35,7 +35,7 @@ generator's layouts are too long for an episode, none at 0.5 m (or 0.3 m).
 
 ``max_path_length`` (``DEFAULT_MAX_PATH_LENGTH`` = 18 m) is the horizon check: the plan must fit
 the episode (50 steps of 0.5 s = 25 s, from rest). Measured with the real FMU through the env
-(``benchmarks/bench_planner.py``): driven by ``PathTrackerController`` at its 20 N cruise
+(``research/planner_ceiling.py``): driven by ``PathTrackerController`` at its 20 N cruise
 thrust along 200 routes too long to finish (tuning stream, goals 26-32 m away), the vessel gets
 27.5 m along its plan in 25 s in the median and 25.3 m at the 5th percentile, calm; 26.3 and
 24.4 m with the disturbance (gain 1: a mean -3 N surge force). 18 m is 3/4 of the disturbed

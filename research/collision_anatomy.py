@@ -1,0 +1,97 @@
+"""Where a policy's collisions happen: for each collided episode of a validation report, the
+vessel's motion and the struck obstacle's bearing at the collision step.
+
+Replays the report's collided episodes in the env (the validator's loop is the env bit for bit,
+``tests/test_validate.py``) with the exported policy, and prints the share of collisions going
+astern (surge u < 0), with the obstacle abaft the beam (|bearing| > 90 deg) and with the struck
+obstacle on a sonar beam one step before the collision (seen, not slipped between two beams),
+and quantiles.
+
+Run: ``python research/collision_anatomy.py RUN_DIR POLICY.onnx REPORT_DIR [--scenarios S]
+[--disturbance G]``, with the REPORT_DIR that ``cdrloa validate --report`` wrote for the same
+policy, scenarios and disturbance (default: certified:1000, calm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import cdrloa
+from cdrloa.policy.onnx_policy import OnnxPolicy
+from cdrloa.training.config import load_config
+from cdrloa.world.geometry import sonar_ranges, wrap_angle
+from cdrloa.world.sets import parse_scenarios
+
+
+def collision_step(env, policy, scenario) -> tuple[float, float, float, float]:
+    """(bearing of the struck obstacle [deg], surge u, sway v) at the first collision, and what
+    the sonar read on that obstacle alone one step before (``sonar_range``: no beam on it)."""
+    unwrapped = env.unwrapped
+    obs, _ = env.reset(seed=0, options={"scenario": scenario})
+    obstacles = scenario.obstacle_array()
+    while True:
+        before = unwrapped.plant.state.copy()
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        if info["collided"] or terminated or truncated:
+            break
+    x, y, psi, u, v, _ = unwrapped.plant.state
+    gaps = np.hypot(obstacles[:, 0] - x, obstacles[:, 1] - y) - 2 * obstacles[:, 2]
+    struck = obstacles[int(np.argmin(gaps))]
+    bearing = wrap_angle(math.atan2(struck[1] - y, struck[0] - x) - psi)
+    read = sonar_ranges(
+        before[0], before[1], before[2], struck[None], unwrapped.beam_angles, unwrapped.sonar_range
+    ).min()
+    return math.degrees(bearing), float(u), float(v), float(read)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path, help="the run directory (its env settings)")
+    parser.add_argument("policy", type=Path, help="its exported policy.onnx")
+    parser.add_argument("report", type=Path, help="the validation report directory")
+    parser.add_argument("--scenarios", default="certified:1000")
+    parser.add_argument("--disturbance", type=float, default=0.0, help="gain")
+    args = parser.parse_args()
+    with open(args.report / "episodes.csv") as f:
+        rows = [r for r in csv.DictReader(f) if r["family"] == "nominal"]
+    scenarios = {s.name: s for s in parse_scenarios(args.scenarios)}
+    env_settings = {
+        k: v for k, v in load_config(args.run / "config.toml").env.items() if k != "scenario"
+    }
+    env = gym.make(cdrloa.ENV_ID, **{**env_settings, "disturbance": args.disturbance})
+    policy = OnnxPolicy(args.policy)
+    hits = [
+        collision_step(env, policy, scenarios[r["scenario"]])
+        for r in rows
+        if r["collision"] == "True"
+    ]
+    env.close()
+    if not hits:
+        print(f"no collisions in {len(rows)} episodes")
+        return
+    bearing, u, v, read = (np.array(c) for c in zip(*hits, strict=True))
+    seen = read < env.unwrapped.sonar_range
+    print(
+        f"{len(hits)} collisions in {len(rows)} episodes: going astern (u < 0) "
+        f"{np.mean(u < 0):.2f}, obstacle abaft the beam (|bearing| > 90 deg) "
+        f"{np.mean(np.abs(bearing) > 90):.2f}, struck obstacle on a beam one step before "
+        f"{np.mean(seen):.2f}"
+    )
+    for name, values in (
+        ("|bearing| deg", np.abs(bearing)),
+        ("u m/s", u),
+        ("v m/s", v),
+        ("beam range on it one step before, m", read[seen]),
+    ):
+        q = np.percentile(values, [10, 25, 50, 75, 90])
+        print(f"  {name}: 10/25/50/75/90 % = " + " / ".join(f"{x:.2f}" for x in q))
+
+
+if __name__ == "__main__":
+    main()
