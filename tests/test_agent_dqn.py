@@ -463,19 +463,6 @@ def test_save_load_policy_round_trip(tmp_path):
         DQN.load(tmp_path / "other.pt")
 
 
-def test_old_format_checkpoints_load_as_policies_but_do_not_resume(tmp_path):
-    env = ChainEnv()
-    agent = DQN.from_env(env, small_config())
-    run(agent, env, 2)
-    state = torch.load(agent.save_checkpoint(tmp_path / "ckpt.pt"), weights_only=True)
-    state["format"] = "cdrloa.dqn.checkpoint/1"  # what the torch.optim.Adam version wrote
-    torch.save(state, tmp_path / "old.pt")
-    obs = np.random.default_rng(2).normal(size=(16, 4, 9)).astype(np.float32)
-    np.testing.assert_array_equal(DQN.load(tmp_path / "old.pt").predict(obs), agent.predict(obs))
-    with pytest.raises(ValueError, match="cannot resume from it.*DQN.load"):
-        DQN.load_checkpoint(tmp_path / "old.pt")
-
-
 @pytest.mark.parametrize("max_grad_norm", [None, 10.0])
 def test_non_finite_gradients_stop_training_with_or_without_clipping(max_grad_norm):
     env = ChainEnv()

@@ -91,11 +91,13 @@ def test_goal_reward_terms_and_checks():
             make_reward("goal", shaping_gamma=bad)
 
 
-def test_settings_added_later_stay_out_of_configs_that_do_not_use_them():
-    """An older run's resolved config (and its hash in exported policies) reads the same."""
-    text = to_toml(resolved(preset("smoke")))
-    assert "shaping_gamma" not in text and "selection_" not in text
-    assert "selection_seeds" in to_toml(resolved(preset("paper")))
+def test_a_resolved_config_writes_every_setting_out():
+    """Every setting is in config.toml, at its default too (None: the env's own default)."""
+    data = tomllib.loads(to_toml(resolved(preset("smoke"))))
+    assert data["selection_seeds"] == [] and data["start_noise"] == [0.0, 0.0]
+    assert data["curriculum_episodes"] == 0 and data["verification_starts"] == 0
+    assert "shaping_gamma" not in data["env"] and data["agent"]["mirror_augment"] is False
+    assert tomllib.loads(to_toml(resolved(preset("paper"))))["selection_seeds"] == list(range(20))
 
 
 def test_ez_greedy_holds_exploratory_actions():
@@ -243,7 +245,6 @@ def test_training_starts_are_perturbed_by_the_episode_seed_and_nothing_else_is(t
     config = preset("smoke").replace(episodes=4, eval_every=2, start_noise=[0.5, 0.3])
     run = train(config, tmp_path / "p", progress=False).run_dir
     assert tomllib.loads((run / "config.toml").read_text())["start_noise"] == [0.5, 0.3]
-    assert "start_noise" not in to_toml(preset("smoke"))  # off: configs read as they did
     assert len(read(run / "metrics.csv")) == 4 and len(read(run / "evaluations.csv")) == 2
     with pytest.raises(ConfigError, match="start_noise perturbs the start of a fixed scenario"):
         train(SMALL.replace(start_noise=[0.3, 0.0]), tmp_path / "r", progress=False)
@@ -352,7 +353,6 @@ def test_verified_selection_resumes_to_the_same_run(tmp_path):
     train(config, half, resume=True, progress=False)
     assert read(half / "evaluations.csv") == rows
     assert json.loads((half / "summary.json").read_text())["selected_robust_starts"] == 3
-    assert "verification_starts" not in to_toml(preset("smoke"))  # off: configs read as they did
 
 
 @pytest.mark.parametrize(

@@ -256,15 +256,17 @@ def test_resume_without_config_toml_compares_with_the_checkpoint(finished, tmp_p
     assert "episodes = 8" in (run / "config.toml").read_text()
 
 
-def test_an_old_checkpoint_without_settings_needs_config_toml(finished, tmp_path):
+def test_a_checkpoint_without_settings_is_not_resumed(finished, tmp_path):
     run = copy_run(finished, tmp_path / "run")
     state = torch.load(run / "checkpoint.pt", weights_only=True)
     assert "basic" in state.pop("run_config")
     torch.save(state, run / "checkpoint.pt")
     with pytest.raises(ValueError, match=r"config\.toml was written by a run with other settings"):
         train(SMOKE.replace(episodes=8, seed=3), run, resume=True, progress=False)
+    with pytest.raises(RunDirectoryError, match=r"checkpoint\.pt does not record the settings"):
+        train(SMOKE.replace(episodes=8), run, resume=True, progress=False)  # config.toml or not
     (run / "config.toml").unlink()
-    with pytest.raises(RunDirectoryError, match=r"checkpoint\.pt does not record.*config\.toml"):
+    with pytest.raises(RunDirectoryError, match=r"checkpoint\.pt does not record the settings"):
         train(SMOKE.replace(episodes=8), run, resume=True, progress=False)
 
 

@@ -44,9 +44,6 @@ Guide = Callable[[np.ndarray], int]  # a prior policy (e.g. a rule-based control
 
 POLICY_FORMAT = "cdrloa.dqn.policy/1"
 CHECKPOINT_FORMAT = "cdrloa.dqn.checkpoint/2"  # /2: FlatAdam state instead of torch.optim.Adam
-# /1 checkpoints hold the same policy part, so DQN.load reads them; their optimiser state does
-# not fit FlatAdam, so they cannot be resumed.
-OLD_CHECKPOINT_FORMAT = "cdrloa.dqn.checkpoint/1"
 
 
 class CheckpointError(ValueError):
@@ -465,7 +462,7 @@ class DQN:
 
         A file that is empty, damaged, truncated, not a cdrloa file or missing part of the
         policy raises ``CheckpointError`` naming it; a missing file raises FileNotFoundError."""
-        formats = (POLICY_FORMAT, CHECKPOINT_FORMAT, OLD_CHECKPOINT_FORMAT)
+        formats = (POLICY_FORMAT, CHECKPOINT_FORMAT)
         state = _load(path, *formats)
         _require(path, state, _POLICY_KEYS, "policy")
         with _state_errors(path, "policy"):
@@ -524,13 +521,7 @@ class DQN:
 
         Damaged or incomplete files raise ``CheckpointError`` naming the path, before any global
         RNG is touched."""
-        state = _load(path, CHECKPOINT_FORMAT, OLD_CHECKPOINT_FORMAT)
-        if state["format"] == OLD_CHECKPOINT_FORMAT:
-            raise CheckpointError(
-                f"{path} is a {OLD_CHECKPOINT_FORMAT} checkpoint (torch.optim.Adam state, before "
-                "the flat-parameter optimiser); training cannot resume from it. DQN.load reads "
-                "its policy; start a new run to continue training"
-            )
+        state = _load(path, CHECKPOINT_FORMAT)
         _require(path, state, _CHECKPOINT_KEYS, "checkpoint")
         run_config = state.get("run_config")
         if run_config is not None and not isinstance(run_config, str):

@@ -306,25 +306,10 @@ def _plain(value: Any, key: str) -> Any:
     raise ConfigError(f"{key}: cannot write {type(value).__name__} to TOML")
 
 
-# Settings added after runs were committed: left out of config.toml at their default, so the
-# resolved config (and its hash in exported policies) of a run that does not use them is the
-# text it always was.
-LATER_DEFAULTS: dict[str, Any] = {
-    "selection_seeds": [],
-    "selection_start_noise": [0.0, 0.0],
-    "curriculum_episodes": 0,
-    "start_noise": [0.0, 0.0],
-    "selection_target": 0.0,
-    "extra_episodes": 0,
-    "verification_starts": 0,
-}
-
-
 def to_toml(config: TrainConfig) -> str:
+    """The configuration as TOML: every setting written out (``resolved`` first for the
+    defaults), None inside [env] and [agent] left out."""
     data = config.to_dict()
-    for key, default in LATER_DEFAULTS.items():
-        if (list(data[key]) if isinstance(default, list) else data[key]) == default:
-            del data[key]
     # None inside [env] and [agent] means "the default": left out, as TOML has no null
     return tomli_w.dumps({k: _plain(v, k) for k, v in data.items()})
 

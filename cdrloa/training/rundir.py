@@ -41,7 +41,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from ..agent.config import DQNConfig
 from ..env.reward import PAPER_TERMS, Reward, make_reward
 from ..util.atomic import write_bytes_atomic
 from .config import TrainConfig, as_toml_data, read_toml, resolved
@@ -126,22 +125,6 @@ def _reward_of(env: dict) -> Reward | None:
 # What a run may change when it is continued: the training before the budget's end does not
 # depend on them, so a continued run equals one started with the new values.
 BUDGET_KEYS = ("episodes", "extra_episodes", "selection_target")
-# Settings added after runs were written: a saved config without one ran as this value.
-ADDED_SETTINGS = {
-    f"agent.{name}": getattr(DQNConfig(), name)
-    for name in (
-        "prioritized_replay",
-        "priority_alpha",
-        "priority_beta",
-        "priority_beta_steps",
-        "lr_end",
-        "lr_decay_steps",
-        "policy_average",
-        "mirror_augment",
-    )
-}
-
-
 def check_same_run(run_dir: Path, config: TrainConfig, context: str, hint: str = "") -> None:
     """Raise unless ``run_dir/config.toml`` is ``config`` up to the episode budget (a continued
     run may be longer, or have another extension; every other setting must be the one it
@@ -161,7 +144,6 @@ def check_settings(saved: dict, source: Path, config: TrainConfig, context: str,
         f"{key}: {old!r} there, {new!r} here"
         for key, old, new in _differences(saved, wanted)
         if key not in BUDGET_KEYS
-        and not (old is _MISSING and ADDED_SETTINGS.get(key, _MISSING) == new)
     ]
     if changed:
         raise ValueError(

@@ -1,17 +1,17 @@
 """Training runs: the DQN on VesselAvoid-v0 with metrics, evaluations, checkpoints and resume.
 
-``train(config, run_dir)`` trains a run into its directory (the format: ``cdrloa.training.rundir``):
-it writes the resolved ``config.toml``, appends a row to ``metrics.csv`` after every episode and
-one to ``evaluations.csv`` after every greedy evaluation (one every ``eval_every`` episodes,
-with the policy selection's episodes when the run selects its policy), saves ``checkpoint.pt``
-every ``checkpoint_every`` episodes and at the end, then the policies and ``summary.json``.
+``train(config, run_dir)`` trains a run into its directory (the format is
+``cdrloa.training.rundir``'s): it writes the resolved ``config.toml``, appends a row to
+``metrics.csv`` after every episode and one to ``evaluations.csv`` after every greedy evaluation
+(one every ``eval_every`` episodes, with the policy selection's episodes when the run selects
+its policy), saves ``checkpoint.pt`` every ``checkpoint_every`` episodes and at the end, then
+the policies and ``summary.json``.
 
 ``resume=True`` continues from ``checkpoint.pt``; the CSV rows written after that checkpoint
 are dropped and recomputed, so a resumed run ends with exactly the files of an uninterrupted one.
 ``--resume`` refuses, before writing anything, when the settings differ from those stored in
-the checkpoint (or, for older checkpoints without them, from ``config.toml``; with neither it
-refuses), and when the logs lack rows the checkpoint covers. At every start, temp files of
-writers that died (SIGKILL, power cut) are removed.
+the checkpoint or in ``config.toml``, and when the logs lack rows the checkpoint covers. At
+every start, temp files of writers that died (SIGKILL, power cut) are removed.
 
 ``train_or_reuse`` reuses a finished run, continues a shorter one and trains a missing one.
 """
@@ -77,18 +77,12 @@ def make_env(config: TrainConfig) -> gym.Env:
 def _check_checkpoint_settings(
     checkpoint: Path, stored: str | None, config: TrainConfig, context: str
 ) -> None:
-    """Compare ``config`` with the settings stored in the checkpoint; a checkpoint from before
-    they were stored can only be checked against config.toml (``check_same_run``), so without
-    that file it is refused."""
+    """Compare ``config`` with the settings stored in the checkpoint."""
     if stored is None:
-        saved_path = checkpoint.parent / CONFIG
-        if not saved_path.exists():
-            raise RunDirectoryError(
-                f"{context}: {checkpoint} does not record the settings it was trained with (it "
-                f"predates checkpoints that do) and {saved_path} is missing, so nothing says "
-                "which run it continues. Restore config.toml, or start a new run in another --out"
-            )
-        return
+        raise RunDirectoryError(
+            f"{context}: {checkpoint} does not record the settings it was trained with, so "
+            "nothing says which run it continues; start a new run in another --out"
+        )
     try:
         saved = tomllib.loads(stored)
     except tomllib.TOMLDecodeError as exc:
@@ -362,7 +356,7 @@ def train_or_reuse(config: TrainConfig, run_dir: str | Path, *, progress: bool =
                 f"{run_dir} was trained for {done} episodes, more than the {config.episodes} "
                 "asked for; use another --out"
             )
-        extension = [saved.get(k, 0) for k in BUDGET_KEYS[1:]]  # none before they existed
+        extension = [saved.get(k) for k in BUDGET_KEYS[1:]]
         same = extension == [getattr(config, k) for k in BUDGET_KEYS[1:]]
         if done == config.episodes and same and (run_dir / POLICY).exists():
             return run_dir

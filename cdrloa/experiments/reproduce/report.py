@@ -40,7 +40,7 @@ def summarise(out: Path, exp: Experiment, seeds: list[int], learners: int = LEAR
     for seed in seeds:
         evals = evaluations(out, exp, seed)  # the learning speed is the first learner's
         runs = learner_runs(out, exp, seed, learners)
-        trained.append(sum(s.get("episodes_trained", s["episodes"]) for _, s in runs))
+        trained.append(sum(s["episodes_trained"] for _, s in runs))
         tried.append(len(runs))
         run, kept = kept_run(runs)
         rate = kept.get("selected_robust_success_rate")
