@@ -125,6 +125,8 @@ def _reward_of(env: dict) -> Reward | None:
 # What a run may change when it is continued: the training before the budget's end does not
 # depend on them, so a continued run equals one started with the new values.
 BUDGET_KEYS = ("episodes", "extra_episodes", "selection_target")
+
+
 def check_same_run(run_dir: Path, config: TrainConfig, context: str, hint: str = "") -> None:
     """Raise unless ``run_dir/config.toml`` is ``config`` up to the episode budget (a continued
     run may be longer, or have another extension; every other setting must be the one it
