@@ -6,7 +6,7 @@
 set -euo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 PYTHON="${PYTHON:-python3}"
-RUN="${RUN:-research/results/reproduction/runs/basic/seed0}"  # a committed run (config.toml + policy.pt)
+RUN="${RUN:-tests/data/runs/paper}"  # a committed run (config.toml + policy.pt): the tests' fixture
 
 if [ $# -ge 1 ]; then
     WORK="$(mkdir -p "$1" && cd "$1" && pwd)"

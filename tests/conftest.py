@@ -24,9 +24,9 @@ from cdrloa.fmi.builder import BuildOptions, build_fmu
 # Tests over ~4 s (``pytest --durations=30``) in files that do not mark themselves ``slow``:
 # node id (or a file: all its tests, when the cost is a module fixture they share) -> the cost.
 SLOW = {
-    "tests/test_controller_fmu.py": "exports the committed runs' Controller FMUs (~16 s fixture)",
-    "tests/test_cosim.py": "exports the committed runs, Sensors FMUs, co-simulation (~16 s)",
-    "tests/test_export.py": "exports the committed runs, 10,000 recorded observations (~13 s)",
+    "tests/test_controller_fmu.py": "exports the fixture runs' Controller FMUs (~16 s fixture)",
+    "tests/test_cosim.py": "exports the fixture runs, Sensors FMUs, co-simulation (~16 s)",
+    "tests/test_export.py": "exports the fixture runs, 10,000 recorded observations (~13 s)",
     "tests/test_embedded.py": "exports, cross-compiles, runs QEMU (~13 s fixture)",
     "tests/test_run_integrity.py::test_a_trainer_killed_at_random_moments_resumes_to_the_"
     "uninterrupted_result": "kills a trainer at random moments and resumes it (~25 s)",

@@ -34,8 +34,7 @@ from cdrloa.validate.command import (
     validate,
 )
 
-REPO = Path(__file__).resolve().parent.parent
-RELATIVE_RUN = REPO / "research" / "results" / "generalisation" / "seed0"
+RELATIVE_RUN = Path(__file__).resolve().parent / "data" / "runs" / "relative"
 ONE_THREAD = {
     "OMP_NUM_THREADS": "1",
     "MKL_NUM_THREADS": "1",

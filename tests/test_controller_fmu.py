@@ -20,11 +20,8 @@ from cdrloa.fmi.fmu import FMU, FMUError, FMUInputError
 from cdrloa.plant import Plant
 from cdrloa.policy.onnx_policy import OnnxPolicy
 
-REPO = Path(__file__).resolve().parent.parent
-RUNS = {
-    "paper": REPO / "research" / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0",
-    "relative": REPO / "research" / "results" / "generalisation" / "seed0",
-}
+RUNS_DIR = Path(__file__).resolve().parent / "data" / "runs"  # tests/data/make_fixtures.py
+RUNS = {"paper": RUNS_DIR / "paper", "relative": RUNS_DIR / "relative"}
 OUTPUTS = ("action", "tau_u", "tau_r", "q_0", "q_1", "q_2", "q_3")
 
 

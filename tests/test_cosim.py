@@ -33,11 +33,8 @@ from cdrloa.policy.onnx_policy import OnnxPolicy
 from cdrloa.world.layouts import random_scenario
 from cdrloa.world.scenario import Obstacle, Scenario, paper_scenario
 
-REPO = Path(__file__).resolve().parent.parent
-RUNS = {
-    "paper": REPO / "research" / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0",
-    "relative": REPO / "research" / "results" / "generalisation" / "seed0",
-}
+RUNS_DIR = Path(__file__).resolve().parent / "data" / "runs"  # tests/data/make_fixtures.py
+RUNS = {"paper": RUNS_DIR / "paper", "relative": RUNS_DIR / "relative"}
 FIELDS = ("states", "actions", "taus", "collided", "reached", "min_clearance", "distance_to_goal")
 # the paper scenario, started off the origin so that a lost start value would show
 OFF_ORIGIN = replace(paper_scenario(), name="paper-off-origin", start=(0.5, -0.4, 0.3))

@@ -37,10 +37,8 @@ from cdrloa.training.config import load_config
 
 REPO = Path(__file__).resolve().parents[1]
 KIT = REPO / "export"
-RUNS = {
-    "paper": REPO / "research" / "results" / "reproduction" / "runs" / "basic" / "seed0",
-    "relative": REPO / "research" / "results" / "generalisation" / "seed0",
-}
+RUNS_DIR = Path(__file__).resolve().parent / "data" / "runs"  # tests/data/make_fixtures.py
+RUNS = {"paper": RUNS_DIR / "paper", "relative": RUNS_DIR / "relative"}
 # recording name -> (policy, [(env settings over the run's config, seeds), ...]). The paper
 # scenario and the FMU's disturbance are deterministic: the calm seeds repeat one episode (which
 # checks the reset), so the disturbed set varies the gain and adds random layouts.
@@ -343,19 +341,28 @@ def test_qemu_run_fails_on_a_recording_with_one_action_altered(exported, recordi
 
 @needs_cross
 def test_qemu_run_fails_when_the_stack_overflows(exported, recordings, tmp_path):
-    """The network needs ~6 KiB of stack: a 4 KiB reservation must fail the run, not pass it
-    on whatever the overflow left in the heap below the stack."""
+    """A stack reservation smaller than what the run needs (its high-water mark with the default
+    16 KiB, measured here first) must fail the run, not pass it on whatever the overflow left in
+    the heap below the stack."""
     rec = _qemu_recording(recordings, "paper")
     header = tmp_path / "episode.h"
     header.write_text(episode_header(rec))
-    args = [f"POLICY_DIR={exported['paper'] / 'c'}", f"EPISODE={header}", f"BUILD_DIR={tmp_path}"]
-    _built(_make("m4", *args, "STACK_SIZE=4096"))
-    run = subprocess.run(
-        [*QEMU, tmp_path / "m4" / "harness.elf"],
-        capture_output=True,
-        text=True,
-        timeout=QEMU_TIMEOUT,
-        stdin=subprocess.DEVNULL,
-    )
-    assert run.returncode == 255, f"{run.stdout}\n{run.stderr}"
+    args = [f"POLICY_DIR={exported['paper'] / 'c'}", f"EPISODE={header}"]
+
+    def run_with(stack: int | None, build: Path) -> subprocess.CompletedProcess:
+        size = () if stack is None else (f"STACK_SIZE={stack}",)
+        _built(_make("m4", *args, f"BUILD_DIR={build}", *size))
+        return subprocess.run(
+            [*QEMU, build / "m4" / "harness.elf"],
+            capture_output=True,
+            text=True,
+            timeout=QEMU_TIMEOUT,
+            stdin=subprocess.DEVNULL,
+        )
+
+    enough = run_with(None, tmp_path / "default")
+    assert enough.returncode == 0, f"{enough.stdout}\n{enough.stderr}"
+    mark = int(re.search(r"stack high-water mark (\d+) of", enough.stdout).group(1))
+    run = run_with(mark * 2 // 3 // 8 * 8, tmp_path / "small")  # two thirds of the need
+    assert run.returncode == 255, f"high-water mark {mark}: {run.stdout}\n{run.stderr}"
     assert "stack overflow" in run.stdout

@@ -27,11 +27,8 @@ from cdrloa.export.run import load_run
 from cdrloa.policy.metadata import PolicyMetadata, PolicyMetadataError
 from cdrloa.policy.onnx_policy import OnnxPolicy, PolicyFileError, PolicyInputError
 
-REPO = Path(__file__).resolve().parent.parent
-RUNS = {
-    "paper": REPO / "research" / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0",
-    "relative": REPO / "research" / "results" / "generalisation" / "seed0",
-}
+RUNS_DIR = Path(__file__).resolve().parent / "data" / "runs"  # tests/data/make_fixtures.py
+RUNS = {"paper": RUNS_DIR / "paper", "relative": RUNS_DIR / "relative"}
 # |ΔQ| <= 1e-5 * max(1, |Q|): an absolute 1e-5 is below float32 resolution for the relative-mode
 # policy, whose Q-values reach |Q| ~ 70 (one ulp at 64 is 7.6e-6; torch and onnxruntime sum
 # in other orders and differ by a few ulp there)

@@ -25,13 +25,13 @@ from cdrloa.export.run import load_run
 from cdrloa.policy.metadata import PolicyMetadata
 from cdrloa.policy.onnx_policy import OnnxPolicy
 
-REPO = Path(__file__).resolve().parent.parent
-LONG_SONAR = REPO / "research" / "results" / "generalisation" / "generalise-long-sonar"
+RUNS_DIR = Path(__file__).resolve().parent / "data" / "runs"  # tests/data/make_fixtures.py
+SEED0, SEED1 = RUNS_DIR / "long-sonar-seed0", RUNS_DIR / "long-sonar-seed1"  # 32 beams, 5 m
 # two runs' kept policies and one run's last policy
-MEMBERS = [LONG_SONAR / "seed0", LONG_SONAR / "seed1", LONG_SONAR / "seed0" / "last_policy.pt"]
-POLICY_FILES = [LONG_SONAR / "seed0" / "policy.pt", LONG_SONAR / "seed1" / "policy.pt", MEMBERS[2]]
-PAPER_RUN = REPO / "research" / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0"
-GENERALISE_RUN = REPO / "research" / "results" / "generalisation" / "seed0"  # 16 beams reaching 3 m
+MEMBERS = [SEED0, SEED1, SEED0 / "last_policy.pt"]
+POLICY_FILES = [SEED0 / "policy.pt", SEED1 / "policy.pt", MEMBERS[2]]
+PAPER_RUN = RUNS_DIR / "paper"
+GENERALISE_RUN = RUNS_DIR / "relative"  # 16 beams reaching 3 m
 # relative to max(1, |Q|), as in test_export.py: float32 sums in other orders
 Q_TOLERANCE = 1e-5
 
@@ -141,7 +141,7 @@ def test_a_policy_listed_twice_a_missing_one_or_no_run_is_refused(tmp_path):
     with pytest.raises(ExportError, match="policy.pt is listed twice"):  # the run's kept policy
         export([MEMBERS[0], POLICY_FILES[0]], tmp_path / "o", c_code=False, fmu_versions=())
     with pytest.raises(ExportError, match="best_policy.pt: no such policy file"):
-        export([MEMBERS[0], LONG_SONAR / "seed1" / "best_policy.pt"], tmp_path / "o")
+        export([MEMBERS[0], SEED1 / "best_policy.pt"], tmp_path / "o")
     with pytest.raises(ExportError, match="no run directory given"):
         export([], tmp_path / "o", c_code=False, fmu_versions=())
 

@@ -26,7 +26,7 @@ from cdrloa.testing.pytest_plugin import ClosedLoop, assert_success, format_outc
 pytest_plugins = ["pytester"]
 
 REPO = Path(__file__).resolve().parent.parent
-PAPER_RUN = REPO / "research" / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0"
+PAPER_RUN = REPO / "tests" / "data" / "runs" / "paper"  # tests/data/make_fixtures.py
 EXAMPLE = REPO / "docs" / "examples" / "test_policy_in_the_loop.py"
 ENTRY_POINT = any(
     ep.value == "cdrloa.testing.pytest_plugin" for ep in entry_points(group="pytest11")

@@ -30,13 +30,10 @@ from cdrloa.world.layouts import random_scenario
 from cdrloa.world.scenario import Scenario, ScenarioError, paper_scenario, save_scenario
 from cdrloa.world.sets import parse_scenarios, random_set
 
-REPO = Path(__file__).resolve().parent.parent
 # the library's own FMU is the session's, not build/Vessel.fmu in the checkout
 pytestmark = pytest.mark.usefixtures("library_fmu")
-RUNS = {
-    "paper": REPO / "research" / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0",
-    "relative": REPO / "research" / "results" / "generalisation" / "seed0",
-}
+RUNS_DIR = Path(__file__).resolve().parent / "data" / "runs"  # tests/data/make_fixtures.py
+RUNS = {"paper": RUNS_DIR / "paper", "relative": RUNS_DIR / "relative"}
 
 
 @pytest.fixture(scope="module")

@@ -12,8 +12,8 @@ the option. The fixtures and the marker come from the ``cdrloa`` pytest plugin, 
 the package; see docs/pytest-plugin.md.
 
 The thresholds below are requirements, not descriptions of any particular policy: the paper-mode
-policy of the reproduction (``research/results/reproduction/runs/basic-disturbed/seed0``) passes the
-paper-scenario tests and fails the random-layout one, which is what a paper-mode policy does.
+policy of the test suite's fixture run (``tests/data/runs/paper``) passes the paper-scenario tests
+and fails the random-layout one, which is what a paper-mode policy does.
 """
 
 import pytest
