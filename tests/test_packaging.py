@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -102,7 +103,9 @@ def test_the_wheel_ships_the_c_sources_the_runtime_and_the_modelica_package(whee
     assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names)
     assert "Requires-Python: >=3.11" in meta
     assert "License-Expression: MIT" in meta
-    assert "tomli" not in meta
+    # TOML is read by the standard library's tomllib (Python >= 3.11): no tomli; tomli-w writes it
+    required = re.findall(r"^Requires-Dist: ([A-Za-z0-9_.-]+)", meta, re.M)
+    assert "tomli" not in required and "tomli-w" in required
 
 
 INSTALLED_ENV = """
@@ -206,7 +209,8 @@ def test_python_floor_and_license_agree():
     assert project["tool"]["ruff"]["target-version"] == "py311"
     assert project["project"]["license"] == "MIT"
     assert project["project"]["license-files"] == ["LICENSE"]
-    assert not any(d.startswith("tomli") for d in project["project"]["dependencies"])
+    names = [re.match(r"[A-Za-z0-9_.-]+", d).group(0) for d in project["project"]["dependencies"]]
+    assert "tomli" not in names  # tomllib reads TOML; tomli-w (a writer) is a dependency
     assert "Copyright (c) 2026 CDRLOA authors" in (REPO / "LICENSE").read_text()
     assert "slow" in " ".join(project["tool"]["pytest"]["ini_options"]["markers"])
 
