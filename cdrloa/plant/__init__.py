@@ -1,5 +1,5 @@
 """The vessel as a plant: ``vessel`` (``Plant``, the FMU instance with its fast stepping loop)
-and ``model`` (``VesselModel``, the FMU's calm-water equations in numpy, for planning).
+and ``model`` (``VesselModel``, the FMU's equations in numpy, for planning).
 
 ``from cdrloa.plant import Plant`` works as it always did; the names load on first use, so
 importing ``cdrloa.plant.model`` does not load fmpy."""

@@ -1,4 +1,4 @@
-"""The vessel's dynamics in numpy: the FMU's calm-water equations for planning and checks.
+"""The vessel's dynamics in numpy: the FMU's equations, for planning and for checks.
 
 The same equations as ``fmu_build/vessel/vessel.c`` (and ``modelica/``): the mass matrix M,
 Coriolis C(nu), damping D(nu) and the kinematics, plus the generalised force of a disturbance:
