@@ -121,8 +121,8 @@ $(M4_DIR)/policy/%.o: $(POLICY)/%.c $(M4_DIR)/config.stamp
 
 $(M4_DIR)/main.o: $(KIT)/harness/main.c $(M4_DIR)/config.stamp
 	@mkdir -p $(@D)
-	$(M4_CC) $(M4_ALL_CFLAGS) -I$(POLICY) -DCDRLOA_EMBEDDED_EPISODE -include $(EPISODE_ABS) \
-	    -MMD -MP -c $< -o $@
+	$(M4_CC) $(M4_ALL_CFLAGS) -I$(POLICY) -I$(KIT)/m4 -DCDRLOA_EMBEDDED_EPISODE \
+	    -include $(EPISODE_ABS) -MMD -MP -c $< -o $@
 
 $(M4_DIR)/startup.o: $(KIT)/m4/startup.c $(M4_DIR)/config.stamp
 	@mkdir -p $(@D)

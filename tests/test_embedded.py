@@ -6,7 +6,8 @@ onnxruntime and the Python observation pipeline in the loop.
 (b) the runtime and the network compile warning-free (-std=c99 -Wall -Wextra -Werror) for the
     host and for Cortex-M4F, in both observation modes;
 (c) the cross-compiled image under QEMU takes the recorded actions (exit 0), a recording
-    with one action altered makes it exit 1, and a too-small stack makes it exit 255;
+    with one action altered makes it exit 1, and a too-small stack makes it exit 4 (the exit
+    codes: export/README.md);
 (d) malformed harness input exits 2 naming the line.
 Tests needing arm-none-eabi-gcc / newlib / qemu-system-arm skip unless they are installed
 (`make embedded-toolchain` installs them; CI runs it).
@@ -336,7 +337,7 @@ def test_qemu_run_fails_on_a_recording_with_one_action_altered(exported, recordi
         timeout=QEMU_TIMEOUT,
         stdin=subprocess.DEVNULL,
     )
-    assert run.returncode == 1, f"{run.stdout}\n{run.stderr}"  # the number of mismatches
+    assert run.returncode == 1, f"{run.stdout}\n{run.stderr}"  # CDRLOA_M4_EXIT_MISMATCH
     assert f"mismatch: episode {episode} step {step}: " in run.stdout
     assert f"1 of {rec.steps} actions differ from the recording: FAIL" in run.stdout
 
@@ -357,5 +358,5 @@ def test_qemu_run_fails_when_the_stack_overflows(exported, recordings, tmp_path)
         timeout=QEMU_TIMEOUT,
         stdin=subprocess.DEVNULL,
     )
-    assert run.returncode == 255, f"{run.stdout}\n{run.stderr}"
+    assert run.returncode == 4, f"{run.stdout}\n{run.stderr}"  # CDRLOA_M4_EXIT_STACK
     assert "stack overflow" in run.stdout

@@ -18,9 +18,12 @@
  * Embedded build (-DCDRLOA_EMBEDDED_EPISODE, with the header cdrloa.export.recording.
  * episode_header wrote given by -include FILE or -DCDRLOA_EPISODE_HEADER='"FILE"'): runs the
  * recording built into the image, compares each action with the recorded one, prints a summary
- * (stdout: semihosting on the target) and returns the number of mismatches, capped at 255, from
- * main; on QEMU with semihosting that becomes the emulator's exit status. No file I/O, no
- * timing, no heap use of its own.
+ * (stdout: semihosting on the target) and returns from main CDRLOA_M4_EXIT_OK (0) when every
+ * action matches, CDRLOA_M4_EXIT_MISMATCH (1) when any differs (the count is printed); on QEMU
+ * with semihosting that becomes the emulator's exit status. The other codes come from
+ * m4/startup.c (cdrloa_m4.h): 3 a fault, 4 a stack overflow; 2 is a bad input (the host build's
+ * usage and input errors; the PIL image's lost framing). No file I/O, no timing, no heap use
+ * of its own.
  */
 #ifndef CDRLOA_EMBEDDED_EPISODE
 #define _POSIX_C_SOURCE 200809L /* clock_gettime */
@@ -32,6 +35,8 @@
 #include "cdrloa_policy.h"
 
 #ifdef CDRLOA_EMBEDDED_EPISODE
+
+#include "cdrloa_m4.h"
 
 #ifdef CDRLOA_EPISODE_HEADER
 #include CDRLOA_EPISODE_HEADER
@@ -70,7 +75,7 @@ int main(void) {
     }
     printf("cdrloa harness: %d of %d actions differ from the recording: %s\n", mismatches, k,
            mismatches ? "FAIL" : "OK");
-    return mismatches > 255 ? 255 : mismatches;
+    return mismatches ? CDRLOA_M4_EXIT_MISMATCH : CDRLOA_M4_EXIT_OK;
 }
 
 #else /* host build */

@@ -1,19 +1,23 @@
-/* Start-up code for the Cortex-M4F harness image on QEMU's mps2-an386 (memory map: mps2_an386.ld).
+/* Start-up code for the Cortex-M4F kit images on QEMU's mps2-an386 (memory map: mps2_an386.ld).
  *
  * Reset_Handler enables the FPU (CPACR CP10/CP11 full access) before any C code runs - the image
  * is built with -mfloat-abi=hard, so any function may touch the FPU registers - then
  * cdrloa_m4_start copies .data from its load image, zeroes .bss, paints the stack, sets up
  * newlib (rdimon semihosting handles, constructors), calls main and passes its return value to
  * exit(), which newlib turns into a semihosting SYS_EXIT_EXTENDED: QEMU's exit code. Before
- * exiting it prints the stack high-water mark it measured, and exits 255 instead when the whole
- * stack reservation was used (an overflow into the heap). A fault exits with code 255 after a
- * message, so a crash fails the run instead of hanging it. Linked with -nostartfiles: this
- * replaces newlib's crt0. */
+ * exiting it prints the stack high-water mark it measured, and exits CDRLOA_M4_EXIT_STACK (4)
+ * instead when the whole stack reservation was used (an overflow into the heap). A fault
+ * prints its name, the fault status registers and the faulting PC on the semihosting console
+ * and exits CDRLOA_M4_EXIT_FAULT (3), so a crash fails the run instead of hanging it. The exit
+ * codes are in cdrloa_m4.h and export/README.md. Linked with -nostartfiles: this replaces
+ * newlib's crt0. */
 #include <errno.h>
 #include <stddef.h>
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
+
+#include "cdrloa_m4.h"
 
 /* linker-script symbols (mps2_an386.ld) */
 extern uint32_t __data_start__[], __data_end__[], __data_load__[];
@@ -45,22 +49,83 @@ static uint32_t semihost(uint32_t op, const void *arg) {
     return r0;
 }
 
-static void fault(const char *what) {
-    semihost(SYS_WRITE0, "cdrloa m4: ");
-    semihost(SYS_WRITE0, what);
-    semihost(SYS_WRITE0, " - stopping\n");
-    const uint32_t block[2] = {ADP_STOPPED_APPLICATION_EXIT, 255u};
+void cdrloa_m4_console(const char *text) { semihost(SYS_WRITE0, text); }
+
+__attribute__((noreturn)) static void semihost_exit(uint32_t code) {
+    const uint32_t block[2] = {ADP_STOPPED_APPLICATION_EXIT, code};
     semihost(SYS_EXIT_EXTENDED, block);
     for (;;) {
     }
 }
 
-static void nmi_handler(void) { fault("NMI"); }
-static void hardfault_handler(void) { fault("HardFault"); }
-static void memmanage_handler(void) { fault("MemManage fault"); }
-static void busfault_handler(void) { fault("BusFault"); }
-static void usagefault_handler(void) { fault("UsageFault"); }
-static void unexpected_handler(void) { fault("unexpected exception or interrupt"); }
+static char *hex32(char *out, uint32_t value) {
+    *out++ = '0';
+    *out++ = 'x';
+    for (int shift = 28; shift >= 0; shift -= 4) {
+        *out++ = "0123456789abcdef"[(value >> shift) & 15u];
+    }
+    return out;
+}
+
+static char *append(char *out, const char *text) {
+    while (*text) *out++ = *text++;
+    return out;
+}
+
+#define SCB_CFSR (*(volatile const uint32_t *)0xE000ED28u)
+#define SCB_HFSR (*(volatile const uint32_t *)0xE000ED2Cu)
+
+/* CFSR bits (MemManage, BusFault, UsageFault status), named in the fault message */
+static const struct {
+    uint8_t bit;
+    const char *name;
+} cfsr_bits[] = {
+    {0, "IACCVIOL"}, {1, "DACCVIOL"}, {3, "MUNSTKERR"}, {4, "MSTKERR"}, {5, "MLSPERR"},
+    {8, "IBUSERR"}, {9, "PRECISERR"}, {10, "IMPRECISERR"}, {11, "UNSTKERR"}, {12, "STKERR"},
+    {13, "LSPERR"}, {16, "UNDEFINSTR"}, {17, "INVSTATE"}, {18, "INVPC"}, {19, "NOCP"},
+    {24, "UNALIGNED"}, {25, "DIVBYZERO"},
+};
+
+static const char *const fault_names[] = {"NMI", "HardFault", "MemManage fault", "BusFault",
+                                          "UsageFault", "unexpected exception or interrupt"};
+
+/* "cdrloa m4: HardFault (CFSR 0x... UNDEFINSTR, HFSR 0x..., PC 0x...) - stopping, exit code 3"
+ * on the console, then exit 3. `frame`: the exception frame the core stacked (PC at [6]). */
+__attribute__((used, noreturn)) void cdrloa_m4_fault(const uint32_t *frame, uint32_t kind) {
+    static char message[256];
+    const uint32_t cfsr = SCB_CFSR;
+    char *p = append(message, "cdrloa m4: ");
+    p = append(p, fault_names[kind < 6 ? kind : 5]);
+    p = hex32(append(p, " (CFSR "), cfsr);
+    for (size_t i = 0; i < sizeof cfsr_bits / sizeof cfsr_bits[0]; i++) {
+        if (cfsr & (1u << cfsr_bits[i].bit)) p = append(append(p, " "), cfsr_bits[i].name);
+    }
+    p = hex32(append(p, ", HFSR "), SCB_HFSR);
+    p = hex32(append(p, ", PC "), frame[6]);
+    p = append(p, ") - stopping, exit code 3\n");
+    *p = '\0';
+    semihost(SYS_WRITE0, message);
+    semihost_exit(CDRLOA_M4_EXIT_FAULT);
+}
+
+/* Naked, so that the stack is as the core left it: r0 = the stacked frame (MSP or PSP, by
+ * EXC_RETURN bit 2), r1 = which exception. */
+#define FAULT_ENTRY(function, kind)                                                            \
+    __attribute__((naked)) static void function(void) {                                        \
+        __asm__ volatile("tst lr, #4\n\t"                                                      \
+                         "ite eq\n\t"                                                          \
+                         "mrseq r0, msp\n\t"                                                   \
+                         "mrsne r0, psp\n\t"                                                   \
+                         "movs r1, #" #kind "\n\t"                                             \
+                         "b cdrloa_m4_fault\n\t");                                             \
+    }
+FAULT_ENTRY(nmi_handler, 0)
+FAULT_ENTRY(hardfault_handler, 1)
+FAULT_ENTRY(memmanage_handler, 2)
+FAULT_ENTRY(busfault_handler, 3)
+FAULT_ENTRY(usagefault_handler, 4)
+FAULT_ENTRY(unexpected_handler, 5)
+#undef FAULT_ENTRY
 
 typedef union {
     void (*handler)(void);
@@ -107,11 +172,27 @@ static uint32_t *current_sp(void) {
     return sp;
 }
 
-/* Bytes of the stack reservation ever written, found from the paint left in it. */
-static size_t stack_high_water(void) {
+size_t cdrloa_m4_stack_high_water(void) {
     const volatile uint32_t *p = __StackLimit;
     while (p < __StackTop && *p == STACK_PAINT) p++;
     return (size_t)((uintptr_t)__StackTop - (uintptr_t)p);
+}
+
+size_t cdrloa_m4_stack_size(void) {
+    return (size_t)((uintptr_t)__StackTop - (uintptr_t)__StackLimit);
+}
+
+int cdrloa_m4_stack_overflowed(void) {
+    return *(volatile const uint32_t *)__StackLimit != STACK_PAINT;
+}
+
+void cdrloa_m4_exit(int code) {
+    if (cdrloa_m4_stack_overflowed()) {
+        semihost(SYS_WRITE0, "cdrloa m4: stack overflow: the stack reservation was used up; "
+                             "give it more (make STACK_SIZE=N, __stack_size__) - exit code 4\n");
+        semihost_exit(CDRLOA_M4_EXIT_STACK);
+    }
+    semihost_exit((uint32_t)code);
 }
 
 void cdrloa_m4_start(void) {
@@ -130,14 +211,14 @@ void cdrloa_m4_start(void) {
     initialise_monitor_handles();
     __libc_init_array();
     const int rc = main();
-    const size_t used = stack_high_water();
-    const size_t size = (size_t)((uintptr_t)__StackTop - (uintptr_t)__StackLimit);
+    const size_t used = cdrloa_m4_stack_high_water();
+    const size_t size = cdrloa_m4_stack_size();
     printf("m4: stack high-water mark %u of %u bytes, heap used %u of %u bytes\n",
            (unsigned)used, (unsigned)size, (unsigned)(brk - __end__),
            (unsigned)(__HeapLimit - __end__));
     if (used >= size) { /* the bottom word is written: the stack ran into the heap below it */
         printf("m4: stack overflow: give it more (make STACK_SIZE=N, __stack_size__)\n");
-        exit(255);
+        exit(CDRLOA_M4_EXIT_STACK);
     }
     exit(rc);
 }
