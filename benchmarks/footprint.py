@@ -16,6 +16,9 @@ and report
 - the stack high-water mark the image measured under QEMU (startup.c paints the stack) for the
   whole program, startup and printf included, as a cross-check when qemu-system-arm is there.
 
+The map-file and call-graph code is the kit's own (export/image_footprint.py, standard library
+only): the same code refuses at build time an image whose stack does not fit.
+
 Writes the "Footprint on Cortex-M4F" section of BENCHMARKS.md. Needs the cross toolchain
 (`make embedded-toolchain`). Run: `python benchmarks/footprint.py [--no-write]`.
 """
@@ -23,14 +26,12 @@ Writes the "Footprint on Cortex-M4F" section of BENCHMARKS.md. Needs the cross t
 from __future__ import annotations
 
 import argparse
-import bisect
 import re
 import shutil
 import subprocess
 import sys
 import tempfile
-from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
@@ -41,11 +42,22 @@ from cdrloa.export import export
 from cdrloa.export.recording import episode_header, record_episodes
 from cdrloa.onnx_policy import OnnxPolicy
 
-sys.path.insert(0, str(Path(__file__).parent))
-from report import update_section  # noqa: E402
-
 REPO = Path(__file__).resolve().parent.parent
 KIT = REPO / "export"
+sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(KIT))  # the kit's own stack and size code, shared with its stack check
+from image_footprint import (  # noqa: E402
+    FLASH_SECTIONS,
+    RAM_SECTIONS,
+    Chain,
+    largest_frame,
+    map_contributions,
+    reached_library_code,
+    section_sizes,
+    worst_chain,
+)
+from report import update_section  # noqa: E402
+
 RUNS = {  # mode -> (run directory, scenario of the recorded episode, seed)
     "paper": (REPO / "results/reproduction/runs/basic/seed0", "paper", 0),
     "relative": (REPO / "results/generalisation/seed0", "random", 10000),
@@ -53,8 +65,6 @@ RUNS = {  # mode -> (run directory, scenario of the recorded episode, seed)
 CROSS = "arm-none-eabi-"
 M4_ARCH = ["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16"]
 QEMU = "qemu-system-arm -M mps2-an386 -nographic -semihosting-config enable=on,target=native"
-FLASH_SECTIONS = (".text", ".rodata")
-RAM_SECTIONS = (".data", ".bss")
 PART_ORDER = (
     "network", "runtime", "harness main", "recording", "startup",
     "libm", "libgcc", "newlib-nano + rdimon", "linker fill",
@@ -66,267 +76,6 @@ def run(cmd: list[str], **kwargs) -> str:
     if result.returncode != 0:
         raise SystemExit(f"{' '.join(map(str, cmd))} failed:\n{result.stdout}\n{result.stderr}")
     return result.stdout
-
-
-# ---- sizes from the map file -------------------------------------------------------------------
-
-
-def part_of(path: str, section: str) -> str:
-    name = Path(path.split("(")[0]).name
-    if name.startswith("cdrloa_qnet_"):
-        return "network"
-    if name == "cdrloa_policy.o":
-        return "runtime"
-    if name == "main.o":
-        return "recording" if section.startswith(".rodata.cdrloa_episode_") else "harness main"
-    if name == "startup.o":
-        return "startup"
-    if name == "libm.a":
-        return "libm"
-    if name == "libgcc.a":
-        return "libgcc"
-    if name.startswith(("libc", "libg", "librdimon")):
-        return "newlib-nano + rdimon"
-    return "linker fill"
-
-
-def map_contributions(map_file: Path) -> dict[tuple[str, str], int]:
-    """(part, output section) -> bytes, over the allocated output sections."""
-    text = map_file.read_text()
-    text = text[text.index("Linker script and memory map") :]
-    entry = re.compile(r"^ (\S+)(?:\s+0x([0-9a-f]+)\s+0x([0-9a-f]+)(?:\s+(\S.*))?)?$")
-    continued = re.compile(r"^\s+0x([0-9a-f]+)\s+0x([0-9a-f]+)\s+(\S.*)$")
-    output = re.compile(r"^(\.\S+)")
-    sizes: dict[tuple[str, str], int] = defaultdict(int)
-    current, pending = None, None
-    for line in map(str.rstrip, text.splitlines()):
-        if m := output.match(line):
-            current, pending = m.group(1), None
-            continue
-        if current is None or line.startswith(" *(") or line.startswith(" KEEP("):
-            continue
-        if (m := entry.match(line)) and not line.startswith("  "):
-            name, size, path = m.group(1), m.group(3), m.group(4)
-            if size is None:
-                pending = name
-                continue
-            sizes[(part_of(path or "", name), current)] += int(size, 16)
-            pending = None
-        elif pending and (m := continued.match(line)):
-            sizes[(part_of(m.group(3), pending), current)] += int(m.group(2), 16)
-            pending = None
-    return sizes
-
-
-def section_sizes(elf: Path) -> dict[str, int]:
-    out = {}
-    for line in run([CROSS + "size", "-A", "-d", elf]).splitlines():
-        parts = line.split()
-        if len(parts) == 3 and parts[0].startswith(".") and parts[1].isdigit():
-            out[parts[0]] = int(parts[1])
-    return out
-
-
-# ---- stack: call graph and frames --------------------------------------------------------------
-
-
-@dataclass
-class Function:
-    name: str
-    address: int
-    frame: int = 0  # bytes: every push / vpush / sub sp / pre-indexed store to sp, added up
-    calls: set[int] = field(default_factory=set)  # addresses of functions called or jumped to
-    indirect: bool = False  # blx/bx through a register: callees unknown
-    dynamic: bool = False  # sub sp by a register: frame size unknown
-
-
-REGLIST = re.compile(r"\{([^}]*)\}")
-CONDITIONAL_BRANCH = re.compile(r"b(eq|ne|cs|cc|hs|lo|mi|pl|vs|vc|hi|ls|ge|lt|gt|le)")
-TARGET = re.compile(r"^([0-9a-f]+) <([^>+]+)(\+0x[0-9a-f]+)?>")
-
-
-def _reglist_bytes(operands: str) -> int:
-    m = REGLIST.search(operands)
-    total = 0
-    for item in m.group(1).split(",") if m else []:
-        item = item.strip()
-        width = 8 if item.startswith("d") else 4
-        if "-" in item:
-            lo, hi = (int(re.sub(r"\D", "", r)) for r in item.split("-"))
-            total += width * (hi - lo + 1)
-        elif item:
-            total += width
-    return total
-
-
-def disassemble(elf: Path) -> dict[int, Function]:
-    """Every function of the image with its frame and callees, from objdump -d."""
-    functions: dict[int, Function] = {}
-    order: list[Function] = []
-    last: dict[int, tuple[str, str]] = {}
-    header = re.compile(r"^([0-9a-f]+) <(.+)>:$")
-    insn = re.compile(r"^\s+([0-9a-f]+):\s+(\S+)\s*(.*)$")
-    branches: list[tuple[Function, int]] = []
-    fn = None
-    for line in run([CROSS + "objdump", "-d", "--no-show-raw-insn", elf]).splitlines():
-        if m := header.match(line):
-            fn = Function(m.group(2), int(m.group(1), 16))
-            functions[fn.address] = fn
-            order.append(fn)
-            continue
-        if fn is None or not (m := insn.match(line)):
-            continue
-        op, args = m.group(2), m.group(3).split(";")[0].split("@")[0].strip()
-        if op.startswith(".") or op == "nop":  # literal pool data, alignment padding
-            continue
-        last[fn.address] = (op, args)
-        base = op.split(".")[0]
-        if base in ("push", "vpush") or (base in ("stmdb", "vstmdb") and args.startswith("sp!")):
-            fn.frame += _reglist_bytes(args)
-        elif base in ("sub", "subw") and re.match(r"sp, (sp, )?#", args):
-            fn.frame += int(args.rsplit("#", 1)[1], 0)
-        elif base in ("sub", "subw") and args.startswith("sp,"):
-            fn.dynamic = True
-        elif base in ("str", "strd") and (pre := re.search(r"\[sp, #-(\d+)\]!", args)):
-            fn.frame += int(pre.group(1))
-        elif base in ("bl", "blx", "b") or CONDITIONAL_BRANCH.fullmatch(base):
-            if t := TARGET.match(args):
-                branches.append((fn, int(t.group(1), 16)))
-            elif base in ("blx",):
-                fn.indirect = True
-        elif base == "bx" and args != "lr":
-            fn.indirect = True
-    starts = sorted(functions)
-    for fn, target in branches:  # calls, tail calls, jumps into another function's code
-        owner = functions[starts[bisect.bisect_right(starts, target) - 1]]
-        if owner is not fn:
-            fn.calls.add(owner.address)
-    for fn, following in zip(order[:-1], order[1:], strict=True):  # falling into the next one
-        op, args = last.get(fn.address, ("b", ""))
-        base = op.split(".")[0]
-        ends = base in ("b", "bx", "udf") or (base in ("pop", "ldmia", "ldm") and "pc" in args)
-        ends = ends or (base == "ldr" and args.startswith("pc"))
-        if not ends:
-            fn.calls.add(following.address)
-    return functions
-
-
-def read_callgraph_info(ci_files: list[Path]) -> tuple[dict[str, int], dict[str, set[str]]]:
-    """-fcallgraph-info=su: frame sizes and callee names of the compiled functions."""
-    frames, calls = {}, defaultdict(set)
-    node = re.compile(r'node: \{ title: "([^"]+)" label: "[^"]*\\n(\d+) bytes \(([^)]*)\)')
-    edge = re.compile(r'edge: \{ sourcename: "([^"]+)" targetname: "([^"]+)"')
-    for ci in ci_files:
-        text = ci.read_text()
-        for name, size, _kind in node.findall(text):
-            frames[name] = int(size)
-        for source, target in edge.findall(text):
-            calls[source].add(target)
-    return frames, calls
-
-
-def symbol_addresses(elf: Path) -> dict[str, int]:
-    out = {}
-    for line in run([CROSS + "nm", elf]).splitlines():
-        parts = line.split()
-        if len(parts) == 3 and parts[1] in "tTwW":
-            out[parts[2]] = int(parts[0], 16) & ~1
-    return out
-
-
-@dataclass
-class Chain:
-    bytes: int
-    path: list[tuple[str, int]]  # (function, frame) from the root down
-    unbounded: list[str]  # functions on some path with indirect calls / dynamic frames
-    agree: tuple[int, int] = (0, 0)  # compiled functions whose disassembled frame = GCC's, of
-
-
-def worst_chain(root: str, elf: Path, ci_files: list[Path]) -> Chain:
-    functions = disassemble(elf)
-    addresses = symbol_addresses(elf)
-    ci_frames, ci_calls = read_callgraph_info(ci_files)
-    for name, callees in ci_calls.items():  # GCC's call graph for the compiled code, too
-        if name in addresses and addresses[name] in functions:
-            fn = functions[addresses[name]]
-            fn.calls |= {addresses[c] for c in callees if addresses.get(c) in functions}
-    agree = [0, 0]
-    for name, frame in ci_frames.items():  # GCC's own frame sizes where it has them
-        if name in addresses and addresses[name] in functions:
-            fn = functions[addresses[name]]
-            agree[0] += fn.frame == frame  # checks the disassembly's count of the library's
-            agree[1] += 1
-            fn.frame = frame
-    memo: dict[int, Chain] = {}
-
-    def visit(address: int, active: frozenset) -> Chain:
-        fn = functions[address]
-        if address in active:
-            return Chain(0, [], [f"{fn.name} (recursion)"])
-        if address in memo:
-            return memo[address]
-        unbounded = [fn.name] if fn.indirect or fn.dynamic else []
-        best = Chain(0, [], [])
-        for callee in sorted(fn.calls):
-            sub = visit(callee, active | {address})
-            unbounded += sub.unbounded
-            if sub.bytes > best.bytes:
-                best = sub
-        memo[address] = Chain(fn.frame + best.bytes, [(fn.name, fn.frame), *best.path], unbounded)
-        return memo[address]
-
-    chain = visit(addresses[root], frozenset())
-    chain.agree = (agree[0], agree[1])
-    return chain
-
-
-def largest_frame(su_files: list[Path]) -> tuple[str, int]:
-    best = ("", -1)
-    for su in su_files:
-        for line in su.read_text().splitlines():
-            where, size, _kind = line.rsplit("\t", 2)
-            if int(size) > best[1]:
-                best = (where.rsplit(":", 1)[-1], int(size))
-    return best
-
-
-def reached_library_code(root: str, elf: Path) -> dict[str, int]:
-    """part -> code bytes of the library functions reachable from root (by the call graph)."""
-    functions = disassemble(elf)
-    addresses = symbol_addresses(elf)
-    sizes = {}
-    for line in run([CROSS + "nm", "-S", elf]).splitlines():
-        parts = line.split()
-        if len(parts) == 4 and parts[2] in "tTwW":
-            sizes[int(parts[0], 16) & ~1] = int(parts[1], 16)
-    seen, todo = set(), [addresses[root]]
-    while todo:
-        a = todo.pop()
-        if a not in seen:
-            seen.add(a)
-            todo += functions[a].calls
-    owner = library_owner(elf)
-    out: dict[str, int] = defaultdict(int)
-    for a in seen:
-        part = owner.get(functions[a].name)
-        if part in ("libm", "libgcc", "newlib-nano + rdimon"):
-            out[part] += sizes.get(a, 0)
-    return dict(out)
-
-
-def library_owner(elf: Path) -> dict[str, str]:
-    """function name -> part, from the map file's .text input sections and their symbols."""
-    text = elf.with_suffix(".map").read_text()
-    text = text[text.index("Linker script and memory map") :]
-    owner, current = {}, None
-    for line in text.splitlines():
-        if m := re.match(r"^\s+0x[0-9a-f]+\s+0x[0-9a-f]+\s+(\S.*)$", line) or re.match(
-            r"^ \.text\S*\s+0x[0-9a-f]+\s+0x[0-9a-f]+\s+(\S.*)$", line
-        ):
-            current = part_of(m.group(1), "")
-        elif (m := re.match(r"^\s+0x[0-9a-f]+\s+([A-Za-z_]\w*)$", line)) and current:
-            owner[m.group(1)] = current
-    return owner
 
 
 # ---- building and measuring --------------------------------------------------------------------

@@ -11,8 +11,11 @@
 # cdrloa_qnet_<hash>.c). EPISODE: a header from cdrloa.export.recording.episode_header, built
 # into the target image. BUILD_DIR (default: build/ next to this file) holds every output; the
 # flags, POLICY_DIR and EPISODE in use are stamped there, so changing them rebuilds.
+# Every target image is refused at link time when its worst call chain needs more stack than
+# the reservation (image_footprint.py check-stack; STACK_CHECK=0 skips the check).
 # Other knobs: HOST_CC, HOST_CFLAGS, CROSS (tool prefix), M4_CFLAGS, STACK_SIZE / HEAP_SIZE
-# (bytes; default: the linker script's 16 KiB / 8 KiB), QEMU, QEMU_TIMEOUT (s).
+# (bytes; default: the linker script's 16 KiB / 8 KiB), QEMU, QEMU_TIMEOUT (s), PYTHON (runs
+# the stack check; standard library only).
 
 KIT := $(patsubst %/,%,$(dir $(abspath $(lastword $(MAKEFILE_LIST)))))
 BUILD_DIR ?= $(KIT)/build
@@ -29,6 +32,8 @@ STACK_SIZE ?=
 HEAP_SIZE ?=
 QEMU ?= qemu-system-arm
 QEMU_TIMEOUT ?= 60
+STACK_CHECK ?= 1
+PYTHON ?= python3
 
 WARN := -std=c99 -Wall -Wextra -Werror
 M4_ARCH := -mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16
@@ -36,7 +41,7 @@ M4_ALL_CFLAGS = $(M4_ARCH) $(WARN) $(M4_CFLAGS) -ffunction-sections -fdata-secti
                 -fstack-usage -fcallgraph-info=su
 M4_LDSCRIPT := $(KIT)/m4/mps2_an386.ld
 M4_LDFLAGS = $(M4_ARCH) --specs=nano.specs --specs=rdimon.specs -nostartfiles -T $(M4_LDSCRIPT) \
-             -Wl,--gc-sections -Wl,-Map=$(M4_DIR)/harness.map \
+             -Wl,--gc-sections \
              $(if $(STACK_SIZE),-Xlinker --defsym=__stack_size__=$(STACK_SIZE)) \
              $(if $(HEAP_SIZE),-Xlinker --defsym=__heap_size__=$(HEAP_SIZE))
 QEMU_FLAGS := -M mps2-an386 -nographic -semihosting-config enable=on,target=native
@@ -45,6 +50,7 @@ HOST_DIR := $(BUILD_DIR)/host
 M4_DIR := $(BUILD_DIR)/m4
 HOST_BIN := $(HOST_DIR)/harness
 M4_ELF := $(M4_DIR)/harness.elf
+STACK_TOOL := $(KIT)/image_footprint.py
 
 POLICY := $(patsubst %/,%,$(abspath $(POLICY_DIR)))
 NETWORK_SRC := $(wildcard $(POLICY)/cdrloa_qnet_*.c)
@@ -88,6 +94,14 @@ define stamp
 	@if cmp -s $@.new $@; then rm -f $@.new; else mv -f $@.new $@; fi
 endef
 
+# Links $(1) (objects) into $@ with map file $(2), then refuses the image (deletes it, fails)
+# when its worst call chain needs more stack than the linker script reserves.
+define link_checked
+	$(M4_CC) $(M4_LDFLAGS) -Wl,-Map=$(2) $(1) -lm -o $@
+	$(if $(filter 0,$(STACK_CHECK)),@echo "stack check skipped (STACK_CHECK=0)",\
+	@$(PYTHON) $(STACK_TOOL) check-stack $@ --ci $(@D) || { rm -f $@; exit 1; })
+endef
+
 # ---- host -------------------------------------------------------------------------------------
 HOST_OBJS := $(addprefix $(HOST_DIR)/policy/,$(POLICY_NAMES)) $(HOST_DIR)/main.o
 
@@ -113,7 +127,7 @@ M4_OBJS := $(addprefix $(M4_DIR)/policy/,$(POLICY_NAMES)) $(M4_DIR)/main.o $(M4_
 m4: $(M4_ELF)
 
 $(M4_DIR)/config.stamp: FORCE
-	$(call stamp,$(M4_CC) $(M4_ALL_CFLAGS) $(M4_LDFLAGS) $(POLICY) $(EPISODE_ABS))
+	$(call stamp,$(M4_CC) $(M4_ALL_CFLAGS) $(M4_LDFLAGS) $(POLICY) $(EPISODE_ABS) $(STACK_CHECK))
 
 $(M4_DIR)/policy/%.o: $(POLICY)/%.c $(M4_DIR)/config.stamp
 	@mkdir -p $(@D)
@@ -128,8 +142,8 @@ $(M4_DIR)/startup.o: $(KIT)/m4/startup.c $(M4_DIR)/config.stamp
 	@mkdir -p $(@D)
 	$(M4_CC) $(M4_ALL_CFLAGS) -MMD -MP -c $< -o $@
 
-$(M4_ELF): $(M4_OBJS) $(M4_LDSCRIPT)
-	$(M4_CC) $(M4_LDFLAGS) $(M4_OBJS) -lm -o $@
+$(M4_ELF): $(M4_OBJS) $(M4_LDSCRIPT) $(STACK_TOOL)
+	$(call link_checked,$(M4_OBJS),$(M4_DIR)/harness.map)
 
 qemu: $(M4_ELF)
 	@echo "timeout $(QEMU_TIMEOUT) $(QEMU) $(QEMU_FLAGS) -kernel $(M4_ELF)"

@@ -6,8 +6,8 @@ onnxruntime and the Python observation pipeline in the loop.
 (b) the runtime and the network compile warning-free (-std=c99 -Wall -Wextra -Werror) for the
     host and for Cortex-M4F, in both observation modes;
 (c) the cross-compiled image under QEMU takes the recorded actions (exit 0), a recording
-    with one action altered makes it exit 1, and a too-small stack makes it exit 4 (the exit
-    codes: export/README.md);
+    with one action altered makes it exit 1, and a too-small stack is refused at build time
+    (or, with the check off, makes it exit 4; the exit codes: export/README.md);
 (d) malformed harness input exits 2 naming the line.
 Tests needing arm-none-eabi-gcc / newlib / qemu-system-arm skip unless they are installed
 (`make embedded-toolchain` installs them; CI runs it).
@@ -344,13 +344,21 @@ def test_qemu_run_fails_on_a_recording_with_one_action_altered(exported, recordi
 
 @needs_cross
 def test_qemu_run_fails_when_the_stack_overflows(exported, recordings, tmp_path):
-    """The network needs ~6 KiB of stack: a 4 KiB reservation must fail the run, not pass it
-    on whatever the overflow left in the heap below the stack."""
+    """The network needs ~6 KiB of stack: a 4 KiB reservation is refused at build time (the
+    message names both numbers), and an image built without the check must fail the run
+    (exit 4), not pass it on whatever the overflow left in the heap below the stack."""
     rec = _qemu_recording(recordings, "paper")
     header = tmp_path / "episode.h"
     header.write_text(episode_header(rec))
     args = [f"POLICY_DIR={exported['paper'] / 'c'}", f"EPISODE={header}", f"BUILD_DIR={tmp_path}"]
-    _built(_make("m4", *args, "STACK_SIZE=4096"))
+    refused = _make("m4", *args, "STACK_SIZE=4096")
+    assert refused.returncode != 0 and not (tmp_path / "m4" / "harness.elf").exists()
+    assert re.search(
+        r"harness\.elf: worst call chain [\d,]+ B of stack \(cdrloa_policy_step alone: "
+        r"6,\d{3} B\) exceeds the 4,096 B reserved",
+        refused.stderr,
+    ), refused.stderr
+    _built(_make("m4", *args, "STACK_SIZE=4096", "STACK_CHECK=0"))
     run = subprocess.run(
         [*QEMU, tmp_path / "m4" / "harness.elf"],
         capture_output=True,
