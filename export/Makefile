@@ -1,10 +1,13 @@
 # The policy harness (harness/main.c over an exported policy's c/ directory), built for the host
-# and for a Cortex-M4F run under QEMU (mps2-an386). GNU make; see README.md.
+# and for a Cortex-M4F run under QEMU (mps2-an386), and the processor-in-the-loop firmware
+# (pil/pil.c) for the same board. GNU make; see README.md.
 #
 #   make host POLICY_DIR=OUT/c                    -> build/host/harness
 #   make m4   POLICY_DIR=OUT/c EPISODE=episode.h  -> build/m4/harness.elf, .map; .su/.ci per object
 #   make qemu POLICY_DIR=OUT/c EPISODE=episode.h  runs the elf; fails unless it exits 0
 #   make size POLICY_DIR=OUT/c EPISODE=episode.h  arm-none-eabi-size of the elf and policy objects
+#   make pil  POLICY_DIR=OUT/c                    -> build/pil/pil.elf, .map: the PIL firmware
+#                                                    (driven by cdrloa.validate.pil.PilTarget)
 #   make clean
 #
 # POLICY_DIR: the c/ directory `cdrloa export` wrote (cdrloa_policy.[ch], cdrloa_policy_config.h,
@@ -14,8 +17,9 @@
 # Every target image is refused at link time when its worst call chain needs more stack than
 # the reservation (image_footprint.py check-stack; STACK_CHECK=0 skips the check).
 # Other knobs: HOST_CC, HOST_CFLAGS, CROSS (tool prefix), M4_CFLAGS, STACK_SIZE / HEAP_SIZE
-# (bytes; default: the linker script's 16 KiB / 8 KiB), QEMU, QEMU_TIMEOUT (s), PYTHON (runs
-# the stack check; standard library only).
+# (bytes; default: the linker script's 16 KiB / 8 KiB), QEMU, QEMU_TIMEOUT (s), PIL_LANES
+# (policy states in the PIL image, default 64), PIL_CFLAGS (extra flags for pil.c only: the
+# test hooks), PYTHON (runs the stack check; standard library only).
 
 KIT := $(patsubst %/,%,$(dir $(abspath $(lastword $(MAKEFILE_LIST)))))
 BUILD_DIR ?= $(KIT)/build
@@ -32,6 +36,8 @@ STACK_SIZE ?=
 HEAP_SIZE ?=
 QEMU ?= qemu-system-arm
 QEMU_TIMEOUT ?= 60
+PIL_LANES ?= 64
+PIL_CFLAGS ?=
 STACK_CHECK ?= 1
 PYTHON ?= python3
 
@@ -48,8 +54,10 @@ QEMU_FLAGS := -M mps2-an386 -nographic -semihosting-config enable=on,target=nati
 
 HOST_DIR := $(BUILD_DIR)/host
 M4_DIR := $(BUILD_DIR)/m4
+PIL_DIR := $(BUILD_DIR)/pil
 HOST_BIN := $(HOST_DIR)/harness
 M4_ELF := $(M4_DIR)/harness.elf
+PIL_ELF := $(PIL_DIR)/pil.elf
 STACK_TOOL := $(KIT)/image_footprint.py
 
 POLICY := $(patsubst %/,%,$(abspath $(POLICY_DIR)))
@@ -58,14 +66,14 @@ POLICY_SRCS := $(POLICY)/cdrloa_policy.c $(NETWORK_SRC)
 POLICY_NAMES := $(notdir $(POLICY_SRCS:.c=.o))
 EPISODE_ABS := $(abspath $(EPISODE))
 
-.PHONY: help host m4 qemu size clean FORCE
+.PHONY: help host m4 qemu size pil clean FORCE
 .DEFAULT_GOAL := help
 
 help:
 	@sed -n '1,/^$$/s/^# \{0,1\}//p' $(KIT)/Makefile
 
 # ---- checks, only for the goals that need them ------------------------------------------------
-NEEDS_POLICY := $(filter host m4 qemu size,$(MAKECMDGOALS))
+NEEDS_POLICY := $(filter host m4 qemu size pil,$(MAKECMDGOALS))
 NEEDS_EPISODE := $(filter m4 qemu size,$(MAKECMDGOALS))
 ifneq ($(NEEDS_POLICY),)
 ifeq ($(strip $(POLICY_DIR)),)
@@ -155,7 +163,32 @@ size: $(M4_ELF)
 	$(M4_SIZE) $(M4_ELF) $(addprefix $(M4_DIR)/policy/,$(POLICY_NAMES))
 	$(M4_SIZE) -A -d $(M4_ELF)
 
+# ---- processor-in-the-loop firmware (same board; protocol: README.md) -------------------------
+PIL_OBJS := $(addprefix $(PIL_DIR)/policy/,$(POLICY_NAMES)) $(PIL_DIR)/pil.o $(PIL_DIR)/startup.o
+PIL_DEFS := -DCDRLOA_PIL_LANES=$(PIL_LANES) $(PIL_CFLAGS)
+
+pil: $(PIL_ELF)
+
+$(PIL_DIR)/config.stamp: FORCE
+	$(call stamp,$(M4_CC) $(M4_ALL_CFLAGS) $(M4_LDFLAGS) $(POLICY) $(PIL_DEFS) $(STACK_CHECK))
+
+$(PIL_DIR)/policy/%.o: $(POLICY)/%.c $(PIL_DIR)/config.stamp
+	@mkdir -p $(@D)
+	$(M4_CC) $(M4_ALL_CFLAGS) -I$(POLICY) -MMD -MP -c $< -o $@
+
+$(PIL_DIR)/pil.o: $(KIT)/pil/pil.c $(PIL_DIR)/config.stamp
+	@mkdir -p $(@D)
+	$(M4_CC) $(M4_ALL_CFLAGS) -I$(POLICY) -I$(KIT)/m4 $(PIL_DEFS) -MMD -MP -c $< -o $@
+
+$(PIL_DIR)/startup.o: $(KIT)/m4/startup.c $(PIL_DIR)/config.stamp
+	@mkdir -p $(@D)
+	$(M4_CC) $(M4_ALL_CFLAGS) -MMD -MP -c $< -o $@
+
+$(PIL_ELF): $(PIL_OBJS) $(M4_LDSCRIPT) $(STACK_TOOL)
+	$(call link_checked,$(PIL_OBJS),$(PIL_DIR)/pil.map)
+
 clean:
 	rm -rf $(BUILD_DIR)
 
--include $(wildcard $(HOST_DIR)/*.d $(HOST_DIR)/policy/*.d $(M4_DIR)/*.d $(M4_DIR)/policy/*.d)
+-include $(wildcard $(HOST_DIR)/*.d $(HOST_DIR)/policy/*.d $(M4_DIR)/*.d $(M4_DIR)/policy/*.d \
+                    $(PIL_DIR)/*.d $(PIL_DIR)/policy/*.d)
