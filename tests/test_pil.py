@@ -435,3 +435,27 @@ def test_missing_qemu_names_the_make_target(tmp_path):
         PilTarget(image, qemu="qemu-system-arm-that-does-not-exist")
     with pytest.raises(PilError, match="no such PIL image"):
         PilTarget(tmp_path / "missing.elf")
+
+
+# ---- the footprint function ----------------------------------------------------------------
+
+
+@needs_cross
+def test_kit_footprint_reports_flash_ram_stack_and_instructions(images, recordings):
+    from cdrloa.export.footprint import kit_footprint
+
+    for mode, state_bytes in (("paper", 184), ("relative", 424)):
+        static = kit_footprint(images[mode])
+        assert static.instructions is None and static.state_bytes is None
+        assert static.policy_flash == static.network_flash + static.runtime_flash > 80_000
+        assert static.policy_ram == 0  # the state is the caller's
+        assert static.image_flash > static.policy_flash + static.library_flash
+        assert static.stack_reserved == 16384
+        assert 6000 < static.policy_stack < static.program_stack < static.stack_reserved
+        run = kit_footprint(images[mode], sensors=recordings[mode].sensors[:4], lanes=4)
+        assert run.state_bytes == state_bytes
+        stats = run.instructions
+        assert stats.steps == sum(len(s) for s in recordings[mode].sensors[:4])
+        assert 10_000 < stats.min <= stats.median <= stats.max < 2_000_000
+        assert stats.estimate_ms(168e6) == pytest.approx(stats.median / 168e3)
+        assert run.as_dict()["instructions"]["median"] == stats.median
