@@ -34,7 +34,10 @@ RUNS = {
 }
 # |ΔQ| <= 1e-5 * max(1, |Q|): an absolute 1e-5 is below float32 resolution for the relative-mode
 # policy, whose Q-values reach |Q| ~ 70 (one ulp at 64 is 7.6e-6; torch and onnxruntime sum
-# in other orders and differ by a few ulp there)
+# in other orders and differ by a few ulp there). The generated C against onnxruntime on
+# closed-loop observations (benchmarks/c_vs_onnxruntime.py): at most 8.3e-7 (paper), 2.4e-6
+# (relative) and 5.9e-6 (a 12-member ensemble) of max(1, |Q|) - up to 39 ulp on |Q| >= 1,
+# thousands of ulp on Q near 0 - so a ulp count would be the wrong bound
 Q_TOLERANCE = 1e-5
 EPISODES_PER_SETTING = 50  # x 50 steps x 2 settings x 2 modes = 10,000 observations
 

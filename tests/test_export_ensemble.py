@@ -32,7 +32,8 @@ MEMBERS = [LONG_SONAR / "seed0", LONG_SONAR / "seed1", LONG_SONAR / "seed0" / "l
 POLICY_FILES = [LONG_SONAR / "seed0" / "policy.pt", LONG_SONAR / "seed1" / "policy.pt", MEMBERS[2]]
 PAPER_RUN = REPO / "results" / "reproduction" / "runs" / "basic-disturbed" / "seed0"
 GENERALISE_RUN = REPO / "results" / "generalisation" / "seed0"  # 16 beams reaching 3 m
-# relative to max(1, |Q|), as in test_export.py: float32 sums in other orders
+# relative to max(1, |Q|), as in test_export.py: float32 sums in other orders (the C against
+# onnxruntime, measured by benchmarks/c_vs_onnxruntime.py: 5.9e-6 at worst, for 12 members)
 Q_TOLERANCE = 1e-5
 
 
