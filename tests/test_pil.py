@@ -420,6 +420,45 @@ def test_qemu_dies_with_its_host(images):
         host.kill()
 
 
+@needs_cross
+def test_a_hung_target_times_out_and_dies_with_its_host(exported, recordings, tmp_path):
+    """A target that never answers: the driver gives up after its timeout and kills QEMU; and
+    a host killed meanwhile takes QEMU along (PR_SET_PDEATHSIG: stdin's end of input cannot
+    stop a firmware that no longer reads it)."""
+    image = build_image(exported["paper"] / "c", tmp_path, cflags="-DCDRLOA_PIL_TEST_HANG_STEP=2")
+    sensors = recordings["paper"].sensors[0]
+    target = PilTarget(image, allow_test_hooks=True, timeout=2.0)
+    target.step(0, sensors[0], reset=True)
+    with pytest.raises(PilError, match="no reply within 2 s"):
+        target.step(0, sensors[1])
+    assert target.exit_code is not None  # killed
+    script = (
+        "import numpy as np\n"
+        "from cdrloa.validate.pil import PilTarget\n"
+        f"t = PilTarget({str(image)!r}, allow_test_hooks=True, timeout=600)\n"
+        "s = np.zeros(t.info.sensors)\n"
+        "t.step(0, s)\n"
+        "print(t.pid, flush=True)\n"
+        "t.step(0, s)\n"  # the target loops forever: this waits
+    )
+    host = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    qemu_pid = None
+    try:
+        qemu_pid = int(host.stdout.readline())
+        time.sleep(0.5)  # the target is in its endless loop now
+        assert _alive(qemu_pid)
+        os.kill(host.pid, signal.SIGKILL)
+        host.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        while _alive(qemu_pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _alive(qemu_pid), "a hung QEMU outlived its host"
+    finally:
+        host.kill()
+        if qemu_pid is not None and _alive(qemu_pid):
+            os.kill(qemu_pid, signal.SIGKILL)
+
+
 def _alive(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]

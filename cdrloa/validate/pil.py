@@ -13,10 +13,10 @@ every lane. The protocol (framing, byte order, message types, errors) is documen
 resolution of 40 (one SysTick tick of the board's 25 MHz clock), not cycles.
 
 QEMU never outlives its host: it exits when its stdin closes (the firmware reads end of input
-and stops), and on Linux it is also started with ``PR_SET_PDEATHSIG`` = SIGKILL, so even a
-target stuck in a loop dies with the Python process. Errors name the problem: QEMU missing,
-a target that reports a bad message, a fault (its name and exit code 3), a stack overflow
-(exit code 4).
+and stops), and on Linux, started from the main thread, it also gets ``PR_SET_PDEATHSIG`` =
+SIGKILL (``setpriv``), so even a target stuck in a loop dies with the Python process. Errors
+name the problem: QEMU missing, a target that reports a bad message, a fault (its name and
+exit code 3), a stack overflow (exit code 4).
 
 Standard library and numpy only: no torch, no gymnasium, no onnxruntime.
 """
@@ -32,6 +32,7 @@ import struct
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import weakref
 from collections.abc import Sequence
@@ -198,11 +199,27 @@ def build_image(
     return build.resolve() / "pil" / "pil.elf"
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec (Linux only)
+def _dies_with_host(command: list[str]) -> tuple[list[str], object]:
+    """(command, preexec_fn) that make QEMU receive SIGKILL when this thread ends (Linux's
+    PR_SET_PDEATHSIG): through util-linux's ``setpriv --pdeathsig KILL`` when present, else a
+    prctl call between fork and exec. The "parent" of PR_SET_PDEATHSIG is the thread that
+    started the child, so it is set only from the main thread; elsewhere (and off Linux) the
+    end of QEMU's stdin still stops the firmware, unless the target hangs."""
+    if not sys.platform.startswith("linux") or threading.current_thread() is not (
+        threading.main_thread()
+    ):
+        return command, None
+    setpriv = shutil.which("setpriv")
+    if setpriv:
+        return [setpriv, "--pdeathsig", "KILL", "--", *command], None
     import ctypes
 
-    PR_SET_PDEATHSIG = 1
-    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    prctl = ctypes.CDLL(None, use_errno=True).prctl  # resolved here, not in the child
+
+    def die_with_parent() -> None:
+        prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+    return command, die_with_parent
 
 
 class PilTarget:
@@ -231,13 +248,14 @@ class PilTarget:
             raise PilToolchainError(f"{qemu} not found: {TOOLCHAIN_HINT}")
         self.timeout = timeout
         self._console = tempfile.TemporaryFile()  # QEMU's stderr: the target's console
+        command, preexec = _dies_with_host(qemu_command(self.image, qemu))
         self._proc = subprocess.Popen(
-            qemu_command(self.image, qemu),
+            command,
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             stderr=self._console,
             bufsize=0,
-            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+            preexec_fn=preexec,
         )
         self._finalizer = weakref.finalize(self, _shutdown, self._proc, self._console)
         self._closed = False
@@ -398,9 +416,11 @@ class PilTarget:
     def _write(self, data: bytes) -> None:
         if self._closed:
             raise PilError("the PIL target is closed")
+        view = memoryview(data)
         try:
-            self._proc.stdin.write(data)
-        except (BrokenPipeError, OSError):
+            while view:  # a raw pipe may take less than all of it
+                view = view[self._proc.stdin.write(view) :]
+        except OSError:  # BrokenPipeError: QEMU is gone
             self._stopped("while a message was sent")
 
     def _read_message(self) -> tuple[int, int, bytes]:

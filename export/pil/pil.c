@@ -36,7 +36,8 @@
  *
  * Test-only hooks (never in an image used for validation; the hello reply flags them):
  * -DCDRLOA_PIL_TEST_FLIP_STEP=N reports another action for the N-th step record of the
- * session (1-based); -DCDRLOA_PIL_TEST_FAULT_STEP=N executes an undefined instruction there. */
+ * session (1-based); -DCDRLOA_PIL_TEST_FAULT_STEP=N executes an undefined instruction there;
+ * -DCDRLOA_PIL_TEST_HANG_STEP=N loops forever there. */
 #include <stdint.h>
 #include <string.h>
 
@@ -52,7 +53,8 @@
 #if !defined(__BYTE_ORDER__) || __BYTE_ORDER__ != __ORDER_LITTLE_ENDIAN__
 #error "the PIL protocol is little-endian; this target is not"
 #endif
-#if defined(CDRLOA_PIL_TEST_FLIP_STEP) || defined(CDRLOA_PIL_TEST_FAULT_STEP)
+#if defined(CDRLOA_PIL_TEST_FLIP_STEP) || defined(CDRLOA_PIL_TEST_FAULT_STEP) ||             \
+    defined(CDRLOA_PIL_TEST_HANG_STEP)
 #define TEST_HOOKS 1u
 #else
 #define TEST_HOOKS 0u
@@ -275,6 +277,9 @@ static void step(uint32_t count) {
         steps_done++;
 #ifdef CDRLOA_PIL_TEST_FAULT_STEP
         if (steps_done == (uint32_t)(CDRLOA_PIL_TEST_FAULT_STEP)) __asm__ volatile("udf #0");
+#endif
+#ifdef CDRLOA_PIL_TEST_HANG_STEP
+        while (steps_done == (uint32_t)(CDRLOA_PIL_TEST_HANG_STEP)) __asm__ volatile("" ::: "memory");
 #endif
         double tau_u, tau_r;
         const uint32_t before = SYST_CVR;
