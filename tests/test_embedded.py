@@ -6,7 +6,8 @@ onnxruntime and the Python observation pipeline in the loop.
 (b) the runtime and the network compile warning-free (-std=c99 -Wall -Wextra -Werror) for the
     host and for Cortex-M4F, in both observation modes;
 (c) the cross-compiled image under QEMU takes the recorded actions (exit 0), a recording
-    with one action altered makes it exit 1, and a too-small stack makes it exit 255;
+    with one action altered makes it exit 1, and a too-small stack is refused at build time
+    (or, with the check off, makes it exit 4; the exit codes: export/README.md);
 (d) malformed harness input exits 2 naming the line.
 Tests needing arm-none-eabi-gcc / newlib / qemu-system-arm skip unless they are installed
 (`make embedded-toolchain` installs them; CI runs it).
@@ -334,7 +335,7 @@ def test_qemu_run_fails_on_a_recording_with_one_action_altered(exported, recordi
         timeout=QEMU_TIMEOUT,
         stdin=subprocess.DEVNULL,
     )
-    assert run.returncode == 1, f"{run.stdout}\n{run.stderr}"  # the number of mismatches
+    assert run.returncode == 1, f"{run.stdout}\n{run.stderr}"  # CDRLOA_M4_EXIT_MISMATCH
     assert f"mismatch: episode {episode} step {step}: " in run.stdout
     assert f"1 of {rec.steps} actions differ from the recording: FAIL" in run.stdout
 
@@ -342,16 +343,15 @@ def test_qemu_run_fails_on_a_recording_with_one_action_altered(exported, recordi
 @needs_cross
 def test_qemu_run_fails_when_the_stack_overflows(exported, recordings, tmp_path):
     """A stack reservation smaller than what the run needs (its high-water mark with the default
-    16 KiB, measured here first) must fail the run, not pass it on whatever the overflow left in
-    the heap below the stack."""
+    16 KiB, measured here first) is refused at build time, the message naming both numbers; an
+    image built without the check must fail the run (exit 4), not pass it on whatever the
+    overflow left in the heap below the stack."""
     rec = _qemu_recording(recordings, "paper")
     header = tmp_path / "episode.h"
     header.write_text(episode_header(rec))
     args = [f"POLICY_DIR={exported['paper'] / 'c'}", f"EPISODE={header}"]
 
-    def run_with(stack: int | None, build: Path) -> subprocess.CompletedProcess:
-        size = () if stack is None else (f"STACK_SIZE={stack}",)
-        _built(_make("m4", *args, f"BUILD_DIR={build}", *size))
+    def run_elf(build: Path) -> subprocess.CompletedProcess:
         return subprocess.run(
             [*QEMU, build / "m4" / "harness.elf"],
             capture_output=True,
@@ -360,9 +360,20 @@ def test_qemu_run_fails_when_the_stack_overflows(exported, recordings, tmp_path)
             stdin=subprocess.DEVNULL,
         )
 
-    enough = run_with(None, tmp_path / "default")
+    _built(_make("m4", *args, f"BUILD_DIR={tmp_path / 'default'}"))
+    enough = run_elf(tmp_path / "default")
     assert enough.returncode == 0, f"{enough.stdout}\n{enough.stderr}"
     mark = int(re.search(r"stack high-water mark (\d+) of", enough.stdout).group(1))
-    run = run_with(mark * 2 // 3 // 8 * 8, tmp_path / "small")  # two thirds of the need
-    assert run.returncode == 255, f"high-water mark {mark}: {run.stdout}\n{run.stderr}"
+    small = mark * 2 // 3 // 8 * 8  # two thirds of the need
+    build = [*args, f"BUILD_DIR={tmp_path / 'small'}", f"STACK_SIZE={small}"]
+    refused = _make("m4", *build)
+    assert refused.returncode != 0 and not (tmp_path / "small" / "m4" / "harness.elf").exists()
+    assert re.search(
+        rf"harness\.elf: worst call chain [\d,]+ B of stack \(cdrloa_policy_step alone: "
+        rf"[\d,]+ B\) exceeds the {small:,} B reserved",
+        refused.stderr,
+    ), refused.stderr
+    _built(_make("m4", *build, "STACK_CHECK=0"))
+    run = run_elf(tmp_path / "small")
+    assert run.returncode == 4, f"high-water mark {mark}: {run.stdout}\n{run.stderr}"
     assert "stack overflow" in run.stdout

@@ -32,7 +32,8 @@ MEMBERS = [SEED0, SEED1, SEED0 / "last_policy.pt"]
 POLICY_FILES = [SEED0 / "policy.pt", SEED1 / "policy.pt", MEMBERS[2]]
 PAPER_RUN = RUNS_DIR / "paper"
 GENERALISE_RUN = RUNS_DIR / "relative"  # 16 beams reaching 3 m
-# relative to max(1, |Q|), as in test_export.py: float32 sums in other orders
+# relative to max(1, |Q|), as in test_export.py: float32 sums in other orders (the C against
+# onnxruntime, measured by benchmarks/c_vs_onnxruntime.py: 5.9e-6 at worst, for 12 members)
 Q_TOLERANCE = 1e-5
 
 
