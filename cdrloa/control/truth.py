@@ -1,5 +1,6 @@
 """What a privileged controller may read of the running episode, which no sensor on the vessel
-gives it: the true scenario (the map and the goal), the plant's true state and its clock.
+gives it: the true scenario (the map and the goal), the plant's true state and its clock, the
+loop's timing (the delay line with the commands still pending) and the disturbance gain.
 
 A controller that takes a ``Truth`` says so by taking it: the observation-only controllers
 (``ModelPredictiveController``, ``RuleBasedController`` in relative mode) take none. Each field
@@ -13,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..plant.timing import LoopTiming
 from ..world.scenario import Scenario
 
 
@@ -21,6 +23,8 @@ class Truth:
     scenario: Callable[[], Scenario | None]  # the episode's scenario (None before a reset)
     state: Callable[[], np.ndarray]  # the plant's state (x, y, psi, u, v, r)
     time: Callable[[], float]  # the plant's clock [s]; a reset sets it back to 0
+    timing: Callable[[], LoopTiming | None] = lambda: None  # the episode's delay line
+    disturbance_gain: Callable[[], float] = lambda: 0.0  # of eq. (11) in this episode
 
     @classmethod
     def of_env(cls, env) -> Truth:
@@ -30,6 +34,8 @@ class Truth:
             scenario=lambda: inner.scenario,
             state=lambda: inner.plant.state,
             time=lambda: inner.plant.time,
+            timing=lambda: inner.timing,
+            disturbance_gain=lambda: inner.disturbance_gain,
         )
 
 

@@ -15,6 +15,11 @@ live here. Paper mode (the default) follows eqs. (12), (16), (32), (33) and Algo
   truncation; collision and goal terminate it only when asked (``terminate_on_collision``,
   ``terminate_on_goal``), because the paper runs fixed-length control sequences.
 
+Timing (``cdrloa.plant.timing``): ``actuation_delay`` d makes each command act d s after its
+control instant, ``sensor_latency`` l makes the pose sensors see the vessel l s late; both, and
+the ``disturbance`` gain, may be fixed or drawn per episode from a range ``(low, high)``
+(``info`` at reset reports the episode's values).
+
 ``obs_mode="relative"`` replaces the absolute pose with what generalises across scenarios: goal
 distance, sin/cos of the goal bearing in the body frame, u, v, r, the previous thrusts, and a
 ring of ``n_beams`` sonar ranges (normalised by r_d), again stacked 4 deep.
@@ -34,10 +39,12 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from ..plant.timing import LoopTiming, check_delay
 from ..plant.vessel import Plant
 from ..util import checks
 from ..world.layouts import resolve_scenario
 from ..world.scenario import Scenario
+from .conditions import Drawn
 from .observation import (
     ACTIONS,
     ObservationConfig,
@@ -53,7 +60,7 @@ class VesselAvoidEnv(gym.Env):
     def __init__(
         self,
         scenario: str | Scenario = "paper",
-        disturbance: bool | float = False,
+        disturbance: bool | float | tuple[float, float] = False,
         reward: str = "basic",
         reward_weights: Mapping[str, float] | None = None,
         obs_mode: str = "paper",
@@ -70,11 +77,16 @@ class VesselAvoidEnv(gym.Env):
         terminate_on_collision: bool = False,
         terminate_on_goal: bool = False,
         shaping_gamma: float | None = None,
+        actuation_delay: float | tuple[float, float] = 0.0,
+        sensor_latency: float | tuple[float, float] = 0.0,
         fmu_path: str | None = None,
         render_mode: str | None = None,
     ):
         self._scenario_spec = resolve_scenario(scenario)
-        self.disturbance_gain = _disturbance_gain(disturbance)
+        self.disturbance = Drawn.parse("disturbance", _gain_setting(disturbance), _gain)
+        self.actuation_delay = Drawn.parse("actuation_delay", actuation_delay, check_delay)
+        self.sensor_latency = Drawn.parse("sensor_latency", sensor_latency, check_delay)
+        self.disturbance_gain = self.disturbance.low  # the episode's, once reset
         # shaping_gamma: gamma_s of the potential-based shaping terms (reward "goal"); None: 1
         gamma_s = 1.0 if shaping_gamma is None else shaping_gamma
         self.reward_fn = make_reward(reward, reward_weights, end_speed_floor, gamma_s)
@@ -120,6 +132,7 @@ class VesselAvoidEnv(gym.Env):
         )
         self._check_actuator_limits()
         self._pipeline = ObservationPipeline(config)
+        self.timing = LoopTiming(self.control_interval)
         self._renderer = None
         self.scenario: Scenario | None = None
 
@@ -151,14 +164,25 @@ class VesselAvoidEnv(gym.Env):
         self.scenario = spec if isinstance(spec, Scenario) else spec(self.np_random)
         self._obstacles = self.scenario.obstacle_array()
         self._goal = np.asarray(self.scenario.goal, dtype=float)
+        rng = self.np_random
+        delay, latency = self.actuation_delay.draw(rng), self.sensor_latency.draw(rng)
+        gain = self.disturbance.draw(rng)
+        if (delay, latency) != (self.timing.actuation_delay, self.timing.sensor_latency):
+            self.timing = LoopTiming(self.control_interval, delay, latency)
+        parameters = None if gain == self.disturbance_gain else {"disturbance_gain": gain}
+        self.disturbance_gain = gain
         sx, sy, spsi = self.scenario.start
-        state = self.plant.reset(initial_state={"x": sx, "y": sy, "psi": spsi})
+        state = self.plant.reset(
+            initial_state={"x": sx, "y": sy, "psi": spsi}, parameters=parameters
+        )
+        self.timing.reset(state)
         self._pipeline.reset()
         self._steps = 0
         self._trajectory = [(sx, sy, spsi)]
         self._sonar_flags = []
         self._controls = []
-        obs, info = self._observe(state)
+        obs, info = self._observe(state, state)
+        info.update(actuation_delay=delay, sensor_latency=latency, disturbance_gain=gain)
         self._path_length = 0.0
         return obs, info
 
@@ -170,14 +194,14 @@ class VesselAvoidEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         tau_u, tau_r, saturated = self._pipeline.act(int(action))
         x0, y0 = self._trajectory[-1][:2]
-        state = self.plant.step(tau_u, tau_r)
+        state, sensed = self.timing.step(self.plant, tau_u, tau_r)
         self._steps += 1
         self._trajectory.append((state[0], state[1], state[2]))
         self._controls.append((tau_u, tau_r))
         self._path_length += math.hypot(state[0] - x0, state[1] - y0)
 
         previous = self._distance, self._clearance
-        obs, info = self._observe(state)
+        obs, info = self._observe(state, sensed)
         terms = self.reward_fn.terms(
             info["distance_to_goal"],
             info["collided"],
@@ -200,18 +224,15 @@ class VesselAvoidEnv(gym.Env):
         truncated = self._steps >= self.max_steps and not terminated
         return obs, float(reward), bool(terminated), bool(truncated), info
 
-    def _observe(self, state: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
-        """Measures ``state``, pushes its frame; returns the observation and the measured part
-        of info."""
-        m = measure(
-            self.observation_config,
-            state,
-            self._obstacles,
-            self._goal,
-            self.scenario.goal_tolerance,
-        )
-        obs = self._pipeline.observe(m.sensors)
-        self._sonar_flags.append(m.sigma)
+    def _observe(self, state: np.ndarray, sensed: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        """Measures the true ``state`` (the outcome) and the ``sensed`` one (the sensors; the
+        same array without latency), pushes the frame; returns the observation and the
+        measured part of info."""
+        where = (self._obstacles, self._goal, self.scenario.goal_tolerance)
+        m = measure(self.observation_config, state, *where)
+        seen = m if sensed is state else measure(self.observation_config, sensed, *where)
+        obs = self._pipeline.observe(seen.sensors)
+        self._sonar_flags.append(seen.sigma)
         # the shaping terms' state before the next step
         self._distance, self._clearance = m.distance_to_goal, m.min_clearance
         info = {
@@ -219,14 +240,14 @@ class VesselAvoidEnv(gym.Env):
             "min_clearance": m.min_clearance,
             "collided": m.collided,
             "reached": m.reached,
-            "sonar": m.sigma,
+            "sonar": seen.sigma,
             "step": self._steps,
             "time": self.plant.time,
             "tau_u": self._pipeline.tau_u,
             "tau_r": self._pipeline.tau_r,
             "u": float(state[3]),
             "v": float(state[4]),
-            "sensors": m.sensors,  # measure's own array: nobody else holds it
+            "sensors": seen.sensors,  # measure's own array: nobody else holds it
         }
         return obs, info
 
@@ -269,7 +290,8 @@ class VesselAvoidEnv(gym.Env):
 
     @property
     def controls(self) -> np.ndarray:
-        """Applied (tau_u, tau_r) per step of the current episode."""
+        """Commanded (tau_u, tau_r) per step of the current episode (with an actuation delay
+        each acts that much later)."""
         return np.asarray(self._controls).reshape(-1, 2)
 
     def _ensure_open(self) -> None:
@@ -285,10 +307,15 @@ class VesselAvoidEnv(gym.Env):
             self.plant = None
 
 
-def _disturbance_gain(disturbance: bool | float) -> float:
+def _gain_setting(disturbance: object) -> object:
+    """``disturbance`` with a bool as its gain: True is the paper's (1), False calm (0)."""
     if isinstance(disturbance, bool):
         return 1.0 if disturbance else 0.0
-    gain = float(disturbance)
-    if not (math.isfinite(gain) and 0.0 <= gain <= 100.0):
-        raise ValueError(f"disturbance = {disturbance!r} must be a bool or a gain in [0, 100]")
+    return disturbance
+
+
+def _gain(name: str, value: object) -> float:
+    gain = checks.non_negative(name, value)
+    if gain > 100.0:
+        raise ValueError(f"{name} = {value!r} must be a bool or a gain in [0, 100]")
     return gain

@@ -36,6 +36,8 @@ ENV_DEFAULTS: dict[str, Any] = {
     "terminate_on_collision": False,
     "terminate_on_goal": False,
     "shaping_gamma": None,
+    "actuation_delay": 0.0,
+    "sensor_latency": 0.0,
 }
 ENV_KEYS = tuple(ENV_DEFAULTS)
 GUIDES = ("rule_based", "none")

@@ -1,6 +1,7 @@
 """The scenario sets a validation runs on: ``paper``, ``random:N[:SEED]``,
-``certified:N[:SEED]``, a scenario file, or a directory of them; ``mirrored:`` before any of
-them reflects each scenario in its start's centre line (``Scenario.mirrored``).
+``certified:N[:SEED]``, ``cluttered:N[:SEED]``, a scenario file, or a directory of them;
+``mirrored:`` before any of them reflects each scenario in its start's centre line
+(``Scenario.mirrored``).
 
 Random sets are held out from training: training draws its layouts from the env's
 ``np_random`` (seeded with the episode seed); here scenario ``i`` of a set comes from its own
@@ -12,7 +13,9 @@ them all in order.
 
 Certified sets likewise: scenario ``i`` of ``certified:N:SEED`` is the first layout of its
 stream that ``cdrloa.world.planner`` certifies solvable within an episode
-(``certified_random_scenario``), named ``certified-SEED-i``.
+(``certified_random_scenario``), named ``certified-SEED-i``; and scenario ``i`` of
+``cluttered:N:SEED`` the first certified *cluttered* layout of its stream
+(``certified_cluttered_scenario``: collision discs may overlap), named ``cluttered-SEED-i``.
 
 The tuning stream ``[SEED, TUNING_TAG]`` (``tuning_scenarios``) is where the controllers'
 defaults were tuned: disjoint from these held-out sets and from training's streams.
@@ -29,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ..util import checks
-from .layouts import certified_random_scenario, random_scenario
+from .layouts import certified_cluttered_scenario, certified_random_scenario, random_scenario
 from .scenario import SUFFIXES, Scenario, ScenarioError, load_scenario, paper_scenario
 
 HELD_OUT_TAG = 0x5CE9A  # separates validation streams from every training seed
@@ -39,7 +42,8 @@ MIRRORED = "mirrored:"
 
 
 def parse_scenarios(spec: str, *, lazy: bool = False) -> Sequence[Scenario]:
-    """``paper`` | ``random:N[:SEED]`` | ``certified:N[:SEED]`` | a .toml/.json file | a
+    """``paper`` | ``random:N[:SEED]`` | ``certified:N[:SEED]`` | ``cluttered:N[:SEED]`` | a
+    .toml/.json file | a
     directory of them, each optionally after ``mirrored:``. ``lazy``: a drawn set (random,
     certified) as a ``DrawnSet``, whose scenarios are drawn when read (by whoever reads them);
     otherwise a list."""
@@ -68,8 +72,9 @@ def parse_scenarios(spec: str, *, lazy: bool = False) -> Sequence[Scenario]:
             raise ScenarioError(f"{path}: no such scenario file")
         return [load_scenario(path)]
     raise ScenarioError(
-        f"--scenarios {spec!r} is not 'paper', 'random:N[:SEED]', 'certified:N[:SEED]', a "
-        ".toml/.json file or a directory of them (each optionally after 'mirrored:')"
+        f"--scenarios {spec!r} is not 'paper', 'random:N[:SEED]', 'certified:N[:SEED]', "
+        "'cluttered:N[:SEED]', a .toml/.json file or a directory of them (each optionally after "
+        "'mirrored:')"
     )
 
 
@@ -89,7 +94,11 @@ def _random_spec(spec: str) -> tuple[int, int]:
     return n, seed
 
 
-_DRAWERS = {"random": random_scenario, "certified": certified_random_scenario}
+_DRAWERS = {
+    "random": random_scenario,
+    "certified": certified_random_scenario,
+    "cluttered": certified_cluttered_scenario,
+}
 DRAWN_KINDS = tuple(_DRAWERS)
 
 
