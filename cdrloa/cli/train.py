@@ -31,6 +31,14 @@ def _train(args: argparse.Namespace) -> int:
     config = config.replace(**changes) if changes else config
     out = args.out or Path("runs") / f"{config.name}-seed{config.seed}"
     result = train(config, out, resume=args.resume, progress=not args.quiet)
+    if config.method == "distill":
+        meets = "meets" if result.selected_meets_targets else "does not meet"
+        print(
+            f"run {result.run_dir}: {result.episodes} episodes; the kept policy succeeds in "
+            f"{result.selected_success_rate:.3f} of its evaluation episodes and {meets} the "
+            "success threshold under every evaluation condition"
+        )
+        return 0
     print(
         f"run {result.run_dir}: first success at episode {result.first_success_episode}, "
         f"reliable success at episode {result.reliable_success_episode}, "

@@ -8,21 +8,16 @@ import math
 
 import numpy as np
 
-from ..env.observation import ACTIONS, ObservationConfig
+from ..env.observation import ObservationConfig
 from ..plant.model import VesselModel
 from ..util import checks
-from ..world.geometry import wrap_angle
 from ..world.scenario import GOAL_TOLERANCE, OBSTACLE_RADIUS
 from .echo_map import EchoMap
 from .route_map import RouteMap
+from .search import GOAL_MARGIN, ActionSearch, SearchSettings, best_action, one_state
 from .truth import observation_config
 
 VIEW_RADIUS = 6.0  # m: centre candidates farther away cannot matter within the horizon
-# the search's scores
-COLLISION_PENALTY = 1000.0  # per predicted point inside a collision disc
-REACH_BONUS = 1000.0  # for a plan that enters the goal disc
-GOAL_MARGIN = 0.1  # m: a plan reaches the goal this far inside its disc
-SPEED_PENALTY = 50.0  # per step and m/s above max_speed
 
 
 class ModelPredictiveController:
@@ -113,12 +108,7 @@ class ModelPredictiveController:
                 f"ModelPredictiveController needs obs_mode='relative' (goal bearing and sonar "
                 f"beams); this observation has obs_mode={observation.obs_mode!r}"
             )
-        self.max_speed = checks.positive("max_speed", max_speed)
-        self.horizon = checks.count("horizon", horizon)
-        self.width = checks.count("width", width)
-        self.margin = checks.non_negative("margin", margin)
-        self.w_clear = checks.non_negative("w_clear", w_clear)
-        self.w_heading = checks.non_negative("w_heading", w_heading)
+        self.search = SearchSettings(horizon, width, max_speed, margin, w_clear, w_heading)
         self.route_inflate = checks.non_negative("route_inflate", route_inflate)
         self.estimate_disturbance = bool(estimate_disturbance)
 
@@ -132,9 +122,14 @@ class ModelPredictiveController:
         self.sonar_range = observation.sonar_range
         self.dt = checks.positive("control_interval", control_interval)
         self.thrust_range = observation.thrust_range
-        signs = np.array(ACTIONS)
-        self._thrust_steps = signs[:, 0] * observation.delta_thrust
-        self._rudder = signs[:, 1] * observation.rudder_moment
+        self._beam = ActionSearch(
+            model,
+            self.search,
+            self.dt,
+            observation.delta_thrust,
+            observation.rudder_moment,
+            observation.thrust_range,
+        )
         self.echoes = EchoMap(np.asarray(observation.beam_angles), observation.sonar_range)
         self._last_frame: np.ndarray | None = None
         self._heading = 0.0  # since the episode began
@@ -234,51 +229,15 @@ class ModelPredictiveController:
 
     def _search(self, frame, goal, centres, route, disturbance) -> int:
         f = self._index
-        gx, gy = goal
-        collision = 2 * OBSTACLE_RADIUS
-        lo, hi = self.thrust_range
-        state = _state(frame[f["u"]], frame[f["v"]], frame[f["r"]])
-        thrust = np.array([frame[f["tau_u_prev"]]])
-        first = np.zeros(1, dtype=int)
-        penalty = np.zeros(1)
-        reach_time = np.full(1, np.inf)
-        score = np.zeros(1)
-        for k in range(self.horizon):
-            n = len(thrust)
-            state = tuple(np.repeat(a, 4) for a in state)
-            actions = np.tile(np.arange(4), n)
-            first = actions if k == 0 else np.repeat(first, 4)
-            thrust = np.clip(np.repeat(thrust, 4) + self._thrust_steps[actions], lo, hi)
-            penalty, reach_time = np.repeat(penalty, 4), np.repeat(reach_time, 4)
-            x0, y0 = state[0], state[1]
-            state = self.model.step(state, thrust, self._rudder[actions], self.dt, disturbance)
-            x, y, psi, u = state[:4]
-            penalty = penalty + SPEED_PENALTY * np.maximum(0.0, u - self.max_speed)
-            for qx, qy, t in ((0.5 * (x0 + x), 0.5 * (y0 + y), k + 0.5), (x, y, k + 1.0)):
-                if centres.shape[1]:
-                    gaps = np.hypot(qx[:, None] - centres[0], qy[:, None] - centres[1]).min(1)
-                    clearance = gaps - collision
-                    penalty = penalty + self.w_clear * np.maximum(0.0, self.margin - clearance)
-                    penalty = penalty + COLLISION_PENALTY * (clearance < 0.0)
-                inside = np.hypot(gx - qx, gy - qy) < GOAL_TOLERANCE - GOAL_MARGIN
-                reach_time = np.where(inside & np.isinf(reach_time), t, reach_time)
-            last = k == self.horizon - 1
-            if len(thrust) <= self.width and not last:
-                continue  # nothing to prune yet, so nothing to score
-            to_go, leg = route.cost_to_go(x, y)
-            score = penalty + to_go + self.w_heading * np.abs(wrap_angle(leg - psi))
-            reached = np.isfinite(reach_time)
-            # a plan that reaches the goal is scored by when, and by staying near it after
-            near = np.hypot(gx - x, gy - y)
-            score = np.where(reached, penalty - REACH_BONUS + reach_time + near, score)
-            if not last and len(score) > self.width:
-                keep = np.argpartition(score, self.width)[: self.width]
-                state = tuple(a[keep] for a in state)
-                thrust, first, penalty = thrust[keep], first[keep], penalty[keep]
-                reach_time, score = reach_time[keep], score[keep]
-        return int(first[np.argmin(score)])
-
-
-def _state(u: float, v: float, r: float) -> tuple:
-    """A one-element state array tuple at the body-frame origin."""
-    return tuple(np.array([float(a)]) for a in (0.0, 0.0, 0.0, u, v, r))
+        state = one_state(0.0, 0.0, 0.0, frame[f["u"]], frame[f["v"]], frame[f["r"]])
+        first, score = self._beam.run(
+            state,
+            frame[f["tau_u_prev"]],
+            centres,
+            2 * OBSTACLE_RADIUS,
+            goal,
+            GOAL_TOLERANCE - GOAL_MARGIN,
+            route,
+            disturbance,
+        )
+        return best_action(first, score)

@@ -53,6 +53,9 @@ from .observation import (
 )
 from .reward import make_reward
 
+# reset(options=...) keys that fix a condition for one episode instead of drawing it
+RESET_CONDITIONS = ("actuation_delay", "sensor_latency", "disturbance")
+
 
 class VesselAvoidEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
@@ -158,15 +161,25 @@ class VesselAvoidEnv(gym.Env):
         super().reset(seed=seed)
         options = dict(options or {})
         spec = resolve_scenario(options.pop("scenario")) if "scenario" in options else None
+        # conditions given for this episode replace their draw (and draw nothing)
+        fixed = {k: options.pop(k) for k in RESET_CONDITIONS if k in options}
         if options:
-            raise ValueError(f"unknown reset options {sorted(options)}; known: ['scenario']")
+            known = ["scenario", *RESET_CONDITIONS]
+            raise ValueError(f"unknown reset options {sorted(options)}; known: {known}")
         spec = spec if spec is not None else self._scenario_spec
         self.scenario = spec if isinstance(spec, Scenario) else spec(self.np_random)
         self._obstacles = self.scenario.obstacle_array()
         self._goal = np.asarray(self.scenario.goal, dtype=float)
-        rng = self.np_random
-        delay, latency = self.actuation_delay.draw(rng), self.sensor_latency.draw(rng)
-        gain = self.disturbance.draw(rng)
+        delay, latency, gain = (
+            check(f"options[{name!r}]", _gain_setting(fixed[name]))
+            if name in fixed
+            else drawn.draw(self.np_random)
+            for name, drawn, check in (
+                ("actuation_delay", self.actuation_delay, check_delay),
+                ("sensor_latency", self.sensor_latency, check_delay),
+                ("disturbance", self.disturbance, _gain),
+            )
+        )
         if (delay, latency) != (self.timing.actuation_delay, self.timing.sensor_latency):
             self.timing = LoopTiming(self.control_interval, delay, latency)
         parameters = None if gain == self.disturbance_gain else {"disturbance_gain": gain}

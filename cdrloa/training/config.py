@@ -41,6 +41,24 @@ ENV_DEFAULTS: dict[str, Any] = {
 }
 ENV_KEYS = tuple(ENV_DEFAULTS)
 GUIDES = ("rule_based", "none")
+METHODS = ("dqn", "distill")
+# Settings of method "dqn" only: a "distill" run leaves them at their defaults and does not
+# write them; of [agent] it takes only the network's shape.
+DQN_ONLY = (
+    "episodes",
+    "guide",
+    "eval_every",
+    "reliable_window",
+    "checkpoint_every",
+    "selection_seeds",
+    "selection_start_noise",
+    "verification_starts",
+    "start_noise",
+    "curriculum_episodes",
+    "selection_target",
+    "extra_episodes",
+)
+NETWORK_KEYS = ("conv_channels", "kernel_sizes", "hidden", "dueling")
 MAX_SEED = 2**63
 
 # Engineered defaults (see README "Training"): rewards scaled so one step is O(0.5), a shorter
@@ -104,9 +122,19 @@ class TrainConfig:
     # not. 0: the run ends at `episodes`.
     selection_target: float = 0.0
     extra_episodes: int = 0
+    # How the policy is learned: "dqn" (Algorithm 1; every setting above) or "distill" (DAgger
+    # from a privileged teacher, then PPO fine-tuning: the [distill] and [finetune] tables,
+    # evaluated on eval_seeds under every eval_conditions entry; cdrloa.training.student).
+    method: str = "dqn"
+    distill: dict[str, Any] = field(default_factory=dict)
+    finetune: dict[str, Any] = field(default_factory=dict)
+    # [actuation delay s, sensor latency s, disturbance gain] of each evaluation condition of a
+    # "distill" run (empty: one, the env's defaults)
+    eval_conditions: list[list[float]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         _check_name(self.name)
+        self._check_method()
         for table in ("env", "agent"):
             value = getattr(self, table)
             if not isinstance(value, dict):
@@ -219,6 +247,66 @@ class TrainConfig:
         except (ValueError, TypeError) as exc:
             raise ConfigError(f"agent: {exc}") from None
 
+    def _check_method(self) -> None:
+        if self.method not in METHODS:
+            raise ConfigError(f"method = {self.method!r} must be one of {METHODS}")
+        tables = {"distill": self.distill, "finetune": self.finetune}
+        if self.method != "distill":
+            given = [name for name, table in tables.items() if table]
+            if given:
+                raise ConfigError(
+                    f"[{given[0]}] is a setting of method = 'distill', not {self.method!r}"
+                )
+            if self.eval_conditions:
+                raise ConfigError("eval_conditions is a setting of method = 'distill'")
+            return
+        defaults = TrainConfig.__dataclass_fields__
+        for key in DQN_ONLY:
+            default = defaults[key].default
+            default = defaults[key].default_factory() if default is dataclasses.MISSING else default
+            if getattr(self, key) != default:
+                raise ConfigError(
+                    f"{key} = {getattr(self, key)!r} is a setting of method = 'dqn'; a 'distill' "
+                    "run's budget is [distill].iterations and [finetune].updates"
+                )
+        missing = object()
+        other = sorted(
+            k
+            for k, v in self.agent.items()
+            if k not in NETWORK_KEYS and AGENT_DEFAULTS.get(k, missing) != v
+        )
+        if other:
+            raise ConfigError(
+                f"agent keys {other} are settings of method = 'dqn'; a 'distill' run takes only "
+                f"the network's {list(NETWORK_KEYS)} from [agent]"
+            )
+        try:
+            self.distill_settings(), self.finetune_settings()
+        except (ValueError, TypeError) as exc:
+            raise ConfigError(str(exc)) from None
+        conditions = self.eval_conditions
+        if not isinstance(conditions, list | tuple) or not all(
+            isinstance(c, list | tuple)
+            and len(c) == 3
+            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in c)
+            and all(0.0 <= v < math.inf for v in c)
+            for c in conditions
+        ):
+            raise ConfigError(
+                f"eval_conditions = {conditions!r} must be a list of [actuation delay s, sensor "
+                "latency s, disturbance gain], each finite and >= 0"
+            )
+
+    def distill_settings(self):
+        from .student_config import DistillSettings, settings_from
+
+        return settings_from(DistillSettings, self.distill, "distill")
+
+    def finetune_settings(self):
+        from .student_config import FinetuneSettings, settings_from
+
+        return settings_from(FinetuneSettings, self.finetune, "finetune")
+
     def dqn_config(self) -> DQNConfig:
         return DQNConfig(**{**self.agent, "seed": self.seed})
 
@@ -270,7 +358,13 @@ def resolved(config: TrainConfig) -> TrainConfig:
     if agent["max_grad_norm"] is None:
         agent["max_grad_norm"] = math.inf  # "no clipping" in a form TOML can hold
     agent = {k: list(v) if isinstance(v, tuple) else v for k, v in agent.items()}
-    return config.replace(env=env, agent=agent)
+    if config.method != "distill":
+        return config.replace(env=env, agent=agent)
+    agent = {k: agent[k] for k in NETWORK_KEYS}
+    from .student_config import as_table
+
+    distill, finetune = as_table(config.distill_settings()), as_table(config.finetune_settings())
+    return config.replace(env=env, agent=agent, distill=distill, finetune=finetune)
 
 
 def read_toml(path: str | os.PathLike) -> dict[str, Any]:
@@ -312,6 +406,10 @@ def to_toml(config: TrainConfig) -> str:
     """The configuration as TOML: every setting written out (``resolved`` first for the
     defaults), None inside [env] and [agent] left out."""
     data = config.to_dict()
+    # the other method's settings, all at their defaults, are not written
+    others = DQN_ONLY if config.method == "distill" else ("distill", "finetune", "eval_conditions")
+    for key in others:
+        del data[key]
     # None inside [env] and [agent] means "the default": left out, as TOML has no null
     return tomli_w.dumps({k: _plain(v, k) for k, v in data.items()})
 

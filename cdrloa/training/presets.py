@@ -95,6 +95,42 @@ def _generalise(name: str, **sonar: Any) -> TrainConfig:
     )
 
 
+# The product's policy (policies/avoid): one network that holds under actuation delay, sensor
+# latency, disturbance and cluttered layouts. Not Algorithm 1 but the teacher-student method
+# (cdrloa.training.student): DAgger from the privileged model-predictive controller, then PPO on
+# the `goal` reward, every episode drawing its layout (certified or cluttered), its delay
+# (0-0.6 s), latency (0-0.2 s) and disturbance gain (0-1.5). Kept: the best of the evaluations
+# on 100 validation layouts under four conditions (calm; 0.5 s delay with gain 1; 0.1 s delay
+# and latency, a Jacobi co-simulation at 0.1 s; gain 1).
+AVOID_CONDITIONS = [[0.0, 0.0, 0.0], [0.5, 0.0, 1.0], [0.1, 0.1, 0.0], [0.0, 0.0, 1.0]]
+
+
+def _avoid(name: str = "avoid", **budget: Any) -> TrainConfig:
+    return TrainConfig(
+        name=name,
+        method="distill",
+        env={
+            "scenario": ["certified", "cluttered"],
+            "obs_mode": "relative",
+            "sonar_range": 5.0,
+            "n_beams": 32,
+            "thrust_range": [-10.0, 15.0],
+            "reward": "goal",
+            "reward_weights": {"obstacles": -40.0},
+            "terminate_on_goal": True,
+            "terminate_on_collision": True,
+            "actuation_delay": [0.0, 0.6],
+            "sensor_latency": [0.0, 0.2],
+            "disturbance": [0.0, 1.5],
+        },
+        distill=budget.get("distill", {}),
+        finetune=budget.get("finetune", {}),
+        eval_seeds=list(range(VALIDATION_SEED, VALIDATION_SEED + budget.get("layouts", 100))),
+        eval_conditions=AVOID_CONDITIONS,
+        success_threshold=0.95,
+    )
+
+
 PRESETS = {
     "paper": lambda: _preset("paper", 300, env={"reward": "basic"}, **_paper_robustness()),
     "paper-unguided": lambda: _unguided("paper-unguided", 300, {"reward": "basic"}),
@@ -133,6 +169,14 @@ PRESETS = {
     # so that an obstacle is on a beam anywhere within that reach (README "Layouts never seen")
     "generalise-long-sonar": lambda: _generalise(
         "generalise-long-sonar", sonar_range=5.0, n_beams=32
+    ),
+    "avoid": _avoid,
+    # the avoid preset in miniature, for tests and a first look (a minute or two)
+    "avoid-smoke": lambda: _avoid(
+        "avoid-smoke",
+        distill={"iterations": 2, "first_episodes": 8, "episodes": 8, "epochs": 2, "lanes": 4},
+        finetune={"updates": 4, "lanes": 8, "eval_every": 2, "value_warmup": 1},
+        layouts=4,
     ),
     "smoke": lambda: _preset(
         "smoke",

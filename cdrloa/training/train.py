@@ -94,7 +94,12 @@ def _check_checkpoint_settings(
 def train(
     config: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress: bool = True
 ) -> TrainResult:
-    """Train ``config`` into ``run_dir`` (see the module docstring), holding its lock."""
+    """Train ``config`` into ``run_dir`` (see the module docstring), holding its lock. A
+    ``method = "distill"`` config is trained by ``cdrloa.training.student``."""
+    if config.method == "distill":
+        from .student import train_student
+
+        return train_student(config, run_dir, resume=resume, progress=progress)
     configure_torch_threads()
     run_dir = Path(run_dir)
     with lock_run_dir(run_dir):

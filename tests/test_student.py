@@ -1,0 +1,168 @@
+"""The teacher-student method (method = "distill"): DAgger from the privileged teacher, PPO
+fine-tuning, a run directory that export and validate take, resume to the uninterrupted files."""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cdrloa.export.run import load_run
+from cdrloa.training.config import ConfigError, TrainConfig, load_config
+from cdrloa.training.distill import soft_targets
+from cdrloa.training.presets import preset
+from cdrloa.training.student import CHECKPOINT_FORMAT, eval_fields, metric_fields
+from cdrloa.training.train import train
+
+pytestmark = pytest.mark.slow
+FILES = ("metrics.csv", "evaluations.csv", "policy.pt", "last_policy.pt", "config.toml")
+
+
+def _smoke(**changes) -> TrainConfig:
+    return preset("avoid-smoke").replace(**changes)
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("student") / "run"
+    result = train(_smoke(), out, progress=False)
+    return out, result
+
+
+def _rows(path: Path) -> list[dict]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_a_run_writes_the_files_export_and_validate_read(smoke_run):
+    out, result = smoke_run
+    for name in (*FILES, "summary.json", "checkpoint.pt"):
+        assert (out / name).is_file(), name
+    config = _smoke()
+    distill, tune = config.distill_settings(), config.finetune_settings()
+    metrics = _rows(out / "metrics.csv")
+    expected = distill.first_episodes + distill.episodes * (distill.iterations - 1)
+    expected += tune.lanes * tune.updates
+    assert [int(r["episode"]) for r in metrics] == list(range(1, expected + 1))
+    assert tuple(metrics[0]) == metric_fields()
+    evaluations = _rows(out / "evaluations.csv")
+    assert tuple(evaluations[0]) == eval_fields(config)
+    rounds = [(int(r["stage"]), int(r["round"])) for r in evaluations]
+    assert rounds == [(0, 1), (0, 2), (1, 2), (1, 4)]  # every iteration, every eval_every
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["episodes"] == expected == result.episodes
+    assert summary["dagger_iterations"] == 2 and summary["ppo_updates"] == 4
+    labelled = np.load(out / "dagger" / "iteration-000.npz")
+    assert labelled["observations"].shape[1:] == (4, 40) and labelled["scores"].shape[1] == 4
+    run = load_run(out)  # what export and validate --run read
+    assert run.config.method == "distill" and run.agent.q_net.n_actions == 4
+
+
+def test_the_kept_policy_is_the_best_evaluation_and_the_summary_says_what_it_meets(smoke_run):
+    out, _ = smoke_run
+    evaluations = _rows(out / "evaluations.csv")
+    summary = json.loads((out / "summary.json").read_text())
+    scores = [(float(r["success_rate"]), -float(r["collided_rate"])) for r in evaluations]
+    best = scores.index(max(scores))
+    kept = summary["selected_evaluation"]
+    assert (kept["stage"], kept["round"]) == (
+        int(evaluations[best]["stage"]),
+        int(evaluations[best]["round"]),
+    )
+    by_condition = summary["selected_success_by_condition"]
+    assert len(by_condition) == 4
+    # meets the targets only when every condition reaches the threshold (a smoke run does not)
+    meets = all(v >= summary["success_threshold"] for v in by_condition.values())
+    assert summary["selected_meets_targets"] is meets
+
+
+def test_a_killed_run_resumes_to_the_uninterrupted_files(smoke_run, tmp_path):
+    """SIGKILL after the first checkpoint, then --resume: the same files as a run never
+    interrupted (every draw is seeded by the run's seed and the round)."""
+    out, _ = smoke_run
+    killed = tmp_path / "killed"
+    script = (
+        "import sys; from cdrloa.training.presets import preset; "
+        "from cdrloa.training.train import train; "
+        "train(preset('avoid-smoke'), sys.argv[1], progress=False)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script, str(killed)])
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and proc.poll() is None:
+        path = killed / "evaluations.csv"
+        if path.exists() and len(path.read_text().splitlines()) >= 3:  # header + 2 rows
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    train(_smoke(), killed, resume=True, progress=False)
+    for name in FILES:
+        assert (killed / name).read_bytes() == (out / name).read_bytes(), name
+
+
+def test_resume_refuses_other_settings_and_a_missing_labelled_file(smoke_run, tmp_path):
+    out, _ = smoke_run
+    copy = tmp_path / "copy"
+    subprocess.run(["cp", "-r", str(out), str(copy)], check=True)
+    other = _smoke(finetune={"updates": 4, "lanes": 8, "eval_every": 2, "lr": 1e-3})
+    with pytest.raises(ValueError, match="finetune"):
+        train(other, copy, resume=True, progress=False)
+    (copy / "dagger" / "iteration-001.npz").unlink()
+    with pytest.raises(ValueError, match="iteration-001.npz is missing"):
+        train(_smoke(), copy, resume=True, progress=False)
+    with pytest.raises(FileExistsError, match="already holds a run"):
+        train(_smoke(), copy, progress=False)
+
+
+def test_the_checkpoint_carries_its_format(smoke_run):
+    import torch
+
+    state = torch.load(smoke_run[0] / "checkpoint.pt", weights_only=False)
+    assert state["format"] == CHECKPOINT_FORMAT and state["update"] == 4
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        (dict(episodes=50), "episodes = 50 is a setting of method = 'dqn'"),
+        (dict(agent={"gamma": 0.5}), r"agent keys \['gamma'\] are settings of method = 'dqn'"),
+        (dict(distill={"iterations": 0}), "distill.iterations = 0 must be an integer >= 1"),
+        (dict(distill={"teacher_share": [1.5]}), "must lie within"),
+        (dict(finetune={"gamma": 2.0}), "finetune.gamma = 2.0 must lie within"),
+        (dict(finetune={"bogus": 1}), r"unknown finetune keys \['bogus'\]"),
+        (dict(eval_conditions=[[0.5, 0.0]]), "eval_conditions = "),
+        (dict(method="ppo"), "method = 'ppo' must be one of"),
+    ],
+)
+def test_bad_distill_settings_are_refused_naming_them(changes, message):
+    with pytest.raises(ConfigError, match=message):
+        _smoke(**changes)
+    with pytest.raises(ConfigError, match="is a setting of method = 'distill'"):
+        TrainConfig(distill={"iterations": 2})
+
+
+def test_a_distill_config_reads_back_as_written(tmp_path):
+    from cdrloa.training.config import resolved, to_toml
+
+    config = resolved(_smoke())
+    path = tmp_path / "config.toml"
+    path.write_text(to_toml(config))
+    import tomllib
+
+    data = tomllib.loads(path.read_text())
+    assert not {"episodes", "guide", "eval_every", "selection_seeds"} & set(data)
+    assert set(data["agent"]) == {"conv_channels", "kernel_sizes", "hidden", "dueling"}
+    assert resolved(load_config(path)) == config
+
+
+def test_soft_targets_weigh_near_equal_actions_alike_and_pruned_ones_not_at_all():
+    p = soft_targets(np.array([[1.0, 1.0, 2.0, np.inf]]), temperature=0.1)
+    assert p[0, 0] == pytest.approx(p[0, 1]) and p[0, 2] < 1e-4 and p[0, 3] == 0.0
+    assert p.sum() == pytest.approx(1.0)
