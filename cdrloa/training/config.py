@@ -19,25 +19,25 @@ from ..agent.config import DQNConfig  # torch-free: reading a config must not im
 # The [env] table: VesselAvoidEnv's keyword arguments with their defaults (None: the env's own
 # default is no value; tests/test_config.py checks this against the env's signature)
 ENV_DEFAULTS: dict[str, Any] = {
-    "scenario": "paper",
-    "disturbance": False,
-    "reward": "basic",
-    "reward_weights": None,
-    "obs_mode": "paper",
-    "control_interval": 0.5,
-    "max_steps": 50,
-    "history": 3,
-    "sonar_range": 3.0,
-    "n_beams": 16,
-    "delta_thrust": 5.0,
-    "rudder_moment": 5.0,
-    "thrust_range": (-10.0, 30.0),
-    "end_speed_floor": 0.1,
-    "terminate_on_collision": False,
-    "terminate_on_goal": False,
-    "shaping_gamma": None,
-    "actuation_delay": 0.0,
-    "sensor_latency": 0.0,
+    "scenario": "paper",  # paper, random, certified, cluttered, a scenario file, or a list
+    "disturbance": False,  # eq. (11) off/on, a gain, or [low, high] drawn per episode
+    "reward": "basic",  # "basic", "end_enhancement", "comprehensive" (the paper's) or "goal"
+    "reward_weights": None,  # overrides of the reward's term weights, e.g. {obstacles = -40}
+    "obs_mode": "paper",  # "paper" (absolute pose, sigma) or "relative" (goal and sonar beams)
+    "control_interval": 0.5,  # s between control instants
+    "max_steps": 50,  # control steps per episode (T_c)
+    "history": 3,  # previous frames stacked with the current one (T_p)
+    "sonar_range": 3.0,  # m (r_d)
+    "n_beams": 16,  # sonar beams of the relative observation
+    "delta_thrust": 5.0,  # N added to or taken from tau_u per step (Delta F_u)
+    "rudder_moment": 5.0,  # N m, tau_r = +-F_r
+    "thrust_range": (-10.0, 30.0),  # N, where tau_u saturates
+    "end_speed_floor": 0.1,  # m/s, the end-enhancement term's speed floor
+    "terminate_on_collision": False,  # end the episode at a collision
+    "terminate_on_goal": False,  # end the episode at the goal
+    "shaping_gamma": None,  # gamma_s of the goal reward's progress shaping (None: 1)
+    "actuation_delay": 0.0,  # s from a control instant until its command acts, or [low, high]
+    "sensor_latency": 0.0,  # s by which the pose sensors lag, or [low, high]
 }
 ENV_KEYS = tuple(ENV_DEFAULTS)
 GUIDES = ("rule_based", "none")
@@ -86,14 +86,14 @@ class ConfigError(ValueError):
 
 @dataclass
 class TrainConfig:
-    name: str = "paper"
-    episodes: int = 300
-    seed: int = 0
+    name: str = "paper"  # the run's name (its default output folder runs/NAME-seedS)
+    episodes: int = 300  # training episodes of a "dqn" run
+    seed: int = 0  # training seed: the learner's initialisation and its episodes' draws
     env: dict[str, Any] = field(default_factory=dict)  # VesselAvoidEnv keyword arguments
     agent: dict[str, Any] = field(default_factory=lambda: dict(AGENT_DEFAULTS))  # DQNConfig
     guide: str = "rule_based"  # exploration guide: "rule_based" or "none"
     eval_every: int = 10  # episodes between greedy evaluations
-    eval_seeds: list[int] = field(default_factory=lambda: [0])
+    eval_seeds: list[int] = field(default_factory=lambda: [0])  # one evaluation episode each
     success_threshold: float = 1.0  # success rate an evaluation needs to count as a success
     reliable_window: int = 4  # consecutive successful evaluations that make "reliable"
     checkpoint_every: int = 50  # episodes between checkpoints (and always at the end)
