@@ -14,7 +14,9 @@ Rows, 5 seeds each, calm and disturbed, 300 episodes, basic reward, training sta
   whose budget is 1000 episodes; here 300).
 
 Run: `python research/unguided.py` (about 8 minutes on 2 idle cores; runs are kept in
-research/results/unguided/runs/ and reused). Writes research/results/unguided/unguided.md and a
+research/results/unguided/runs/ and reused). Seeds never used before:
+`python research/unguided.py --first-seed 100 --seeds 10 --only "ez-greedy + count bonus"
+--out research/results/unguided-fresh`. Writes research/results/unguided/unguided.md and a
 research/RESULTS.md section.
 """
 
@@ -61,15 +63,19 @@ def config(variant: str, disturbed: bool, seed: int, episodes: int) -> TrainConf
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--first-seed", type=int, default=0, help="seeds first..first+seeds-1")
+    parser.add_argument(
+        "--only", action="append", choices=sorted(VARIANTS), help="these rows only (repeatable)"
+    )
     parser.add_argument("--episodes", type=int, default=300)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=OUT)
     parser.add_argument("--no-write", action="store_true", help="print only")
     args = parser.parse_args()
-    seeds = list(range(args.seeds))
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     jobs = [
         ((variant, disturbed), config(variant, disturbed, seed, args.episodes))
-        for variant in VARIANTS
+        for variant in args.only or VARIANTS
         for disturbed in (False, True)
         for seed in seeds
     ]
@@ -94,8 +100,9 @@ def main() -> None:
         "selection). Reliable = the first of 4 consecutive successful greedy evaluations (one "
         f"every 10 episodes); a seed that never gets there counts as {args.episodes + 1} in "
         "the median. Target: reliable within 300 episodes for ≥ 4 of 5 seeds, calm and "
-        "disturbed. Learning curves (median and interquartile band over the seeds): "
-        "`research/results/unguided/curves.png`, `curves_disturbed.png`.",
+        f"disturbed ({len(seeds)} seeds here). Learning curves (median and interquartile "
+        "band over the seeds): "
+        f"`{args.out.relative_to(ROOT).as_posix()}/curves.png`, `curves_disturbed.png`.",
         "",
         "| exploration | water | reliable per seed | reliable seeds | median |",
         "|---|---|---|---|---|",
@@ -115,7 +122,7 @@ def main() -> None:
         (args.out / "unguided.md").write_text(body + "\n", encoding="utf-8")
         for disturbed, runs in curves.items():
             band_figure(args.out / f"curves{'_disturbed' if disturbed else ''}.png", runs)
-        update_section("unguided", body)
+        update_section("unguided" if args.out == OUT else f"unguided {args.out.name}", body)
 
 
 if __name__ == "__main__":

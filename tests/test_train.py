@@ -166,3 +166,14 @@ def test_same_run_check_names_nested_keys_and_survives_awkward_values(tmp_path):
     other = config.replace(agent={**config.agent, "gamma": 0.9})
     with pytest.raises(ValueError, match=r"agent\.gamma: 0\.95 there, 0\.9 here.*--config"):
         check_same_run(tmp_path, other, "test")
+
+
+def test_summary_says_the_kept_policy_misses_its_targets_when_it_does(tmp_path):
+    """8 episodes do not learn the paper scenario: the kept policy fails its evaluation, and
+    summary.json must not claim the targets are met (it states them and the kept rates)."""
+    config = SMOKE.replace(selection_seeds=[0, 1], success_threshold=1.0, selection_target=0.0)
+    run = train(config, tmp_path / "run", progress=False).run_dir
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["targets"] == {"success_threshold": 1.0, "selection_target": 0.0}
+    assert summary["selected_success_rate"] < 1.0
+    assert summary["selected_meets_targets"] is False

@@ -63,6 +63,8 @@ class PolicySelector:
     def robust(self) -> bool:
         """The kept policy meets the run's targets: its evaluation ``success_threshold``, its
         selection episodes ``selection_target``."""
+        if not self.best_row:  # no evaluation: nothing was measured, nothing is met
+            return False
         success, selection, _ = self.best_score
         c = self.config
         return success >= c.success_threshold and selection >= c.selection_target

@@ -322,8 +322,14 @@ def _finish(config: TrainConfig, run_dir: Path, session: _Session) -> TrainResul
         kept = selector.best_row
         summary["selected_episode"] = selector.best_episode
         summary["selected_selection_success_rate"] = kept.get("selection_success_rate")
-        # what training on past the budget waits for: success_threshold and selection_target
-        summary["selected_meets_targets"] = selector.robust()
+        # what training on past the budget waits for: success_threshold and selection_target,
+        # stated beside the kept policy's own measured rates so the verdict can be checked
+        summary["targets"] = {
+            "success_threshold": config.success_threshold,
+            "selection_target": config.selection_target,
+        }
+        summary["selected_success_rate"] = kept.get("success_rate")
+        summary["selected_meets_targets"] = bool(kept) and selector.robust()
         if config.verification_starts and kept:
             summary["selected_robust_starts"] = int(kept["robust_starts"])
             summary["selected_robust_success_rate"] = kept["robust_success_rate"]
