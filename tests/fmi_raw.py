@@ -27,6 +27,9 @@ def _experiment_args(start_time, tolerance, stop_time) -> tuple:
     )
 
 
+TIME_VALUE_REFERENCE = 0  # every model's (fmu_build/*/model.c)
+
+
 class RawFmu:
     """Loads the FMU's library once; instances are created and freed explicitly."""
 
@@ -34,6 +37,9 @@ class RawFmu:
         self.md = read_model_description(str(fmu_path))
         self.version = int(self.md.fmiVersion[0])
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
+        # FMI 2 descriptions leave the independent variable out (describe.c says why); the
+        # glue serves it at its value reference all the same
+        self.vr.setdefault("time", TIME_VALUE_REFERENCE)
         self._dir = tempfile.TemporaryDirectory(prefix="cdrloa-raw-")
         extract(str(fmu_path), unzipdir=self._dir.name)
         cls = FMU2Slave if self.version == 2 else FMU3Slave

@@ -5,6 +5,8 @@ onnxruntime, the SSP file, and that file run in libcosim and in fmpy.ssp."""
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 import zipfile
 from dataclasses import replace
 from pathlib import Path
@@ -444,3 +446,32 @@ def test_cli_export_ssp_runs_in_libcosim_like_our_jacobi_master(exported, vessel
     assert read_ssd(out)  # a readable SSP
     assert cli_main([*args, "--scenario", "random:2"]) == 2  # one scenario only
     assert cli_main([*args, "--steps", "0"]) == 2
+
+
+LIBCOSIM_LOAD = """
+import sys
+from libcosimpy.CosimExecution import CosimExecution
+from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+from libcosimpy.CosimSlave import CosimLocalSlave
+
+log_output_level(CosimLogLevel.INFO)
+execution = CosimExecution.from_step_size(step_size=100_000_000)
+for i, path in enumerate(sys.argv[1:]):
+    assert execution.add_local_slave(CosimLocalSlave(fmu_path=path, instance_name=f"m{i}")) >= 0
+print("loaded", len(sys.argv) - 1)
+"""
+
+
+def test_libcosim_loads_our_fmus_without_error_lines(exported, sensors_fmus, vessel_fmu):
+    """libcosim parses model descriptions with the FMI Library, whose older versions call an
+    FMI 2 independent variable without a start attribute an error ("Start attribute is
+    required"); our FMI 2 descriptions leave the (optional) independent variable out, so the
+    log of loading every FMU of the closed loop has no error line."""
+    fmus = [vessel_fmu, *sensors_fmus.values(), *(r.fmus[2] for r in exported.values())]
+    done = subprocess.run(
+        [sys.executable, "-c", LIBCOSIM_LOAD, *map(str, fmus)], capture_output=True, text=True
+    )
+    log = done.stdout + done.stderr
+    assert done.returncode == 0 and f"loaded {len(fmus)}" in log, log
+    errors = [line for line in log.splitlines() if "[error]" in line or "[warning]" in line]
+    assert not errors, "\n".join(errors)

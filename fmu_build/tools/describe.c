@@ -145,16 +145,31 @@ static int is_initial_unknown(size_t vr) {
 /* computed by MODEL.evaluate from the inputs set at the same communication point */
 static int is_feedthrough(size_t vr) { return MODEL.evaluate && is_initial_unknown(vr); }
 
+/* FMI 2 makes the independent variable optional ("if one variable is defined as
+ * independent ..."), and the FMI Library that libcosim and other masters parse with reports
+ * one without a start attribute as an error (modelon-community/fmi-library#21, fixed only in
+ * 3.0): FMI 2 descriptions leave it out. fmi2GetReal still serves its value reference. */
+static int in_fmi2_description(size_t vr) {
+    return MODEL.variables[vr].causality != CAUSALITY_INDEPENDENT;
+}
+
+/* FMI 2 refers to variables by 1-based position in ModelVariables */
+static size_t fmi2_index(size_t vr) {
+    size_t index = 0;
+    for (size_t i = 0; i <= vr; i++) index += in_fmi2_description(i) ? 1 : 0;
+    return index;
+}
+
 /* An output's dependencies in the Outputs section: the inputs it follows at a communication
  * point. Without the attribute FMI assumes every known, which stays the (conservative)
  * declaration of the outputs of models without evaluate, such as the vessel's. */
-static void put_output_dependencies(size_t vr, size_t first_index) {
+static void put_output_dependencies(size_t vr, int fmi3) {
     if (!is_feedthrough(vr)) return;
     printf(" dependencies=\"");
     const char *separator = "";
     for (size_t in = 0; in < MODEL.n_variables; in++) {
         if (MODEL.variables[in].causality != CAUSALITY_INPUT) continue;
-        printf("%s%zu", separator, in + first_index);
+        printf("%s%zu", separator, fmi3 ? in : fmi2_index(in));
         separator = " ";
     }
     putchar('"');
@@ -197,14 +212,13 @@ static void put_common_sections(void) {
     printf("/>\n");
 }
 
-/* FMI 2 refers to variables by 1-based position in ModelVariables */
 static void put_fmi2_unknowns(const char *section, int (*selected)(size_t vr), int outputs) {
     if (count(selected) == 0) return; /* the schema wants at least one Unknown */
     printf("    <%s>\n", section);
     for (size_t vr = 0; vr < MODEL.n_variables; vr++) {
         if (!selected(vr)) continue;
-        printf("      <Unknown index=\"%zu\"", vr + 1);
-        if (outputs) put_output_dependencies(vr, 1);
+        printf("      <Unknown index=\"%zu\"", fmi2_index(vr));
+        if (outputs) put_output_dependencies(vr, 0);
         printf("/>\n");
     }
     printf("    </%s>\n", section);
@@ -214,7 +228,7 @@ static void put_fmi3_unknowns(const char *element, int (*selected)(size_t vr), i
     for (size_t vr = 0; vr < MODEL.n_variables; vr++) {
         if (!selected(vr)) continue;
         printf("    <%s valueReference=\"%zu\"", element, vr);
-        if (outputs) put_output_dependencies(vr, 0);
+        if (outputs) put_output_dependencies(vr, 1);
         printf("/>\n");
     }
 }
@@ -235,6 +249,7 @@ static void describe_fmi2(int n_sources, char **sources) {
     printf("  <ModelVariables>\n");
     for (size_t vr = 0; vr < MODEL.n_variables; vr++) {
         const VariableInfo *v = &MODEL.variables[vr];
+        if (!in_fmi2_description(vr)) continue;
         printf("    <ScalarVariable");
         put_attr("name", v->name);
         printf(" valueReference=\"%zu\"", vr);
