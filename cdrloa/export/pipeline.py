@@ -18,7 +18,7 @@ from ..util.atomic import write_text_atomic
 from .c_code import GeneratedC, generate_c
 from .ensemble import QMeanEnsemble, ensemble_metadata
 from .errors import ExportError
-from .metadata import metadata_for
+from .metadata import check_metadata, metadata_for
 from .onnx_graph import export_onnx, torch_q_values
 from .run import TrainedRun, load_run
 
@@ -61,6 +61,7 @@ def export(
     else:
         net = QMeanEnsemble([run.agent.policy_net for run in runs])
         metadata = ensemble_metadata(runs)
+    check_metadata(metadata)  # the contract's schema and consistency: a failure is a bug
     onnx_path = export_onnx(net, metadata, out / "policy.onnx")
     result = ExportResult(out, onnx_path, metadata, members=tuple(runs))
     result.self_check_max_rel = _self_check(net, onnx_path, metadata)

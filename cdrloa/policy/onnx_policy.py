@@ -16,6 +16,7 @@ import onnxruntime as ort
 from .metadata import PolicyMetadata, PolicyMetadataError
 
 INPUT_NAME, OUTPUT_NAME = "obs", "q_values"
+PROBES = 16  # observations check_q_values tries
 
 
 class PolicyFileError(ValueError):
@@ -72,13 +73,15 @@ class OnnxPolicy:
         got_in = [inputs[0].name, inputs[0].type, *inputs[0].shape[1:]] if len(inputs) == 1 else []
         if got_in != want_in or len(inputs[0].shape) != 3:
             raise PolicyFileError(
-                f"{self.path}: expected one input {INPUT_NAME!r} float32 [batch, {frames}, "
-                f"{features}], found {[(i.name, i.type, i.shape) for i in inputs]}"
+                f"{self.path}: metadata cdrloa.frames = {frames} and cdrloa.features ({features}"
+                f" names) describe an input {INPUT_NAME!r} float32 [batch, {frames}, {features}]"
+                f", but the network has {[(i.name, i.type, i.shape) for i in inputs]}"
             )
         n = self.metadata.n_actions
         if len(outputs) != 1 or outputs[0].name != OUTPUT_NAME or outputs[0].shape[1:] != [n]:
             raise PolicyFileError(
-                f"{self.path}: expected one output {OUTPUT_NAME!r} [batch, {n}], found "
+                f"{self.path}: metadata cdrloa.actions ({n} rows) describes an output "
+                f"{OUTPUT_NAME!r} [batch, {n}], but the network has "
                 f"{[(o.name, o.type, o.shape) for o in outputs]}"
             )
 
@@ -89,6 +92,26 @@ class OnnxPolicy:
         if obs.ndim == 2 or obs.shape[0] == 1:
             return self._bound_q(obs).copy()
         return self.session.run([OUTPUT_NAME], {INPUT_NAME: obs})[0]
+
+    def check_q_values(self, probes: int = PROBES) -> None:
+        """Raise ``PolicyFileError`` unless the network gives finite Q-values on probe
+        observations: the zero stack (an episode's padding) and ``probes - 1`` stacks drawn
+        (seeded) within each feature's typical magnitude. A network with NaN or infinite
+        Q-values has no greedy action (argmax of NaN is whatever index comes first)."""
+        frames, features = self.metadata.obs_shape
+        _, _, scale = self.metadata.observation_config().feature_bounds()
+        rng = np.random.default_rng(0)
+        obs = rng.uniform(-1.0, 1.0, (probes, frames, features)).astype(np.float32) * scale
+        obs[0] = 0.0
+        q = self.session.run([OUTPUT_NAME], {INPUT_NAME: obs})[0]
+        bad = ~np.isfinite(q).all(axis=1)
+        if bad.any():
+            raise PolicyFileError(
+                f"{self.path}: the network's Q-values are not finite ({_kinds(q)}) on "
+                f"{int(bad.sum())} of {probes} probe observations (the zero stack "
+                f"{'among them' if bad[0] else 'not among them'}): no greedy action; the "
+                "network is broken, re-export it"
+            )
 
     def _bound_q(self, obs: np.ndarray) -> np.ndarray:
         """One stack through the IOBinding; the preallocated (1, n_actions) output."""
@@ -116,3 +139,8 @@ class OnnxPolicy:
                 f"observation shape {obs.shape}; the policy takes {shape} or (batch, *{shape})"
             )
         return obs
+
+
+def _kinds(q: np.ndarray) -> str:
+    kinds = [name for name, hit in (("NaN", np.isnan(q).any()), ("inf", np.isinf(q).any())) if hit]
+    return " and ".join(kinds)

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..policy.metadata import PolicyMetadata
-from ..policy.onnx_policy import OnnxPolicy
+from ..policy.onnx_policy import OnnxPolicy, PolicyFileError
 
 
 @dataclass
@@ -22,8 +22,22 @@ class LoadedPolicy:
 
 
 def onnx_policy(path: str | Path) -> LoadedPolicy:
+    """``policy.onnx`` held to the contract: its metadata (``OnnxPolicy`` reads it through the
+    schema and the consistency checks, and holds the network's input and output shapes to it),
+    finite Q-values on probe observations at load, and in the loop on every observation."""
     policy = OnnxPolicy(path)
-    return LoadedPolicy("onnx", Path(path), policy.metadata, policy.predict)
+    policy.check_q_values()
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        q = policy.q_values(obs)
+        if not np.isfinite(q).all():
+            raise PolicyFileError(
+                f"{policy.path}: the network's Q-values are not finite on an observation in the "
+                "loop: no greedy action (a policy must give finite Q-values on every observation)"
+            )
+        return q.argmax(axis=1).astype(np.int64)
+
+    return LoadedPolicy("onnx", Path(path), policy.metadata, act)
 
 
 def torch_policy(run_dir: str | Path) -> LoadedPolicy:
