@@ -100,6 +100,7 @@ def test_the_wheel_ships_the_c_sources_the_runtime_and_the_modelica_package(whee
         for path in files:
             name = f"{packaged}/{path.relative_to(REPO / folder).as_posix()}"
             assert name in names, f"{path.relative_to(REPO)} is not in the wheel as {name}"
+    assert "cdrloa/policy/schema/policy-metadata.schema.json" in names  # the policy contract
     assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names)
     assert "Requires-Python: >=3.11" in meta
     assert "License-Expression: MIT" in meta

@@ -9,6 +9,7 @@ for no gain here. The batch dimension is dynamic (``batch``) for batched validat
 from __future__ import annotations
 
 import io
+import json
 import warnings
 from pathlib import Path
 
@@ -16,6 +17,7 @@ import numpy as np
 import onnx
 import torch
 
+from ..policy import contract
 from ..policy.metadata import PolicyMetadata
 from ..policy.onnx_policy import INPUT_NAME, OUTPUT_NAME
 from ..util.atomic import atomic_open
@@ -48,6 +50,10 @@ def export_onnx(net: torch.nn.Module, metadata: PolicyMetadata, path: str | Path
     for key, value in metadata.to_props().items():
         entry = model.metadata_props.add()
         entry.key, entry.value = key, value
+    # the network's own record of what it was trained with (contract.TRAINED_KEY)
+    entry = model.graph.metadata_props.add()
+    entry.key = contract.TRAINED_KEY
+    entry.value = json.dumps(contract.trained_record(metadata.document()))
     onnx.checker.check_model(model, full_check=True)
     with atomic_open(path, "wb") as f:
         f.write(model.SerializeToString())

@@ -266,6 +266,67 @@ def derived(obs_mode: str, n_beams: int, angles: tuple[float, ...]) -> dict[str,
     }
 
 
+# --- the network's own record -------------------------------------------------------------------
+
+# ``cdrloa export`` writes these fields a second time into the ONNX *graph's* metadata_props (key
+# TRAINED_KEY, one JSON object): what the network was trained with. Readers hold the model's
+# metadata to it, so an edited field of the model metadata (a sonar_range the network never saw,
+# an obs_mode it was not trained in) is refused by name instead of silently driving the loop.
+TRAINED_KEY = "cdrloa.trained"
+TRAINED_FIELDS = (
+    "obs_mode",
+    "features",
+    "sensors",
+    "frames",
+    "sonar_range",
+    "n_beams",
+    "beam_angles",
+    "actions",
+    "delta_thrust",
+    "rudder_moment",
+    "thrust_range",
+    "tau_initial",
+    "control_interval",
+    "episode_steps",
+    "goal_tolerance",
+    "actuation_delay",
+    "sensor_latency",
+    "disturbance_gain",
+    "ends_at_goal",
+)
+
+
+def trained_record(document: dict[str, Any]) -> dict[str, Any]:
+    """The graph record of a metadata document: TRAINED_FIELDS, by their short names."""
+    return {name: document[PREFIX + name] for name in TRAINED_FIELDS}
+
+
+def trained_problem(document: dict[str, Any], record_text: str | None) -> str | None:
+    """Where the model metadata ``document`` departs from the graph's record of what the network
+    was trained with (``record_text``: the JSON under TRAINED_KEY, None when absent), as one line
+    naming the field; None when they agree."""
+    if record_text is None:
+        return (
+            f"the network carries no {TRAINED_KEY} record (graph metadata_props) to hold the "
+            "metadata to: not exported by this cdrloa"
+        )
+    try:
+        record = decode(TRAINED_KEY, record_text)
+    except ValueError as exc:
+        return str(exc)
+    if not isinstance(record, dict):
+        return f"the network's {TRAINED_KEY} record is not an object"
+    for name in TRAINED_FIELDS:
+        have, want = document.get(PREFIX + name), record.get(name)
+        if name not in record or not _same(have, want):
+            return (
+                f"metadata {PREFIX}{name} = {_short(json.dumps(have))} but the network was "
+                f"trained with {_short(json.dumps(want))} (its {TRAINED_KEY} record): the "
+                "metadata does not describe this network"
+            )
+    return None
+
+
 # --- checks -------------------------------------------------------------------------------------
 
 

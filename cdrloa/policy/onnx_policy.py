@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from . import contract
 from .metadata import PolicyMetadata, PolicyMetadataError
 
 INPUT_NAME, OUTPUT_NAME = "obs", "q_values"
@@ -56,6 +57,7 @@ class OnnxPolicy:
             self.metadata = PolicyMetadata.from_props(props, str(self.path))
         except PolicyMetadataError as exc:
             raise PolicyFileError(str(exc)) from None
+        self._check_trained()
         self._check_signature()
         frames, features = self.metadata.obs_shape
         self._obs1 = np.zeros((1, frames, features), np.float32)
@@ -65,6 +67,20 @@ class OnnxPolicy:
         self._binding.bind_output(
             OUTPUT_NAME, "cpu", 0, np.float32, self._q1.shape, self._q1.ctypes.data
         )
+
+    def _check_trained(self) -> None:
+        """The model metadata must be what the network records it was trained with (the graph's
+        ``cdrloa.trained``, ``contract.trained_problem``): an edited field is refused by name."""
+        import onnx
+
+        try:
+            graph = onnx.load(str(self.path), load_external_data=False).graph
+        except Exception as exc:  # onnx raises DecodeError and others
+            raise PolicyFileError(f"{self.path}: onnx cannot read it: {exc}") from None
+        record = {p.key: p.value for p in graph.metadata_props}.get(contract.TRAINED_KEY)
+        problem = contract.trained_problem(self.metadata.document(), record)
+        if problem:
+            raise PolicyFileError(f"{self.path}: {problem}")
 
     def _check_signature(self) -> None:
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
