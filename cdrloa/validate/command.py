@@ -17,7 +17,7 @@ from ..cosim.trace import EpisodeTrace
 from ..fmi import builder as fmu_builder
 from ..policy.metadata import PolicyMetadata, PolicyMetadataError
 from ..world.sets import DrawnSet, parse_scenarios
-from .closed_loop import DEFAULT_STEPS, Conditions, PolicyLoop, perturbed_start
+from .closed_loop import Conditions, PolicyLoop, perturbed_start
 from .policies import onnx_policy, torch_policy
 from .report import ValidationInfo, write_report
 from .runner import (
@@ -82,7 +82,7 @@ def validate(
     report: str | Path | None = None,
     figures: bool = True,
     batch_size: int = 128,
-    steps: int = DEFAULT_STEPS,
+    steps: int | None = None,
     seed: int = 0,
     progress: bool = False,
     backend: str | Backend | None = None,
@@ -92,7 +92,9 @@ def validate(
     """``backend`` (``local``, ``ray`` or a ``cdrloa.backend.Backend``) and/or ``workers``:
     the episodes run as chunks on that many worker processes (``workers`` alone: ``local``),
     each worker opening its own plants and policy; the outcome is the one-process run's
-    episode for episode. Neither: this process runs them all (batches of ``batch_size``)."""
+    episode for episode. Neither: this process runs them all (batches of ``batch_size``).
+    ``steps``: control steps per episode; default the policy's ``episode_steps`` (the contract's
+    episode length, its training horizon)."""
     chosen = [x for x in (policy, controller_fmu, run) if x is not None]
     if len(chosen) != 1:
         raise ValidationInputError("give exactly one of --policy, --controller-fmu, --run")
@@ -143,6 +145,7 @@ def validate(
         loaded = onnx_policy(policy) if policy is not None else torch_policy(run)
         metadata = loaded.metadata
         _check_plant(metadata, plant_fmu)
+        steps = metadata.episode_steps if steps is None else steps  # the contract's T_c
         loop = PolicyLoop(loaded.act, metadata, plant_fmu, batch_size=batch_size, steps=steps)
 
         def runner(scenarios, conditions):
@@ -263,8 +266,9 @@ def open_fmu_loop(controller_fmu: Path, plant_fmu: Path):
     return system, metadata, close
 
 
-def _fmu_runner(controller_fmu: Path, plant_fmu: Path, order: str, steps: int, bar):
+def _fmu_runner(controller_fmu: Path, plant_fmu: Path, order: str, steps: int | None, bar):
     system, metadata, close = open_fmu_loop(controller_fmu, plant_fmu)
+    steps = metadata.episode_steps if steps is None else steps  # the contract's T_c
 
     def runner(scenarios, conditions: Conditions, offset: int = 0):
         _check_fmu_conditions(conditions)
@@ -450,7 +454,7 @@ def _validate_on_backend(
     report,
     figures: bool,
     batch_size: int,
-    steps: int,
+    steps: int | None,
     progress: bool,
     chunk_episodes: int | None,
 ) -> ValidationOutcome:
@@ -480,6 +484,7 @@ def _validate_on_backend(
             if batch_size < 1:
                 raise ValueError(f"batch_size = {batch_size} must be >= 1")
         source, plant = Path(source).resolve(), plant_fmu.resolve()
+        steps = metadata.episode_steps if steps is None else steps  # the contract's T_c
         spec = LoopSpec(
             kind, str(source), str(plant), batch_size, steps, order, _stamp(source, plant)
         )
