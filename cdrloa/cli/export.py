@@ -55,6 +55,16 @@ def export_run(
             f"C: {result.c.directory} (network {result.c.network_symbol}; emx-onnx-cgen verify "
             f"OK, max ULP {result.c.verify_max_ulp})"
         )
+    if result.kit is not None:
+        kit = result.kit
+        if kit["measured"]:
+            ins = kit["instructions"]
+            print(
+                f"Cortex-M4F (kit image): policy flash {kit['policy_flash']} B, worst stack "
+                f"{kit['policy_stack']} B, {ins['median']:g} instructions per step (median)"
+            )
+        else:
+            print(f"Cortex-M4F figures {kit['reason']}")
     for version, path in result.fmus.items():
         print(f"controller FMU (FMI {version}.0): {path}")
     print(f"manifest (files, hashes, checks): {result.out_dir / 'export.json'}")

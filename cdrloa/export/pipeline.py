@@ -18,11 +18,13 @@ from ..util.atomic import write_text_atomic
 from .c_code import GeneratedC, generate_c
 from .ensemble import QMeanEnsemble, ensemble_metadata
 from .errors import ExportError
+from .kit_figures import kit_figures, readme
 from .metadata import check_metadata, metadata_for
 from .onnx_graph import export_onnx, torch_q_values
 from .run import TrainedRun, load_run
 
 MANIFEST = "export.json"
+README = "README.md"  # what the folder holds, the embedded figures
 # |Q_torch - Q_ort| / max(1, max |Q| of the observation's row): float32 networks of this size
 # agree to ~1e-7 of that. Per row, not per value: the dueling head computes Q = V + A - mean(A),
 # so a small Q beside large ones carries their rounding (measured: 1.9e-5 on a Q of 1.34 in a
@@ -39,6 +41,7 @@ class ExportResult:
     c: GeneratedC | None = None
     fmus: dict[int, Path] = field(default_factory=dict)  # FMI version -> Controller FMU
     self_check_max_rel: float = 0.0
+    kit: dict | None = None  # the embedded kit's figures (kit_figures); None without C
 
 
 def export(
@@ -78,6 +81,9 @@ def export(
 
         name = "Controller.fmu" if version == 2 else f"Controller{version}.fmu"
         result.fmus[version] = build_controller_fmu(result.c, metadata, out / name, version)
+    if result.c is not None:
+        result.kit = kit_figures(result.c.directory, metadata)
+    _write_readme(result)
     _write_manifest(result)
     return result
 
@@ -110,9 +116,18 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _write_manifest(result: ExportResult) -> None:
+def _write_readme(result: ExportResult) -> None:
     out = result.out_dir
     files = [result.onnx_path, *result.fmus.values()]
+    if result.c is not None:
+        files.append(result.c.directory)
+    names = [p.relative_to(out).as_posix() + ("/" if p.is_dir() else "") for p in files]
+    write_text_atomic(out / README, readme(result.metadata, result.kit, names))
+
+
+def _write_manifest(result: ExportResult) -> None:
+    out = result.out_dir
+    files = [result.onnx_path, *result.fmus.values(), out / README]
     if result.c is not None:
         files += sorted(p for p in result.c.directory.iterdir() if p.is_file())
     manifest = {
@@ -137,6 +152,9 @@ def _write_manifest(result: ExportResult) -> None:
             "emx_onnx_cgen_verify_max_ulp": result.c.verify_max_ulp,
         },
         "fmus": {str(v): p.name for v, p in result.fmus.items()},
+        "embedded": result.kit
+        if result.kit is not None
+        else {"measured": False, "reason": "no C generated (--no-c)"},
         "files": {str(p.relative_to(out)): _sha256(p) for p in files},
     }
     write_text_atomic(out / MANIFEST, json.dumps(manifest, indent=2) + "\n")
