@@ -29,6 +29,7 @@ SLOW = {
     "tests/test_export.py": "exports the fixture runs, 10,000 recorded observations (~13 s)",
     "tests/test_embedded.py": "exports, cross-compiles, runs QEMU (~13 s fixture)",
     "tests/test_export_figures.py": "exports with C, builds the kit image, runs QEMU (~35 s)",
+    "tests/test_contract.py": "exports the fixture runs and a Controller FMU (~40 s)",
     "tests/test_contract_loop.py": "exports the fixture runs, 120 episodes twice (~18 s)",
     "tests/test_run_integrity.py::test_a_trainer_killed_at_random_moments_resumes_to_the_"
     "uninterrupted_result": "kills a trainer at random moments and resumes it (~25 s)",

@@ -197,3 +197,39 @@ def test_validate_accepts_the_unedited_policies(exports, vessel_fmu, capsys):
     for mode in RUNS:
         code, err = _validate(exports[mode].onnx_path, vessel_fmu, capsys)
         assert code == 0, err
+
+
+@pytest.fixture(scope="module")
+def controller_fmu(tmp_path_factory) -> Path:
+    return export(
+        RUNS["relative"], tmp_path_factory.mktemp("contract-fmu"), fmu_versions=(2,)
+    ).fmus[2]
+
+
+def _edited_fmu(source: Path, out: Path, key: str, value) -> Path:
+    import zipfile
+
+    with zipfile.ZipFile(source) as src, zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as dst:
+        for item in src.infolist():
+            data = src.read(item.filename)
+            if item.filename == "resources/cdrloa_policy.json":
+                props = json.loads(data)
+                props[key] = json.dumps(value)
+                data = json.dumps(props, indent=1).encode()
+            dst.writestr(item, data)
+    return out
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [("cdrloa.sonar_range", 4.0), ("cdrloa.delta_thrust", 2.5), ("cdrloa.control_interval", 0.25)],
+)
+def test_validate_refuses_a_controller_fmu_whose_metadata_is_not_its_compiled_policy(
+    controller_fmu, vessel_fmu, tmp_path, capsys, key, value
+):
+    fmu = _edited_fmu(controller_fmu, tmp_path / "Controller.fmu", key, value)
+    args = ["validate", "--controller-fmu", str(fmu), "--fmu", str(vessel_fmu), "--quiet"]
+    code = cli_main([*args, "--scenarios", "paper", "--no-figures"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.count("\n") == 1 and f"metadata {key} = " in err and "compiled policy" in err, err
