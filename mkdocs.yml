@@ -52,6 +52,7 @@ nav:
       - FMU variables and errors: reference/fmu.md
       - Exit status and errors: reference/errors.md
       - Files and formats: reference/formats.md
+      - The policy contract: contract.md
       - Python API: reference/api.md
   - Results:
       - The shipped avoidance policy: results/avoid.md
