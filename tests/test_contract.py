@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -233,3 +234,40 @@ def test_validate_refuses_a_controller_fmu_whose_metadata_is_not_its_compiled_po
     err = capsys.readouterr().err
     assert code == 2, err
     assert err.count("\n") == 1 and f"metadata {key} = " in err and "compiled policy" in err, err
+
+
+def _run_trained_under(tmp_path: Path, settings: str) -> Path:
+    run = tmp_path / "run"
+    shutil.copytree(RUNS["relative"], run)
+    config = run / "config.toml"
+    text = config.read_text()
+    assert "\ndisturbance = false\n" in text
+    config.write_text(text.replace("\ndisturbance = false\n", f"\n{settings}\n"))
+    return run
+
+
+def test_the_conditions_trained_under_go_into_the_metadata(tmp_path):
+    """env.actuation_delay, sensor_latency and disturbance: a number (fixed) or [low, high]."""
+    settings = "disturbance = [0.0, 1.5]\nactuation_delay = [0.0, 0.6]\nsensor_latency = 0.25"
+    run = _run_trained_under(tmp_path, settings)
+    result = export(run, tmp_path / "out", c_code=False, fmu_versions=())
+    document = _document(result.onnx_path)
+    jsonschema.validate(document, json.loads(SCHEMA.read_text()))
+    assert document["cdrloa.actuation_delay"] == [0.0, 0.6]
+    assert document["cdrloa.sensor_latency"] == [0.25, 0.25]
+    assert document["cdrloa.disturbance_gain"] == [0.0, 1.5]
+
+
+@pytest.mark.parametrize(
+    ("settings", "key"),
+    [
+        ("disturbance = false\nactuation_delay = [0.6, 0.0]", "env.actuation_delay"),
+        ("disturbance = false\nsensor_latency = -1.0", "env.sensor_latency"),
+        ("disturbance = 500.0", "env.disturbance"),
+    ],
+)
+def test_export_names_a_bad_training_condition(tmp_path, capsys, settings, key):
+    run = _run_trained_under(tmp_path, settings)
+    assert cli_main(["export", str(run), "--out", str(tmp_path / "out"), "--no-c"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and key in err and "config.toml" in err, err

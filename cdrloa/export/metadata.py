@@ -64,9 +64,9 @@ def metadata_for(run: TrainedRun) -> PolicyMetadata:
         control_interval=float(env["control_interval"]),
         episode_steps=int(env["max_steps"]),
         goal_tolerance=_goal_tolerance(run, env.get("scenario", "paper")),
-        actuation_delay=_range(env, "actuation_delay", check_delay),
-        sensor_latency=_range(env, "sensor_latency", check_delay),
-        disturbance_gain=_range(env, "disturbance", _gain),
+        actuation_delay=_range(run, env, "actuation_delay", check_delay),
+        sensor_latency=_range(run, env, "sensor_latency", check_delay),
+        disturbance_gain=_range(run, env, "disturbance", _gain),
         reward=str(env["reward"]),
         config_sha256=run.config_sha256,
         run_name=run.config.name + run.policy_note,
@@ -95,9 +95,13 @@ def check_metadata(metadata: PolicyMetadata) -> PolicyMetadata:
     return metadata
 
 
-def _range(env: dict, key: str, check) -> tuple[float, float]:
-    """A condition fixed or drawn per episode (a number or [low, high]) as (low, high)."""
-    drawn = Drawn.parse(key, env.get(key, 0.0), check)
+def _range(run: TrainedRun, env: dict, key: str, check) -> tuple[float, float]:
+    """A condition fixed or drawn per episode (a number or [low, high]) as (low, high); a bad
+    value is bad input (the run's config.toml), named."""
+    try:
+        drawn = Drawn.parse(key, env.get(key, 0.0), check)
+    except (TypeError, ValueError) as exc:
+        raise ExportError(f"{run.path / 'config.toml'}: env.{key}: {exc}") from None
     return (float(drawn.low), float(drawn.high))
 
 
