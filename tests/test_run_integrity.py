@@ -241,6 +241,64 @@ def test_the_lock_of_a_killed_trainer_is_free(tmp_path):
         pass
 
 
+@pytest.mark.parametrize("link", ["symbolic", "hard"])
+def test_a_lock_file_planted_as_a_link_is_refused_and_its_target_left_alone(tmp_path, link):
+    """``ln -s victim RUN/.lock`` (or a hard link): the trainer must not open the victim and
+    truncate it to write its pid; it refuses, naming the lock file, exit 2."""
+    victim = tmp_path / "victim"
+    victim.write_text("precious\n")
+    run = tmp_path / "run"
+    run.mkdir()
+    (os.symlink if link == "symbolic" else os.link)(victim, run / ".lock")
+    config = config_file(tmp_path, 2)
+    proc = cli("train", "--config", str(config), "--out", str(run), "--resume", "--quiet")
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2, err
+    assert victim.read_text() == "precious\n"
+    assert err.count("\n") == 1 and err.startswith("cdrloa train: error: ")
+    assert str(run / ".lock") in err
+    assert ("symbolic link" if link == "symbolic" else "2 hard links") in err
+    with pytest.raises(RunDirectoryError, match="never followed" if link == "symbolic" else "hard"):
+        with lock_run_dir(run):
+            pass
+
+
+def test_a_trainer_killed_before_its_first_checkpoint_resumes_to_the_same_files(tmp_path):
+    """SIGKILLed after a few episodes but before the first checkpoint (which comes at the end):
+    ``--resume`` has nothing to continue, so it starts the run again from episode 0, says so,
+    and ends with the files of an uninterrupted run."""
+    config = config_file(tmp_path, 8, checkpoint_every=8)
+    reference = cli("train", "--config", str(config), "--out", str(tmp_path / "ref"), "--quiet")
+    run = tmp_path / "run"
+    proc = cli("train", "--config", str(config), "--out", str(run), "--quiet")
+    deadline = time.monotonic() + 120
+    while _last_episode(run / "metrics.csv") < 3:
+        assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+        time.sleep(0.01)
+    proc.kill()
+    assert proc.wait(60) == -signal.SIGKILL
+    assert not (run / "checkpoint.pt").exists() and (run / "config.toml").exists()
+    resumed = cli("train", "--config", str(config), "--out", str(run), "--resume", "--quiet")
+    _, err = resumed.communicate(timeout=300)
+    assert resumed.returncode == 0, err
+    assert "no checkpoint yet" in err and "starting it again from episode 0" in err
+    assert reference.wait(300) == 0, reference.stderr.read()
+    ref = tmp_path / "ref"
+    for name in ("metrics.csv", "evaluations.csv"):
+        assert (run / name).read_bytes() == (ref / name).read_bytes(), name
+    mine, theirs = (torch.load(d / "policy.pt", weights_only=True) for d in (run, ref))
+    for key, tensor in mine["q_net"].items():
+        assert torch.equal(tensor, theirs["q_net"][key]), key
+
+
+def test_resume_where_no_run_was_started_is_refused_saying_so(tmp_path, capsys):
+    config = config_file(tmp_path, 2)
+    args = ["train", "--config", str(config), "--out", str(tmp_path / "none"), "--quiet"]
+    assert main([*args, "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no run was started" in err and "drop --resume" in err
+
+
 # --- the checkpoint carries its settings -------------------------------------------------------
 
 

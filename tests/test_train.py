@@ -13,7 +13,7 @@ import pytest
 from cdrloa.cli import main
 from cdrloa.training.config import ConfigError, TrainConfig, load_config, resolved, to_toml
 from cdrloa.training.presets import PRESETS, preset
-from cdrloa.training.rundir import check_same_run, reliable_episode
+from cdrloa.training.rundir import RunDirectoryError, check_same_run, reliable_episode
 from cdrloa.training.train import train
 
 REPO = Path(__file__).resolve().parent.parent
@@ -68,13 +68,13 @@ def test_same_seed_same_metrics_and_resume_equivalence(tmp_path):
 
 def test_existing_run_needs_resume(tmp_path):
     train(SMOKE.replace(episodes=2, checkpoint_every=2), tmp_path, progress=False)
-    with pytest.raises(FileExistsError, match="--resume"):
+    with pytest.raises(RunDirectoryError, match="already holds a run.*--resume"):
         train(SMOKE, tmp_path, progress=False)
     with pytest.raises(
-        ValueError, match="checkpoint_every: 2 there, 4 here; seed: 0 there, 3 here"
+        RunDirectoryError, match="checkpoint_every: 2 there, 4 here; seed: 0 there, 3 here"
     ):
         train(SMOKE.replace(seed=3), tmp_path, resume=True, progress=False)
-    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+    with pytest.raises(RunDirectoryError, match="no checkpoint.*no run was started"):
         train(SMOKE, tmp_path / "empty", resume=True, progress=False)
 
 
@@ -118,14 +118,14 @@ def test_cli_train_and_resume(tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["train", "--config", str(config), "--out", str(out), "--quiet"]) == 0
     assert "final greedy success rate" in capsys.readouterr().out
-    assert main(["train", "--config", str(config), "--out", str(out), "--quiet"]) == 1
+    assert main(["train", "--config", str(config), "--out", str(out), "--quiet"]) == 2
     assert "--resume" in capsys.readouterr().err
     assert main(["train", "--config", str(config), "--out", str(out), "--resume", "--quiet"]) == 0
     assert len(rows(out / "metrics.csv")) == 2
     # a shorter budget than the checkpoint holds: refused, and the run's config left as it was
     saved = (out / "config.toml").read_text()
     args = ["train", "--config", str(config), "--out", str(out), "--resume", "--quiet"]
-    assert main([*args, "--episodes", "1"]) == 1
+    assert main([*args, "--episodes", "1"]) == 2
     assert "already holds 2 episodes, more than the 1 asked for" in capsys.readouterr().err
     assert (out / "config.toml").read_text() == saved
 

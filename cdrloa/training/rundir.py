@@ -18,7 +18,9 @@ Integrity (the files resume and reproduce read back):
 
 - one trainer per directory: a trainer holds an exclusive ``fcntl.flock`` on ``.lock`` while it
   runs (the kernel drops it when the process ends, however it ends); a second trainer is refused
-  with ``RunLockedError`` naming the holder's pid, which the holder keeps in the file;
+  with ``RunLockedError`` naming the holder's pid, which the holder keeps in the file. The
+  export and sweep commands lock their ``--out`` folder the same way (``lock_run_dir``). A
+  ``.lock`` that is a symbolic or hard link is refused, never followed or truncated;
 - every file but the two CSV logs is written whole through ``cdrloa.util.atomic`` (temp file,
   fsync, replace, folder fsync). The CSV logs are append-only (``CsvLog``); before every
   checkpoint they are fsynced, so the rows a checkpoint claims are on disk before it is. At a
@@ -148,7 +150,7 @@ def check_settings(saved: dict, source: Path, config: TrainConfig, context: str,
         if key not in BUDGET_KEYS
     ]
     if changed:
-        raise ValueError(
+        raise RunDirectoryError(
             f"{context}: {source} was written by a run with other settings ("
             + "; ".join(changed)
             + "). "
@@ -187,32 +189,45 @@ def reliable_episode(evaluations: list[dict], threshold: float, window: int) -> 
     return None
 
 
+TRAINER_HINT = (
+    "one trainer per run directory. Wait for it to finish, or stop it and continue with "
+    "--resume, or use another --out"
+)
+
+
 @contextmanager
-def lock_run_dir(run_dir: str | Path) -> Iterator[Path]:
+def lock_run_dir(
+    run_dir: str | Path, *, role: str = "trainer", hint: str = TRAINER_HINT
+) -> Iterator[Path]:
     """Hold an exclusive lock on ``run_dir`` (created if need be) while the block runs.
 
     ``fcntl.flock`` on ``run_dir/.lock``, non-blocking: if another process (or another open of
-    the file in this one) holds it, ``RunLockedError`` names the holder's pid, which the holder
-    writes into the file. The kernel releases the lock when its file is closed, so also when the
-    holder is killed; the file itself stays (removing it would let two processes lock two
-    different files of one name). flock works on local filesystems and, on Linux, NFS."""
+    the file in this one) holds it, ``RunLockedError`` names the holder's pid and ``role``
+    (``trainer``; ``export``, ``sweep``: the other commands that write a folder use this lock
+    too), which the holder writes into the file, followed by ``hint`` (what to do). The kernel
+    releases the lock when its file is closed, so also when the holder is killed; the file
+    itself stays (removing it would let two processes lock two different files of one name).
+    flock works on local filesystems and, on Linux, NFS.
+
+    The lock file is opened without following a symbolic link (``O_NOFOLLOW``) and must be a
+    regular file with one name: a ``.lock`` planted as a link to another file is refused with
+    ``RunDirectoryError`` naming it, never truncated."""
     import fcntl
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     path = run_dir / LOCK_FILE
-    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
+    fd = _open_lock_file(path)
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
+            pid, holder = _lock_holder(fd)
             raise RunLockedError(
-                f"{run_dir} is in use by another trainer (pid {_lock_holder(fd)}): one trainer "
-                "per run directory. Wait for it to finish, or stop it and continue with "
-                "--resume, or use another --out"
+                f"{run_dir} is in use by another {holder or role} (pid {pid}): {hint}"
             ) from None
         os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        os.pwrite(fd, f"{os.getpid()} {role}\n".encode(), 0)
         try:
             yield run_dir
         finally:
@@ -222,14 +237,48 @@ def lock_run_dir(run_dir: str | Path) -> Iterator[Path]:
         os.close(fd)
 
 
-def _lock_holder(fd: int) -> str:
-    """The pid in a held lock file; the holder writes it just after locking, so wait a little."""
+def _open_lock_file(path: Path) -> int:
+    """The lock file, opened read-write (created if missing): never through a symbolic link,
+    and only a regular file that has no other name (a hard link to another file would be
+    truncated with it)."""
+    import stat
+
+    flags = os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW | os.O_NONBLOCK
+    try:
+        fd = os.open(path, flags, 0o666)
+    except OSError as exc:
+        if path.is_symlink():
+            raise RunDirectoryError(
+                f"{path} is a symbolic link (to {os.readlink(path)}): the lock file must be a "
+                "plain file, and it is never followed; remove the link"
+            ) from None
+        raise RunDirectoryError(f"{path}: cannot open the lock file: {exc.strerror}") from None
+    info = os.fstat(fd)
+    problem = (
+        "is not a regular file"
+        if not stat.S_ISREG(info.st_mode)
+        else f"has {info.st_nlink} hard links"
+        if info.st_nlink > 1
+        else None
+    )
+    if problem:
+        os.close(fd)
+        raise RunDirectoryError(
+            f"{path} {problem}: the lock file must be a plain file of its own (it is "
+            "truncated when locked); remove it"
+        )
+    return fd
+
+
+def _lock_holder(fd: int) -> tuple[str, str]:
+    """(pid, role) in a held lock file; the holder writes them just after locking, so wait a
+    little. An older holder wrote the pid alone."""
     for _ in range(50):
-        text = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
-        if text.isdigit():
-            return text
+        fields = os.pread(fd, 64, 0).decode("ascii", "replace").split()
+        if fields and fields[0].isdigit():
+            return fields[0], " ".join(fields[1:2])
         time.sleep(0.01)
-    return "unknown"
+    return "unknown", ""
 
 
 def _csv_line(values) -> bytes:

@@ -10,8 +10,12 @@ the policies and ``summary.json``.
 ``resume=True`` continues from ``checkpoint.pt``; the CSV rows written after that checkpoint
 are dropped and recomputed, so a resumed run ends with exactly the files of an uninterrupted one.
 ``--resume`` refuses, before writing anything, when the settings differ from those stored in
-the checkpoint or in ``config.toml``, and when the logs lack rows the checkpoint covers. At
-every start, temp files of writers that died (SIGKILL, power cut) are removed.
+the checkpoint or in ``config.toml``, and when the logs lack rows the checkpoint covers
+(``RunDirectoryError``: bad input, exit 2 on the command line). A run stopped before its first
+checkpoint has nothing to continue from: ``--resume`` starts it again from episode 0 (after
+checking its ``config.toml``), which gives the files an uninterrupted run gives; where no run
+was started at all, ``--resume`` is refused. At every start, temp files of writers that died
+(SIGKILL, power cut) are removed.
 
 ``train_or_reuse`` reuses a finished run, continues a shorter one and trains a missing one.
 """
@@ -19,6 +23,7 @@ every start, temp files of writers that died (SIGKILL, power cut) are removed.
 from __future__ import annotations
 
 import json
+import logging
 import time
 import tomllib
 from contextlib import ExitStack, closing
@@ -59,6 +64,8 @@ from .rundir import (
 )
 from .selection import PolicySelector
 from .wrappers import Curriculum, EpisodeRecorder, StartNoise, fixed_scenario
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -101,8 +108,10 @@ def train(
         remove_stale_temp_files(run_dir)
         config = resolved(config)
         agent, done = _resumed(config, run_dir) if resume else _fresh(run_dir)
-        # the history the checkpoint covers, checked before anything is written
-        metrics_prefix, eval_prefix, evaluations = _history(config, run_dir, done, resume)
+        # the history the checkpoint covers, checked before anything is written (a run
+        # restarted for want of a checkpoint has none)
+        from_checkpoint = agent is not None
+        metrics_prefix, eval_prefix, evaluations = _history(config, run_dir, done, from_checkpoint)
         with ExitStack() as stack:
             session = _Session(config, run_dir, agent, done, evaluations, stack)
             session.open(metrics_prefix, eval_prefix, progress)
@@ -114,22 +123,41 @@ def train(
 def _fresh(run_dir: Path) -> tuple[None, int]:
     """A new run: refused where a run already is."""
     if (run_dir / CHECKPOINT).exists():
-        raise FileExistsError(f"{run_dir} already holds a run; use --resume or another --out")
+        raise RunDirectoryError(
+            f"{run_dir} already holds a run ({CHECKPOINT}): continue it with --resume, or use "
+            "another --out"
+        )
     return None, 0
 
 
-def _resumed(config: TrainConfig, run_dir: Path) -> tuple[DQN, int]:
+def _resumed(config: TrainConfig, run_dir: Path) -> tuple[DQN | None, int]:
     """The agent of the checkpoint to continue and its episodes, once its settings are checked
-    against ``config`` and the budget still has room."""
+    against ``config`` and the budget still has room.
+
+    A run killed before its first checkpoint has a ``config.toml`` (and perhaps some log rows)
+    but nothing to continue from: it is started again from episode 0 (``(None, 0)``), which
+    gives the files an uninterrupted run gives (training is deterministic), once its settings
+    are checked against ``config.toml``. With no run there at all, ``--resume`` is refused."""
     checkpoint = run_dir / CHECKPOINT
     if not checkpoint.exists():
-        raise FileNotFoundError(f"--resume: no checkpoint at {checkpoint}")
+        if not (run_dir / CONFIG).exists():
+            raise RunDirectoryError(
+                f"--resume: no checkpoint at {checkpoint}, and no run was started in {run_dir}; "
+                "drop --resume to start one"
+            )
+        check_same_run(run_dir, config, "--resume")
+        logger.warning(
+            "--resume: %s has no checkpoint yet (the run stopped before its first one): "
+            "starting it again from episode 0, which gives the same files",
+            run_dir,
+        )
+        return None, 0
     check_same_run(run_dir, config, "--resume")
     agent = DQN.load_checkpoint(checkpoint)
     _check_checkpoint_settings(checkpoint, agent.run_config, config, "--resume")
     done = agent.num_episodes
     if done > config.episodes + config.extra_episodes:  # before config.toml is rewritten
-        raise ValueError(
+        raise RunDirectoryError(
             f"--resume: the checkpoint already holds {done} episodes, more "
             f"than the {config.episodes} asked for (+ {config.extra_episodes} extra)"
         )
@@ -352,7 +380,7 @@ def train_or_reuse(config: TrainConfig, run_dir: str | Path, *, progress: bool =
         saved = read_summary(summary)
         done = saved["episodes"]
         if done > config.episodes:
-            raise ValueError(
+            raise RunDirectoryError(
                 f"{run_dir} was trained for {done} episodes, more than the {config.episodes} "
                 "asked for; use another --out"
             )
