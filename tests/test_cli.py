@@ -6,13 +6,13 @@ from cdrloa.cli import main
 
 
 def test_demo_open_loop_only(tmp_path, capsys):
-    assert main(["demo", "--fmu", str(tmp_path / "V.fmu"), "--episodes", "0"]) == 0
+    assert main(["demo", "--episodes", "0"]) == 0  # the library's own vessel FMU
     out = capsys.readouterr().out
     assert "final state x = " in out and "t = 20 s" in out
 
 
 def test_demo_trains_and_compares(tmp_path, capsys):
-    args = ["demo", "--fmu", str(tmp_path / "V.fmu"), "--episodes", "3", "--quiet"]
+    args = ["demo", "--episodes", "3", "--quiet"]
     assert main([*args, "--out", str(tmp_path / "run")]) == 0
     out = capsys.readouterr().out
     assert "DQN: success" in out and "rule-based: success" in out
@@ -26,8 +26,18 @@ def test_demo_trains_and_compares(tmp_path, capsys):
 
 
 def test_demo_rejects_a_bad_step(tmp_path, capsys):
-    assert main(["demo", "--fmu", str(tmp_path / "V.fmu"), "--step", "0", "--episodes", "0"]) == 1
+    assert main(["demo", "--step", "0", "--episodes", "0"]) == 2
     assert "--step = 0.0 must be positive" in capsys.readouterr().err
+
+
+def test_demo_fmu_is_an_input_as_in_validate(tmp_path, capsys):
+    # issue 27 item 15: --fmu names a vessel FMU to use, as in validate/export-ssp; a missing one
+    # is bad input (exit 2, one line naming it), never silently built there
+    missing = tmp_path / "V.fmu"
+    assert main(["demo", "--fmu", str(missing), "--episodes", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"--fmu {missing}: no such vessel FMU" in err
+    assert not missing.exists()
 
 
 # --- bad input: exit 2 and one line naming the file, never a traceback ----------------------------
@@ -92,8 +102,8 @@ import sys
 from cdrloa.cli import build_parser, main
 build_parser()
 assert "torch" not in sys.modules, "build_parser imported torch"
-rc = main(["build-fmu", "--out", "/dev/null/Vessel.fmu"])  # fails: /dev/null is no folder
-assert rc == 1, rc
+rc = main(["build-fmu", "--out", "/dev/null/Vessel.fmu"])  # bad input: /dev/null is no folder
+assert rc == 2, rc
 assert "torch" not in sys.modules, "reporting a build-fmu error imported torch"
 """
 

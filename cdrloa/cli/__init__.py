@@ -5,6 +5,7 @@ group (``fmu``: build-fmu, ``demo``, ``train``, ``experiments``: reproduce and s
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 
 from ..fmi.builder import BuildError
@@ -12,19 +13,45 @@ from . import demo, experiments, export, fmu, ssp, train, validate
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .. import __version__
+
     parser = argparse.ArgumentParser(
         prog="cdrloa",
         description="Concise deep RL obstacle avoidance for underactuated marine vessels.",
     )
+    parser.add_argument("--version", action="version", version=f"cdrloa {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     for group in (fmu, demo, train, experiments, export, validate, ssp):
         group.add_parsers(sub)
+    for command in sub.choices.values():
+        _plain_text(command)
     return parser
+
+
+_LITERAL = re.compile(r"``([^`]+)``|`([^`]+)`")
+
+
+def _plain(text: str | None) -> str | None:
+    """Help text without reStructuredText/Markdown literals (``x``, `x`): the terminal shows
+    them as they are, backticks and all."""
+    if not text:
+        return text
+    return _LITERAL.sub(lambda m: m.group(1) or m.group(2), text)
+
+
+def _plain_text(parser: argparse.ArgumentParser) -> None:
+    """Every help string, description and epilog of one subcommand, made plain."""
+    parser.description = _plain(parser.description)
+    parser.epilog = _plain(parser.epilog)
+    for action in parser._actions:
+        if isinstance(action.help, str):
+            action.help = _plain(action.help)
 
 
 # Errors that mean the user's input is unusable: exit status 2, as argparse uses. Each is named
 # by the module that defines it (tests/test_cli.py checks), see _bad_input_errors.
 BAD_INPUT_ERRORS = (
+    ("cdrloa.cli.usage", "UsageError"),
     ("cdrloa.export.errors", "ExportError"),
     ("cdrloa.fmi.errors", "FMUFileError"),
     ("cdrloa.policy.onnx_policy", "PolicyFileError"),

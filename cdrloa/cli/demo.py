@@ -5,16 +5,25 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..fmi.builder import DEFAULT_OUTPUT, BuildOptions, build_fmu
 from .export import FMI_CHOICES, export_run
+from .usage import UsageError
 
 
 def add_parsers(sub) -> None:
     p = sub.add_parser("demo", help="build the FMU, simulate it, train and compare a controller")
     p.add_argument(
-        "--fmi", type=int, choices=(2, 3), default=2, help="FMI version of the open-loop part"
+        "--fmi",
+        type=int,
+        choices=(2, 3),
+        default=2,
+        help="FMI version of the vessel FMU built for the open-loop part (without --fmu)",
     )
-    p.add_argument("--fmu", type=Path, help="where to build the FMU (default build/Vessel.fmu)")
+    p.add_argument(
+        "--fmu",
+        type=Path,
+        help="a vessel FMU to use (input; default: the library's own build, made if missing "
+        "or older than fmu_build/)",
+    )
     p.add_argument("--duration", type=float, default=20.0, help="open-loop simulated seconds")
     p.add_argument("--step", type=float, default=0.5, help="communication step in s")
     p.add_argument("--tau-u", type=float, default=10.0, help="open-loop surge thrust in N")
@@ -37,15 +46,20 @@ def _demo(args: argparse.Namespace) -> int:
     (policy.onnx, C, Controller.fmu) and validate the export in closed loop."""
     import time
 
+    from ..fmi.builder import ensure_fmu
     from ..plant.vessel import OUTPUTS, Plant
 
     if not (args.step > 0 and args.duration >= args.step):
-        raise ValueError(f"--step = {args.step} must be positive and at most --duration")
-    fmu_path = args.fmu or (
-        DEFAULT_OUTPUT if args.fmi == 2 else DEFAULT_OUTPUT.with_name("Vessel3.fmu")
-    )
-    fmu = build_fmu(fmu_path, BuildOptions(fmi_version=args.fmi))
-    print(f"built {fmu}")
+        raise UsageError(f"--step = {args.step} must be positive and at most --duration")
+    if args.episodes < 0:
+        raise UsageError(f"--episodes = {args.episodes} must be >= 0")
+    if args.fmu is not None and not args.fmu.is_file():
+        raise UsageError(
+            f"--fmu {args.fmu}: no such vessel FMU (build one with `cdrloa build-fmu --out "
+            f"{args.fmu}`, or leave --fmu out)"
+        )
+    fmu = args.fmu if args.fmu is not None else ensure_fmu(args.fmi)
+    print(f"vessel FMU: {fmu}")
     steps = round(args.duration / args.step)
     with Plant(fmu, step_size=args.step, parameters={"disturbance_gain": 0.0}) as plant:
         plant.reset()
@@ -74,7 +88,12 @@ def _demo(args: argparse.Namespace) -> int:
     env = gym.make(ENV_ID, **config.env)
     learned = run_episode(env, DQN.load(out / "policy.pt").predict, seed=0, keep_arrays=True)
     rule = run_episode(env, RuleBasedController.from_env(env).predict, seed=0)
-    print(f"reliable success after {result.reliable_success_episode} episodes (paper: 300)")
+    reliable = result.reliable_success_episode
+    print(
+        f"reliable success after {reliable} episodes (paper: 300)"
+        if reliable is not None
+        else f"not reliable within {args.episodes} episodes (paper: 300)"
+    )
     for name, r in (("DQN", learned), ("rule-based", rule)):
         print(
             f"  {name:>10}: success {r.success}, return {r.episode_return:.0f}, path "

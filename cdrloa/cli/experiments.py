@@ -16,9 +16,25 @@ def add_parsers(sub) -> None:
         default=Path("runs") / "reproduction",
         help="output directory (default runs/reproduction)",
     )
-    p.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per experiment")
-    p.add_argument("--calm-episodes", type=int, default=300)
-    p.add_argument("--disturbed-episodes", type=int, default=1000)
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=3,
+        metavar="N",
+        help="how many seeds (0..N-1) per experiment: a count, not a seed (default 3)",
+    )
+    p.add_argument(
+        "--calm-episodes",
+        type=int,
+        default=300,
+        help="training episodes of each calm-water experiment (default 300)",
+    )
+    p.add_argument(
+        "--disturbed-episodes",
+        type=int,
+        default=1000,
+        help="training episodes of each experiment with the disturbance (default 1000)",
+    )
     p.add_argument(
         "--workers", type=int, help="training runs at once (default 2; ray: the cluster's CPUs)"
     )
@@ -39,6 +55,7 @@ def add_parsers(sub) -> None:
         help="learners per seed at most: a fresh one while none has kept a verified "
         "policy (default 3; 1: no restarts)",
     )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_reproduce)
 
     p = sub.add_parser("sweep", help="grid or random search over config keys x seeds")
@@ -76,6 +93,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         args.backend,
         unguided=args.unguided,
         learners=args.learners or LEARNERS,
+        progress=not args.quiet,
     )
     print(f"results: {args.out / 'results.md'}, figures in {args.out / 'figures'}")
     return 0
@@ -97,10 +115,26 @@ def _sweep(args: argparse.Namespace) -> int:
         )
         print(
             f"#{row['rank']} {row['configuration']} ({row['finished']}/{row['seeds']} seeds): "
-            f"reliable success median {row['reliable_success_median']:g}, final success rate "
+            f"{reliable_text(row)}, final success rate "
             f"{row['final_success_rate']:.2f}{validation}"
         )
     print(f"summary: {out / 'summary.md'} ({len(outcome.results)} trials)")
     for trial, result in outcome.failed:
         print(f"cdrloa sweep: trial {trial.id} failed: {result['error']}", file=sys.stderr)
     return 1 if outcome.failed else 0
+
+
+def reliable_text(row: dict) -> str:
+    """The median episode of reliable success of a ranking row, in words: runs that never got
+    there count as budget + 1 in the median, which is said as "never within BUDGET"."""
+    median, budget = row["reliable_success_median"], row["budget"]
+    never = sum(1 for x in row["reliable_per_seed"] if x is None)
+    if median != median:  # NaN: no finished seed
+        return "reliable success: no finished seed"
+    if median > budget:
+        return (
+            f"reliable success median: never within {budget} episodes "
+            f"({never} of {row['finished']} seeds never)"
+        )
+    nevers = f"; {never} of {row['finished']} seeds never" if never else ""
+    return f"reliable success median {median:g} episodes{nevers}"

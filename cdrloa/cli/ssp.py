@@ -18,7 +18,13 @@ def add_parsers(sub) -> None:
     )
     p.add_argument("--controller-fmu", type=Path, required=True, help="Controller.fmu (FMI 2)")
     p.add_argument("--fmu", type=Path, help="vessel FMU (default: the built Vessel.fmu)")
-    p.add_argument("--scenario", default="paper", help="paper | a .toml/.json scenario file")
+    p.add_argument(
+        "--scenarios",
+        "--scenario",
+        dest="scenario",
+        default="paper",
+        help="the one scenario: paper | a .toml/.json scenario file (--scenario: an alias)",
+    )
     p.add_argument("--disturbance", default="off", help="off | on | GAIN")
     p.add_argument("--steps", type=int, default=50, help="communication steps (default 50)")
     p.add_argument("--out", type=Path, default=Path("system.ssp"), help="default system.ssp")

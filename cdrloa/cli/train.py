@@ -7,16 +7,39 @@ from pathlib import Path
 
 
 def add_parsers(sub) -> None:
-    from ..training.presets import PRESETS
+    from ..training.presets import DESCRIPTIONS, PRESETS
 
-    p = sub.add_parser("train", help="train the DQN avoidance controller")
+    width = max(map(len, PRESETS))
+    presets = "\n".join(f"  {name:<{width}}  {DESCRIPTIONS[name]}" for name in sorted(PRESETS))
+    p = sub.add_parser(
+        "train",
+        help="train the DQN avoidance controller",
+        description="Train the DQN avoidance controller into a run directory.",
+        epilog=f"presets:\n{presets}",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     source = p.add_mutually_exclusive_group()
-    source.add_argument("--preset", choices=sorted(PRESETS), default="paper")
+    source.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default="paper",
+        metavar="NAME",
+        help="a named run configuration (default paper; listed below)",
+    )
     source.add_argument("--config", type=Path, help="a TOML run configuration")
-    p.add_argument("--episodes", type=int, help="override the number of episodes")
-    p.add_argument("--seed", type=int, help="override the seed")
+    p.add_argument("--episodes", type=int, help="override the number of training episodes")
+    p.add_argument(
+        "--seed",
+        type=int,
+        help="override the training seed (network initialisation, exploration, episode resets)",
+    )
     p.add_argument("--out", type=Path, help="run directory (default runs/NAME-seedS)")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from OUT/checkpoint.pt (a run stopped before its first checkpoint "
+        "starts again from episode 0, which gives the same files)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_train)
 
@@ -31,9 +54,21 @@ def _train(args: argparse.Namespace) -> int:
     config = config.replace(**changes) if changes else config
     out = args.out or Path("runs") / f"{config.name}-seed{config.seed}"
     result = train(config, out, resume=args.resume, progress=not args.quiet)
-    print(
-        f"run {result.run_dir}: first success at episode {result.first_success_episode}, "
-        f"reliable success at episode {result.reliable_success_episode}, "
-        f"final greedy success rate {result.final_success_rate:.2f}"
-    )
+    print(f"run {result.run_dir}: {outcome_text(result, result.agent.num_episodes)}")
     return 0
+
+
+def outcome_text(result, episodes: int) -> str:
+    """What a training run reached, in words: ``None`` episodes said as "not within N"."""
+    first, reliable = result.first_success_episode, result.reliable_success_episode
+    return ", ".join(
+        (
+            f"first success at episode {first}"
+            if first is not None
+            else f"no greedy success within {episodes} episodes",
+            f"reliable success at episode {reliable}"
+            if reliable is not None
+            else f"not reliable within {episodes} episodes",
+            f"final greedy success rate {result.final_success_rate:.2f}",
+        )
+    )

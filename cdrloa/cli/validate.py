@@ -45,7 +45,13 @@ def add_parsers(sub) -> None:
     p.add_argument("--no-figures", action="store_true", help="report without figures")
     p.add_argument("--min-success", type=float, help="fail below this success rate (0..1)")
     p.add_argument("--max-collision", type=float, help="fail above this collision rate (0..1)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the noise streams")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="validation seed: the sensor-noise and start-perturbation streams and the random "
+        "family's layouts (not a training seed; --scenarios random:N:SEED has its own)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
         "--backend",

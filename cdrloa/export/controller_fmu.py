@@ -29,13 +29,24 @@ def controller_spec(c: GeneratedC) -> ModelSpec:
 
 
 def build_controller_fmu(
-    c: GeneratedC | None, metadata: PolicyMetadata, output: Path, fmi_version: int
+    c: GeneratedC | None,
+    metadata: PolicyMetadata,
+    output: Path,
+    fmi_version: int,
+    *,
+    sanitize: bool = False,
 ) -> Path:
+    """``output``: the controller FMU of ``c``; ``sanitize``: built with AddressSanitizer +
+    UBSan (load it with the ASan runtime preloaded, as for ``cdrloa build-fmu --sanitize``)."""
     if c is None:
         raise ExportError("the controller FMU needs the generated C (c_code=True)")
     partial = output.with_name(f".{output.name}.{os.getpid()}.partial")
     try:
-        build_fmu(partial, BuildOptions(fmi_version=fmi_version), model=controller_spec(c))
+        build_fmu(
+            partial,
+            BuildOptions(fmi_version=fmi_version, sanitize=sanitize),
+            model=controller_spec(c),
+        )
         with zipfile.ZipFile(partial, "a", zipfile.ZIP_DEFLATED) as fmu:
             fmu.writestr(CONTROLLER_METADATA_RESOURCE, json.dumps(metadata.to_props(), indent=1))
         os.replace(partial, output)

@@ -1,12 +1,36 @@
 """``export(run_dir, out_dir)``: run directory -> policy.onnx -> c/ -> Controller.fmu, each
 generated from the one before, with a manifest of what was written and checked. Several run
-directories export their Q-mean ensemble (``ensemble.py``) the same way."""
+directories export their Q-mean ensemble (``ensemble.py``) the same way.
+
+An export folder holds one policy, whole or not at all:
+
+- the export holds the folder's lock (``cdrloa.training.rundir.lock_run_dir``, the training
+  run directory's: ``OUT/.lock`` with its pid) from start to end; a second export into the same
+  folder meanwhile is refused naming the holder's pid;
+- everything is generated into a staging folder inside ``OUT`` (``.export-<pid>-*``) and only
+  moved into place once every step and check has passed, so a failed export (NaN weights, a
+  failed ``emx-onnx-cgen verify``, a build error) leaves ``OUT`` as it was, and no file of its
+  own behind;
+- the export owns ``policy.onnx``, ``export.json``, ``c/``, the controller FMUs and whatever the
+  previous ``export.json`` listed: when the new export is moved in, the old ``export.json`` is
+  removed first, then every owned name the new export does not write (a ``--no-c`` export after
+  a full one leaves no ``Controller.fmu`` or ``c/`` of the old policy beside its
+  ``policy.onnx``), then the new files are moved in and ``export.json`` is written last. A
+  folder without ``export.json`` therefore holds no complete export (an export killed in those
+  few renames); the next export into it cleans it up. Other files in ``OUT`` are left alone;
+  a ``c/`` folder that is not an export's is refused rather than deleted;
+- staging folders of exports that died (SIGKILL) are removed by the next export into ``OUT``.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
-from collections.abc import Sequence
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,8 +38,10 @@ import numpy as np
 
 from ..policy.metadata import PolicyMetadata
 from ..policy.onnx_policy import OnnxPolicy
-from ..util.atomic import write_text_atomic
-from .c_code import GeneratedC, generate_c
+from ..training.rundir import LOCK_FILE, lock_run_dir
+from ..util import checks
+from ..util.atomic import fsync_directory, write_text_atomic
+from .c_code import CONFIG_HEADER, GeneratedC, generate_c
 from .ensemble import QMeanEnsemble, ensemble_metadata
 from .errors import ExportError
 from .metadata import metadata_for
@@ -23,11 +49,32 @@ from .onnx_graph import export_onnx, torch_q_values
 from .run import TrainedRun, load_run
 
 MANIFEST = "export.json"
+ONNX_NAME = "policy.onnx"
+C_DIR = "c"
+STAGING_PREFIX = ".export-"
+# what an export writes, whichever of it this one writes: removed from OUT when not rewritten
+OWNED = (
+    MANIFEST,
+    ONNX_NAME,
+    C_DIR,
+    "Controller.fmu",
+    "Controller3.fmu",
+    "Controller-asan.fmu",
+    "Controller3-asan.fmu",
+)
+LOCK_HINT = "one export per folder at a time. Wait for it to finish, or use another --out"
 # |Q_torch - Q_ort| / max(1, max |Q| of the observation's row): float32 networks of this size
 # agree to ~1e-7 of that. Per row, not per value: the dueling head computes Q = V + A - mean(A),
 # so a small Q beside large ones carries their rounding (measured: 1.9e-5 on a Q of 1.34 in a
 # row reaching 231, 2.8e-7 of the row, on the random inputs below)
 SELF_CHECK_TOLERANCE = 1e-5
+
+
+def controller_fmu_name(version: int, sanitize: bool = False) -> str:
+    """``Controller.fmu`` (FMI 2), ``Controller3.fmu`` (FMI 3); ``-asan`` before ``.fmu`` for
+    a sanitizer build, so it is never taken for the deliverable."""
+    stem = "Controller" if version == 2 else f"Controller{version}"
+    return f"{stem}{'-asan' if sanitize else ''}.fmu"
 
 
 @dataclass
@@ -39,6 +86,13 @@ class ExportResult:
     c: GeneratedC | None = None
     fmus: dict[int, Path] = field(default_factory=dict)  # FMI version -> Controller FMU
     self_check_max_rel: float = 0.0
+    sanitize: bool = False  # the FMUs are AddressSanitizer + UBSan builds
+    extra: tuple[Path, ...] = ()  # files the caller's ``extra`` step added
+
+
+# ``extra(staging_dir, metadata, sanitize)``: more files for the export (e.g. the CLI's
+# sanitized Sensors FMUs), written into the staging folder; returns their paths there
+ExtraStep = Callable[[Path, PolicyMetadata, bool], Sequence[Path]]
 
 
 def export(
@@ -47,38 +101,153 @@ def export(
     *,
     c_code: bool = True,
     fmu_versions: tuple[int, ...] = (2, 3),
+    sanitize: bool = False,
+    extra: ExtraStep | None = None,
 ) -> ExportResult:
     """Writes ``out_dir/policy.onnx``, ``out_dir/c/`` and ``out_dir/Controller.fmu`` (FMI 2)
     / ``Controller3.fmu`` (FMI 3) from a finished training run, or from the Q-mean ensemble
-    of several (``run_dir`` a sequence of run directories)."""
+    of several (``run_dir`` a sequence of run directories), whole or not at all (see the module
+    docstring). ``sanitize``: the controller FMUs are built with AddressSanitizer + UBSan, as
+    ``Controller-asan.fmu`` / ``Controller3-asan.fmu``."""
+    out = checks.output_dir("--out", out_dir, error=ExportError)
+    if fmu_versions and not c_code:
+        raise ExportError("the controller FMU is built from the generated C: keep c_code on")
+    _check_owned(out)
     runs = _load_runs(run_dir)
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ExportError(f"--out {out} exists and is not a directory")
-    out.mkdir(parents=True, exist_ok=True)
+    created = not out.exists()
+    with lock_run_dir(out, role="export", hint=LOCK_HINT):
+        _remove_staging(out)
+        _check_owned(out)  # again: another export may have written it meanwhile
+        stage = Path(tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{os.getpid()}-", dir=out))
+        try:
+            result = _generate(runs, stage, c_code, fmu_versions, sanitize, extra)
+            _write_manifest(result)
+            result = _install(result, out)
+        except BaseException:
+            shutil.rmtree(stage, ignore_errors=True)
+            if created:
+                _remove_if_only_lock(out)
+            raise
+        shutil.rmtree(stage, ignore_errors=True)
+    return result
+
+
+def _generate(
+    runs: list[TrainedRun],
+    stage: Path,
+    c_code: bool,
+    fmu_versions: tuple[int, ...],
+    sanitize: bool,
+    extra: ExtraStep | None,
+) -> ExportResult:
+    """Every file of the export, in ``stage``."""
     if len(runs) == 1:
         net, metadata = runs[0].agent.policy_net, metadata_for(runs[0])
     else:
         net = QMeanEnsemble([run.agent.policy_net for run in runs])
         metadata = ensemble_metadata(runs)
-    onnx_path = export_onnx(net, metadata, out / "policy.onnx")
-    result = ExportResult(out, onnx_path, metadata, members=tuple(runs))
+    onnx_path = export_onnx(net, metadata, stage / ONNX_NAME)
+    result = ExportResult(stage, onnx_path, metadata, members=tuple(runs), sanitize=sanitize)
     result.self_check_max_rel = _self_check(net, onnx_path, metadata)
-    if fmu_versions and not c_code:
-        raise ExportError("the controller FMU is built from the generated C: keep c_code on")
     if c_code:
-        result.c = generate_c(onnx_path, out / "c", metadata, _sha256(onnx_path))
+        result.c = generate_c(onnx_path, stage / C_DIR, metadata, _sha256(onnx_path))
         if not result.c.verify_ok:
-            raise ExportError(
-                f"emx-onnx-cgen verify failed for {onnx_path}; see {out / 'c' / 'verify.txt'}"
-            )
+            report = (result.c.directory / "verify.txt").read_text(errors="replace").split("\n")
+            last = next((line.strip() for line in reversed(report) if line.strip()), "")
+            raise ExportError(f"emx-onnx-cgen verify failed for the exported network: {last}")
     for version in fmu_versions:
         from .controller_fmu import build_controller_fmu
 
-        name = "Controller.fmu" if version == 2 else f"Controller{version}.fmu"
-        result.fmus[version] = build_controller_fmu(result.c, metadata, out / name, version)
-    _write_manifest(result)
+        name = controller_fmu_name(version, sanitize)
+        result.fmus[version] = build_controller_fmu(
+            result.c, metadata, stage / name, version, sanitize=sanitize
+        )
+    if extra is not None:
+        result.extra = tuple(Path(p) for p in extra(stage, metadata, sanitize))
     return result
+
+
+def _old_manifest_files(out: Path) -> set[str]:
+    """The top-level names the folder's current ``export.json`` lists (an unreadable one:
+    none; the owned names are removed anyway)."""
+    try:
+        files = json.loads((out / MANIFEST).read_text(encoding="utf-8")).get("files", {})
+        tops = {Path(str(name)).parts[0] for name in files if Path(str(name)).parts}
+    except (OSError, ValueError, AttributeError, TypeError):
+        return set()
+    # a name of this folder only: never "..", "/", a hidden name (the lock, staging folders)
+    return {n for n in tops if n not in (".", "..") and not n.startswith((".", "/", os.sep))}
+
+
+def _check_owned(out: Path) -> None:
+    """Refuse a folder whose owned names are something an export would not have written:
+    a ``c/`` that is not an export's C, a folder named like one of its files."""
+    c_dir = out / C_DIR
+    if c_dir.is_symlink() or (c_dir.exists() and not c_dir.is_dir()):
+        raise ExportError(f"--out {out}: {c_dir} is not a folder of exported C; remove it")
+    if c_dir.is_dir() and any(c_dir.iterdir()) and not (c_dir / CONFIG_HEADER).is_file():
+        raise ExportError(
+            f"--out {out}: {c_dir} holds files but no {CONFIG_HEADER}, so it is not the C of an "
+            "export and would be replaced: use another --out, or remove it"
+        )
+    for name in OWNED:
+        if name != C_DIR and (out / name).is_dir():
+            raise ExportError(f"--out {out}: {out / name} is a folder; remove it")
+
+
+def _install(result: ExportResult, out: Path) -> ExportResult:
+    """Moves the staged export into ``out``: the old manifest out first, then every owned name
+    the new export does not write, then the new files, the manifest last."""
+    stage = result.out_dir
+    new = sorted(p.name for p in stage.iterdir() if p.name != MANIFEST)
+    owned = (set(OWNED) | _old_manifest_files(out)) - {LOCK_FILE}
+    (out / MANIFEST).unlink(missing_ok=True)
+    fsync_directory(out)
+    for name in sorted(owned - set(new) - {MANIFEST}):
+        _remove(out / name)
+    for name in new:
+        if (out / name).is_dir() and not (out / name).is_symlink():
+            shutil.rmtree(out / name)  # a folder cannot be replaced by a rename
+        os.replace(stage / name, out / name)
+    os.replace(stage / MANIFEST, out / MANIFEST)
+    fsync_directory(out)
+
+    def moved(path: Path) -> Path:
+        return out / path.relative_to(stage)
+
+    c = dataclasses.replace(result.c, directory=moved(result.c.directory)) if result.c else None
+    return dataclasses.replace(
+        result,
+        out_dir=out,
+        onnx_path=moved(result.onnx_path),
+        c=c,
+        fmus={v: moved(p) for v, p in result.fmus.items()},
+        extra=tuple(moved(p) for p in result.extra),
+    )
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)
+
+
+def _remove_staging(out: Path) -> None:
+    """Staging folders left by exports that died: under the lock, none is anyone's."""
+    for entry in out.iterdir():
+        if entry.name.startswith(STAGING_PREFIX) and entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+def _remove_if_only_lock(out: Path) -> None:
+    """A failed export into a folder it created leaves no folder behind."""
+    try:
+        if [p.name for p in out.iterdir()] == [LOCK_FILE]:
+            (out / LOCK_FILE).unlink()
+            out.rmdir()
+    except OSError:
+        pass
 
 
 def _load_runs(run_dir: str | Path | Sequence[str | Path]) -> list[TrainedRun]:
@@ -110,8 +279,9 @@ def _sha256(path: Path) -> str:
 
 
 def _write_manifest(result: ExportResult) -> None:
+    """``export.json`` beside the files, which it names relative to their folder."""
     out = result.out_dir
-    files = [result.onnx_path, *result.fmus.values()]
+    files = [result.onnx_path, *result.fmus.values(), *result.extra]
     if result.c is not None:
         files += sorted(p for p in result.c.directory.iterdir() if p.is_file())
     manifest = {
@@ -136,6 +306,7 @@ def _write_manifest(result: ExportResult) -> None:
             "emx_onnx_cgen_verify_max_ulp": result.c.verify_max_ulp,
         },
         "fmus": {str(v): p.name for v, p in result.fmus.items()},
+        "sanitize": result.sanitize,
         "files": {str(p.relative_to(out)): _sha256(p) for p in files},
     }
     write_text_atomic(out / MANIFEST, json.dumps(manifest, indent=2) + "\n")

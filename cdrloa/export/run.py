@@ -37,6 +37,27 @@ class TrainedRun:
 
 
 KEPT_POLICY = POLICY
+# the [env] keys the exported observation is built from (export.metadata.observation_config)
+OBSERVATION_KEYS = (
+    "obs_mode",
+    "history",
+    "sonar_range",
+    "n_beams",
+    "delta_thrust",
+    "rudder_moment",
+    "thrust_range",
+)
+
+
+def _check_observation(env: dict) -> None:
+    """The observation settings of a run's [env] as the export will read them: an edited
+    ``obs_mode`` (or another of them) is refused here, naming the file, not deep in the
+    export."""
+    from ..env.observation import ObservationConfig
+
+    values = {k: env[k] for k in OBSERVATION_KEYS}
+    values["thrust_range"] = tuple(values["thrust_range"])
+    ObservationConfig(**values)
 
 
 def load_run(run_dir: str | Path) -> TrainedRun:
@@ -58,7 +79,8 @@ def load_run(run_dir: str | Path) -> TrainedRun:
             )
     try:
         config = resolved(load_config(config_path))
-    except (ConfigError, OSError, ValueError) as exc:
+        _check_observation(config.env)
+    except (ConfigError, OSError, ValueError, TypeError, KeyError) as exc:
         raise ExportError(f"{config_path}: {exc}") from None
     from ..agent import DQN  # torch: loaded when a policy is read, not when export is imported
 

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from ..fmi import builder as fmu_builder
-from ..fmi.fmu import FMU, STATUS_NAMES, FMUDiverged, FMUError, FMUInputError
+from ..fmi.fmu import FMU, STATUS_NAMES, FMUDiverged, FMUError, FMUFileError, FMUInputError
 
 __all__ = [
     "INPUTS",
@@ -67,6 +67,25 @@ SET_A = {
 OUTPUTS = ("x", "y", "psi", "u", "v", "r")
 INPUTS = ("tau_u", "tau_r")
 
+
+def _check_vessel_variables(path: Path, variables: Mapping) -> None:
+    """``FMUFileError`` naming the file unless it has the vessel's state as outputs and its
+    thrusts as inputs (e.g. a Controller.fmu, whose inputs are the state, given as the
+    vessel)."""
+    wrong = [
+        f"{name} ({'missing' if name not in variables else variables[name].causality})"
+        for names, causality in ((OUTPUTS, "output"), (INPUTS, "input"))
+        for name in names
+        if name not in variables or variables[name].causality != causality
+    ]
+    if wrong:
+        raise FMUFileError(
+            f"{path} is not a vessel FMU: it needs outputs {', '.join(OUTPUTS)} and inputs "
+            f"{', '.join(INPUTS)}; wrong: {', '.join(wrong)} (build the vessel with "
+            "`cdrloa build-fmu`)"
+        )
+
+
 # one exception hierarchy for the FMU layer and the plant (see the module docstring)
 PlantError = FMUError
 PlantInputError = FMUInputError
@@ -98,13 +117,10 @@ class Plant:
             raise FileNotFoundError(
                 f"vessel FMU not found at {path}; build it with `cdrloa build-fmu --out {path}`"
             )
-        self.fmu = FMU(
-            path, instance_name=instance_name, parameters=parameters, logger_name="cdrloa.plant"
-        )
+        self.fmu = FMU(path, instance_name=instance_name, logger_name="cdrloa.plant")
         try:
-            missing = [n for n in (*OUTPUTS, *INPUTS) if n not in self.fmu.variables]
-            if missing:
-                raise PlantError(f"{path} lacks the plant variables {missing}")
+            _check_vessel_variables(path, self.fmu.variables)
+            self.fmu.set_parameters(parameters or {})  # after the check: it names the file
             self.fmu.step_size = step_size
             self._inputs = self.fmu.port(INPUTS)
             self._outputs = self.fmu.port(OUTPUTS)

@@ -275,7 +275,7 @@ def read_toml(path: str | os.PathLike) -> dict[str, Any]:
     try:
         return tomllib.loads(Path(path).read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot read config: {exc}") from None
+        raise ConfigError(f"{path}: cannot read config: {_reason(exc)}") from None
 
 
 def load_config(path: str | os.PathLike) -> TrainConfig:
@@ -317,3 +317,8 @@ def to_toml(config: TrainConfig) -> str:
 def as_toml_data(config: TrainConfig) -> dict[str, Any]:
     """``config`` as its TOML file reads back (tuples as lists, None left out)."""
     return tomllib.loads(to_toml(config))
+
+
+def _reason(exc: Exception) -> str:
+    """An error's reason without the "[Errno N]" and the path the message already names."""
+    return exc.strerror.lower() if isinstance(exc, OSError) and exc.strerror else str(exc)

@@ -144,6 +144,21 @@ PRESETS = {
 }
 
 
+# One line per preset for ``cdrloa train --help`` (tests/test_cli.py: every preset has one)
+DESCRIPTIONS = {
+    "paper": "the paper's calm-water run: basic reward, guided, 300 episodes",
+    "paper-unguided": "as paper, exploring without the rule-based guide (ez-greedy + count bonus)",
+    "paper-disturbed-unguided": "as paper-disturbed, without the guide",
+    "paper-end": "as paper, with the end-enhancement reward (eq. 36)",
+    "paper-comprehensive": "as paper, with the comprehensive reward (eq. 31)",
+    "paper-disturbed": "as paper, with the disturbance of eq. 11, 1000 episodes",
+    "random-relative": "relative observation on random layouts, 1500 episodes",
+    "generalise": "layouts never seen: relative observation, curriculum, 30000 episodes",
+    "generalise-long-sonar": "as generalise, with 32 sonar beams reaching 5 m",
+    "smoke": "6 episodes, for checking a set-up",
+}
+
+
 def preset(name: str) -> TrainConfig:
     if name not in PRESETS:
         raise ConfigError(f"preset = {name!r} is not one of {sorted(PRESETS)}")

@@ -17,9 +17,11 @@ what the value must be, e.g. ``margin = -0.1 must be >= 0``. Each returns the va
 from __future__ import annotations
 
 import math
+import os
 from numbers import Integral, Real
+from pathlib import Path
 
-__all__ = ["count", "integer", "non_negative", "number", "positive"]
+__all__ = ["count", "integer", "non_negative", "number", "output_dir", "output_file", "positive"]
 
 
 def number(
@@ -77,6 +79,38 @@ def integer(
 def count(name: str, value: object, *, error: type[Exception] = ValueError) -> int:
     """An integer >= 1."""
     return integer(name, value, minimum=1, error=error)
+
+
+def output_dir(name: str, path: str | os.PathLike, *, error: type[Exception] = ValueError) -> Path:
+    """``path`` as a folder a command can write its output into, checked before any work: it
+    is a directory, or can be made one (its nearest existing ancestor is a directory this
+    process may write in). The message names the option and the part of the path at fault,
+    e.g. ``--out a/x: a is a file, not a directory``."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise error(f"{name} {path}: exists and is not a directory")
+    _writable_ancestor(name, path, path, error)
+    return path
+
+
+def output_file(name: str, path: str | os.PathLike, *, error: type[Exception] = ValueError) -> Path:
+    """``path`` as a file a command can write (replace): not a directory, and its folder is one
+    or can be made one (as ``output_dir``)."""
+    path = Path(path)
+    if path.is_dir():
+        raise error(f"{name} {path}: is a directory; give the file to write")
+    _writable_ancestor(name, path, path.parent, error)
+    return path
+
+
+def _writable_ancestor(name: str, given: Path, folder: Path, error: type[Exception]) -> None:
+    ancestor = folder
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise error(f"{name} {given}: {ancestor} is a file, not a directory")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise error(f"{name} {given}: cannot write in {ancestor} (permission denied)")
 
 
 def _repr(value: object) -> str:

@@ -59,11 +59,13 @@ def reproduce(
     backend: str = "local",
     unguided: bool = False,
     learners: int = LEARNERS,
+    progress: bool = True,
 ) -> dict[str, dict]:
-    """``unguided``: every run on the ``paper-unguided`` preset's exploration (no guide)."""
+    """``unguided``: every run on the ``paper-unguided`` preset's exploration (no guide);
+    ``progress``: a progress bar per round of training."""
     out = Path(out)
     if not seeds:
         raise ConfigError("seeds: at least one seed is needed")
     exps = experiments(calm_episodes, disturbed_episodes, unguided)
-    run_all(out, exps, seeds, workers, backend, learners)
+    run_all(out, exps, seeds, workers, backend, learners, progress=progress)
     return report(out, exps, seeds, learners)

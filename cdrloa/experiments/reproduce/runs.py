@@ -18,6 +18,8 @@ def run_all(
     workers: int | None = 2,
     backend: str = "local",
     learners: int = LEARNERS,
+    *,
+    progress: bool = True,
 ) -> None:
     """Train (or reuse, or continue) every run on ``backend`` (``cdrloa.backend``: ``local``
     worker processes or ``ray`` tasks), ``workers`` at once; then, up to ``learners`` per seed
@@ -28,14 +30,17 @@ def run_all(
     pending = [(e, s) for e in exps for s in seeds]
     for learner in range(learners):
         jobs = [(e.config(s, learner), e.run_dir(out, s, learner)) for e, s in pending]
-        _train_all(jobs, workers, backend, f"restart {learner}" if learner else "training")
+        label = f"restart {learner}" if learner else "training"
+        _train_all(jobs, workers, backend, label, progress)
         met = [meets_targets(read_summary(d / SUMMARY)) for _, d in jobs]
         pending = [job for job, ok in zip(pending, met, strict=True) if not ok]
         if not pending:
             break
 
 
-def _train_all(jobs: list[tuple[TrainConfig, Path]], workers, backend: str, label: str) -> None:
+def _train_all(
+    jobs: list[tuple[TrainConfig, Path]], workers, backend: str, label: str, progress: bool = True
+) -> None:
     from ...backend import using_backend
 
     # longest first so the two workers finish together
@@ -46,7 +51,7 @@ def _train_all(jobs: list[tuple[TrainConfig, Path]], workers, backend: str, labe
         )
     from tqdm import tqdm
 
-    bar = tqdm(total=len(jobs), unit="run", desc=label)
+    bar = tqdm(total=len(jobs), unit="run", desc=label, disable=not progress)
     try:
         with using_backend(backend, workers) as runner:
             runner.map(

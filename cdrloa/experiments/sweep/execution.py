@@ -114,21 +114,36 @@ def run_sweep(
     max_retries: int | None = None,
 ) -> SweepOutcome:
     """Run every trial of ``sweep`` into ``out`` on ``backend`` (a name, or a ``Backend``,
-    which is used as it is and left open) and write the summary."""
-    from ...backend import DEFAULT_MAX_RETRIES, using_backend
+    which is used as it is and left open) and write the summary.
+
+    One sweep per ``out`` at a time: the sweep holds ``out/.lock`` (the training lock,
+    ``cdrloa.training.rundir.lock_run_dir``) from its checks to its summary, and a second sweep
+    on the same ``out`` is refused at once (``RunLockedError`` naming the holder's pid), before
+    it touches a trial: two sweeps would train the same trials at once, each seeing the other's
+    trials as locked and reporting them failed."""
     from ...fmi.builder import ensure_fmu
-    from ...training.rundir import check_same_run
+    from ...training.rundir import lock_run_dir
 
     if not isinstance(sweep, Sweep):
         sweep = load_sweep(sweep)
     out = Path(out)
     plant = str(ensure_fmu().resolve())  # once here: the workers do not race to build it
+    with lock_run_dir(out, role="sweep", hint=LOCK_HINT):
+        return _run_locked(sweep, out, plant, backend, workers, progress, max_retries)
+
+
+LOCK_HINT = "one sweep per --out at a time. Wait for it to finish, or use another --out"
+
+
+def _run_locked(sweep, out, plant, backend, workers, progress, max_retries) -> SweepOutcome:
+    from ...backend import DEFAULT_MAX_RETRIES, using_backend
+    from ...training.rundir import check_same_run
+
     trials = sweep.make_trials(out, plant if sweep.validation else None)
     for t in trials:  # before any training: never reuse runs with other settings
         check_same_run(
             t.run_dir, t.config, "sweep", hint=f"Use another --out, or delete {t.run_dir}"
         )
-    out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "sweep.json", json.dumps(_sweep_json(sweep), indent=2) + "\n")
     retries = DEFAULT_MAX_RETRIES if max_retries is None else max_retries
     bar = _progress(len(trials), progress)

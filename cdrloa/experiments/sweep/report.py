@@ -91,6 +91,16 @@ def _cell(fmt: str, value: Any) -> str:
     return fmt.format(value)
 
 
+def _summary_cell(row: dict, key: str, fmt: str) -> str:
+    """A cell of summary.md: a reliable-success median or IQM past the budget (more than half
+    the seeds never got there) is said as "never (> BUDGET)", not as the budget + 1 it counts
+    as."""
+    value = row[key]
+    if key in ("reliable_success_median", "reliable_success_iqm") and value > row["budget"]:
+        return f"never (> {row['budget']})"
+    return _cell(fmt, value)
+
+
 def _short(value: Any) -> str:
     return f"{value:.4g}" if isinstance(value, float) else str(value)
 
@@ -151,7 +161,7 @@ def write_summary(out: Path, sweep: Sweep, results: list[dict]) -> list[dict]:
         "|" + "---|" * len(columns),
     ]
     for row in ranking:
-        lines.append("| " + " | ".join(_cell(f, row[k]) for k, _, f in columns) + " |")
+        lines.append("| " + " | ".join(_summary_cell(row, k, f) for k, _, f in columns) + " |")
     failed = [(t, r) for t, r in zip(sweep.trials, results, strict=True) if r["status"] != "ok"]
     errors = out / "errors"
     if failed:

@@ -99,7 +99,7 @@ def load_sweep(path: str | Path) -> Sweep:
     try:
         data = tomllib.loads(path.read_text())
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot read the sweep file: {exc}") from None
+        raise ConfigError(f"{path}: cannot read the sweep file: {_reason(exc)}") from None
     try:
         return parse_sweep(data, path.stem, path.parent)
     except ConfigError as exc:
@@ -345,3 +345,8 @@ RESULT_KEYS = (
     "error",
     "traceback",
 )
+
+
+def _reason(exc: Exception) -> str:
+    """An error's reason without the "[Errno N]" and the path the message already names."""
+    return exc.strerror.lower() if isinstance(exc, OSError) and exc.strerror else str(exc)
