@@ -54,6 +54,14 @@ def _train(args: argparse.Namespace) -> int:
     config = config.replace(**changes) if changes else config
     out = args.out or Path("runs") / f"{config.name}-seed{config.seed}"
     result = train(config, out, resume=args.resume, progress=not args.quiet)
+    if config.method == "distill":
+        meets = "meets" if result.selected_meets_targets else "does not meet"
+        print(
+            f"run {result.run_dir}: {result.episodes} episodes; the kept policy succeeds in "
+            f"{result.selected_success_rate:.3f} of its evaluation episodes and {meets} the "
+            "success threshold under every evaluation condition"
+        )
+        return 0
     print(f"run {result.run_dir}: {outcome_text(result, result.agent.num_episodes)}")
     return 0
 
