@@ -96,3 +96,22 @@ def test_version(capsys):
         [sys.executable, "-m", "cdrloa.cli", "--version"], capture_output=True, text=True
     )
     assert run.returncode == 0 and run.stdout.strip() == f"cdrloa {__version__}"
+
+
+def test_build_fmu_sanitize_never_writes_the_plain_build(monkeypatch, capsys):
+    # issue 27 item 12: build/Vessel.fmu is what Plant() and every command without --fmu load
+    import cdrloa.cli.fmu as fmu_cli
+    from cdrloa.fmi.builder import DEFAULT_OUTPUT
+
+    built = []
+    monkeypatch.setattr(fmu_cli, "build_fmu", lambda out, options: built.append((out, options)))
+    assert main(["build-fmu", "--sanitize"]) == 0
+    assert main(["build-fmu", "--sanitize", "--fmi", "3"]) == 0
+    assert main(["build-fmu"]) == 0
+    assert [(out.name, o.sanitize) for out, o in built] == [
+        ("Vessel-asan.fmu", True),
+        ("Vessel3-asan.fmu", True),
+        ("Vessel.fmu", False),
+    ]
+    assert all(out.parent == DEFAULT_OUTPUT.parent for out, _ in built)
+    assert "LD_PRELOAD" in capsys.readouterr().out

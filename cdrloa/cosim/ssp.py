@@ -362,6 +362,9 @@ def _steps_and_h(info: dict, steps: int | None, h: float | None) -> tuple[int, f
 # --- libcosim -----------------------------------------------------------------------------
 
 
+LIBCOSIM_HINT = "--check-libcosim needs libcosimpy: pip install 'cdrloa[cosim]' (libcosimpy==0.0.6)"
+
+
 def run_ssp_libcosim(
     ssp_path: str | Path,
     steps: int | None = None,
@@ -391,7 +394,7 @@ def run_ssp_libcosim(
         from libcosimpy.CosimExecution import CosimExecution
         from libcosimpy.CosimObserver import CosimObserver
     except ImportError as exc:  # an optional (dev) dependency
-        raise SSPError(f"libcosimpy is not installed ({exc}); pip install libcosimpy") from None
+        raise SSPError(f"libcosimpy is not installed ({exc}): {LIBCOSIM_HINT}") from None
     ssp_path = Path(ssp_path)
     info = read_ssd(ssp_path)
     steps, h = _steps_and_h(info, steps, h)
