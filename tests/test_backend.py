@@ -252,9 +252,14 @@ def test_tune_trials_run_in_workers_ray_started_with_the_training_code_imported(
         [sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path, timeout=300
     )
     assert done.returncode == 0, done.stderr[-2000:]
-    for trial in json.loads(done.stdout.strip().splitlines()[-1]):
+    trials = json.loads(done.stdout.strip().splitlines()[-1])
+    for trial in trials:  # what every worker must have, prestarted or not
         assert trial["loaded"] and trial["env"] == ["1", "1", "1"]
-        assert trial["before"], "a trial ran in a worker started after tune_map was called"
+    # Where each trial runs is Ray's choice and timing: on a loaded machine it may start one
+    # more worker before a prestarted one has registered. A count with a margin, then: at
+    # least one of the two trials ran in a worker started before tune_map (issue 27 item 18)
+    prestarted = sum(trial["before"] for trial in trials)
+    assert prestarted >= 1, "no trial ran in a worker started before tune_map was called"
 
 
 def _meet(item: tuple[str, int]) -> int:
@@ -289,8 +294,10 @@ def test_ray_runs_at_most_workers_tasks_at_once_on_a_larger_cluster_too(ray_star
             folder = tmp_path / str(workers)
             folder.mkdir()
             pids = backend.map(_meet, [(str(folder), workers)] * workers)
-            assert len(set(pids)) == workers
-            assert _most_at_once(backend.map(_timed_nap, range(6))) == workers
+            assert len(set(pids)) == workers  # _meet: `workers` tasks did run at once
+            # never more than `workers` at once; fewer is a loaded machine's timing, not a
+            # fault, so the limit is asserted, not that the naps overlapped (issue 27 item 18)
+            assert 1 <= _most_at_once(backend.map(_timed_nap, range(6))) <= workers
 
 
 def _square_trial(item: tuple[int, str]) -> dict:

@@ -74,8 +74,12 @@ def run_under_asan(fmus: dict[int, Path], tests: list[str], gain_fmus: dict | No
     The sanitizers write their reports to files: pytest captures file descriptor 2 while a
     test runs, and a sanitizer that halts the process there takes the captured text with it."""
     logs = Path(tempfile.mkdtemp(prefix="cdrloa-asan-"))
+    # the child's temporary folders (tests/fmi_raw.py's cdrloa-raw-*, extractions) go here and
+    # are removed with it: a child a sanitizer halts cannot clean up after itself
+    scratch = Path(tempfile.mkdtemp(prefix="cdrloa-asan-tmp-"))
     env = dict(
         os.environ,
+        TMPDIR=str(scratch),
         LD_PRELOAD=asan_runtime(),
         # CPython itself is not leak-clean; leaks are covered by the RSS tests instead
         ASAN_OPTIONS=f"detect_leaks=0:abort_on_error=0:halt_on_error=1:log_path={logs}/asan",
@@ -95,6 +99,7 @@ def run_under_asan(fmus: dict[int, Path], tests: list[str], gain_fmus: dict | No
     )
     reports = "".join(p.read_text(errors="replace") for p in sorted(logs.iterdir()))
     shutil.rmtree(logs)
+    shutil.rmtree(scratch, ignore_errors=True)
     return result.returncode, result.stdout + result.stderr + reports
 
 
@@ -148,7 +153,10 @@ def test_asan_sees_instance_memory(sanitized_fmus, use_after_free_fmus, version)
     themselves, see fmi2Functions.c.)"""
     fmus = {**sanitized_fmus, version: use_after_free_fmus[version]}
     test = f"{TESTS / 'test_error_contract.py'}::test_wrong_call_sequence[fmi{version}]"
+    before = set(Path(tempfile.gettempdir()).glob("cdrloa-raw-*"))
     returncode, output = run_under_asan(fmus, [test])
+    # the halted child's raw-FMU folder went with its scratch TMPDIR (issue 27 item 11)
+    assert set(Path(tempfile.gettempdir()).glob("cdrloa-raw-*")) <= before
     assert "ERROR: AddressSanitizer: heap-use-after-free" in output, output[-4000:]
     assert "glue_free" in output and f"fmi{version}FreeInstance" in output, output[-4000:]
     assert returncode != 0

@@ -36,8 +36,10 @@ import atexit
 import multiprocessing
 import os
 import pickle
+import select
 import signal
 import threading
+import time
 import traceback
 import weakref
 from collections import deque
@@ -62,14 +64,45 @@ from .base import worker_setup as _worker_setup
 _LIVE: weakref.WeakSet = weakref.WeakSet()  # backends to stop at interpreter exit
 
 
-def _worker_main(conn) -> None:
+def _worker_main(conn, owner: int | None = None) -> None:
     """A worker: run pickled calls from the pipe until it closes or says stop (b""), then the
-    ``at_worker_exit`` functions (a multiprocessing child ends without running ``atexit``)."""
+    ``at_worker_exit`` functions (a multiprocessing child ends without running ``atexit``).
+    ``owner``: the pid of the process whose pool this worker serves (see ``_watch_owner``)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is for the parent: it stops the pool
+    if owner is not None:
+        _watch_owner(owner)
     try:
         _serve(conn)
     finally:
         _run_worker_exit()
+
+
+def _watch_owner(owner: int) -> None:
+    """Ends this worker once the process that owns its pool is gone. The pipe closing only
+    reaches a worker between tasks, so a worker of a SIGKILLed sweep or validate would run its
+    task to the end as an orphan (seconds to hours). A daemon thread waits on a pidfd of the
+    owner (Linux 5.3+; else it polls the pid every 0.2 s) and SIGKILLs this worker: an owner
+    killed outright gets no say, and a kill is what its other tasks would get from the pool."""
+
+    def watch() -> None:
+        try:
+            fd = os.pidfd_open(owner)
+        except (AttributeError, OSError):  # no pidfd here, or the owner is already gone
+            fd = None
+        if fd is not None:
+            select.select([fd], [], [])  # readable once the owner has ended
+        else:
+            while True:
+                try:
+                    os.kill(owner, 0)
+                except ProcessLookupError:
+                    break
+                except PermissionError:
+                    pass  # alive, someone else's: cannot be ours after a reuse, keep waiting
+                time.sleep(0.2)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    threading.Thread(target=watch, name="cdrloa-owner-watch", daemon=True).start()
 
 
 def _serve(conn) -> None:
@@ -125,7 +158,10 @@ class _Worker:
     def __init__(self, ctx, number: int):
         parent, child = ctx.Pipe(duplex=True)
         self.process = ctx.Process(
-            target=_worker_main, args=(child,), name=f"cdrloa-worker-{number}", daemon=False
+            target=_worker_main,
+            args=(child, os.getpid()),
+            name=f"cdrloa-worker-{number}",
+            daemon=False,
         )
         with environment(THREAD_ENV):  # spawn copies this process's environment
             self.process.start()

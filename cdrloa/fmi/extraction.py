@@ -24,6 +24,7 @@ import re
 import shutil
 import tempfile
 import threading
+import zipfile
 from pathlib import Path
 
 from fmpy import extract
@@ -35,6 +36,35 @@ from ..util.atomic import pid_alive
 from .errors import FMUFileError
 
 _DIR_PREFIX = "cdrloa-fmu-"
+# The most an FMU may unpack to (its members' sizes as the zip states them, which zipfile then
+# holds them to): the vessel's is ~0.1 MB, a controller's a few MB. CDRLOA_FMU_MAX_BYTES
+# overrides it. An archive stating more is refused before anything is written.
+MAX_EXTRACTED_BYTES = 512 * 1024 * 1024
+
+
+def _size_limit() -> int:
+    value = os.environ.get("CDRLOA_FMU_MAX_BYTES", "")
+    return int(value) if value.isdigit() else MAX_EXTRACTED_BYTES
+
+
+def check_size(path: Path) -> None:
+    """``FMUFileError`` naming ``path`` if its members unpack to more than the limit."""
+    limit = _size_limit()
+    try:
+        with zipfile.ZipFile(path) as archive:
+            members = archive.infolist()
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise FMUFileError(f"{path}: cannot extract: {exc}") from None
+    total = sum(m.file_size for m in members)
+    if total > limit:
+        biggest = max(members, key=lambda m: m.file_size)
+        raise FMUFileError(
+            f"{path}: unpacks to {total} bytes, more than the {limit} an FMU may "
+            f"(largest member {biggest.filename}: {biggest.file_size} bytes; "
+            "CDRLOA_FMU_MAX_BYTES raises the limit)"
+        )
+
+
 _DIR_PATTERN = re.compile(re.escape(_DIR_PREFIX) + r"(\d+)-")
 
 
@@ -149,6 +179,7 @@ def acquire(path: Path, key: tuple | None, model_description) -> Extraction:
 
 def _extract(path: Path, key: tuple | None, model_description) -> Extraction:
     remove_stale_extractions()
+    check_size(path)
     directory = Path(tempfile.mkdtemp(prefix=f"{_DIR_PREFIX}{os.getpid()}-"))
     try:
         extract(str(path), unzipdir=str(directory))
