@@ -9,7 +9,10 @@ import re
 import sys
 
 from ..fmi.builder import BuildError
+from ..util.shadowing import check_not_shadowed
 from . import demo, experiments, export, fmu, ssp, train, validate
+
+check_not_shadowed()  # before anything else can fail on an empty cdrloa
 
 
 def build_parser() -> argparse.ArgumentParser:

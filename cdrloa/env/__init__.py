@@ -7,6 +7,10 @@ load on first use, so importing ``cdrloa.env.observation`` loads neither gymnasi
 
 from __future__ import annotations
 
+from ..util.shadowing import check_not_shadowed
+
+check_not_shadowed()
+
 _ENV = ("VesselAvoidEnv",)
 _OBSERVATION = (
     "ACTIONS",

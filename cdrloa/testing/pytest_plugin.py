@@ -43,6 +43,10 @@ from typing import TYPE_CHECKING, Any
 
 import pytest
 
+from ..util.shadowing import check_not_shadowed
+
+check_not_shadowed()  # a clear error, not a plugin failing on an empty cdrloa
+
 if TYPE_CHECKING:  # annotations only: importing these here would load numpy and fmpy
     from ..validate.command import ValidationOutcome
     from ..validate.runner import RunResult
