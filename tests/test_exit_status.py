@@ -38,7 +38,17 @@ def _cases(tmp: Path, gain: Path):
     a_file = tmp / "a-file"
     a_file.write_text("not a folder\n")
     paper = str(RUNS / "paper")
+    edited = tmp / "edited-run"
+    edited.mkdir()
+    for name in ("config.toml", "policy.pt"):
+        (edited / name).write_bytes((RUNS / "paper" / name).read_bytes())
+    config = edited / "config.toml"
+    config.write_text(config.read_text().replace('obs_mode = "paper"', 'obs_mode = "bogus"'))
     return {
+        "export a run with obs_mode edited": (
+            ["export", str(edited), "--out", str(tmp / "e"), "--no-c"],
+            f"{config}: ",
+        ),
         "export --out FILE/x": (
             ["export", paper, "--out", str(a_file / "x"), "--no-c"],
             f"--out {a_file / 'x'}: {a_file} is a file, not a directory",
@@ -95,6 +105,7 @@ def _cases(tmp: Path, gain: Path):
 
 
 CASES = [
+    "export a run with obs_mode edited",
     "export --out FILE/x",
     "export --out FILE",
     "export --sanitize --no-c",
@@ -115,7 +126,7 @@ CASES = [
 def test_bad_input_exits_2_with_one_line_naming_it(case, tmp_path, gain_fmu, capsys):
     argv, named = _cases(tmp_path, gain_fmu)[case]
     before = sorted(p.name for p in tmp_path.iterdir())
-    capsys.readouterr()
+    capsys.readouterr()  # what building the fixtures printed
     assert main(argv) == 2, capsys.readouterr()
     err = capsys.readouterr().err
     assert err.startswith(f"cdrloa {argv[0]}: error: ") and err.count("\n") == 1, err
@@ -130,3 +141,17 @@ def test_plant_names_the_file_that_is_not_a_vessel(gain_fmu):
 
     with pytest.raises(FMUFileError, match=r"Gain\.fmu is not a vessel FMU: it needs outputs x"):
         Plant(gain_fmu, parameters={"disturbance_gain": 0.0})
+
+
+@pytest.mark.slow
+def test_resume_with_changed_settings_exits_2_naming_the_run(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert (
+        main(["train", "--preset", "smoke", "--episodes", "2", "--out", str(out), "--quiet"]) == 0
+    )
+    capsys.readouterr()
+    argv = ["train", "--preset", "smoke", "--seed", "7", "--out", str(out), "--resume", "--quiet"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("cdrloa train: error: ") and err.count("\n") == 1, err
+    assert str(out) in err and "Traceback" not in err
