@@ -178,11 +178,12 @@ def test_only_scenarios_are_planned():
 
 def test_certification_is_fast():
     """The trainer certifies one scenario per episode: the target is <= 2 ms on average (about
-    0.3 ms measured); the bound here leaves room for a loaded machine."""
+    0.3 ms measured); the bound here leaves room for a loaded machine. CPU time of this
+    process, not wall time: other processes on the cores do not count (issue 27 item 18)."""
     rng = np.random.default_rng(3)
     scenarios = [random_scenario(rng) for _ in range(300)]
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     plans = [plan_path(s) for s in scenarios]
-    mean = (time.perf_counter() - t0) / len(scenarios)
+    mean = (time.process_time() - t0) / len(scenarios)
     assert all(p.solvable for p in plans)
     assert mean < 4e-3
