@@ -115,3 +115,11 @@ def test_build_fmu_sanitize_never_writes_the_plain_build(monkeypatch, capsys):
     ]
     assert all(out.parent == DEFAULT_OUTPUT.parent for out, _ in built)
     assert "LD_PRELOAD" in capsys.readouterr().out
+
+
+def test_export_ssp_takes_scenarios_as_validate_does_and_the_old_spelling_still():
+    parser = build_parser()
+    base = ["export-ssp", "--controller-fmu", "C.fmu"]
+    new = parser.parse_args([*base, "--scenarios", "s.toml"])
+    old = parser.parse_args([*base, "--scenario", "s.toml"])
+    assert new.scenario == old.scenario == "s.toml"
