@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test test-fast lint format bench docs clean
+.PHONY: install demo test test-fast test-timing lint format bench docs clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -17,11 +17,14 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/cdrloa demo
 
-test: $(STAMP)
-	$(BIN)/python -m pytest -q
+test: $(STAMP)  # skips the tests marked timing (they assert a loaded machine's scheduling)
+	$(BIN)/python -m pytest -q -m "not timing"
+
+test-timing: $(STAMP)  # only the tests marked timing: run them on an idle machine
+	$(BIN)/python -m pytest -q -m timing
 
 test-fast: $(STAMP)  # skips the tests marked slow (over ~4 s each)
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -m "not slow and not timing"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -241,24 +241,38 @@ if __name__ == "__main__":
 """
 
 
-@pytest.mark.slow
-def test_tune_trials_run_in_workers_ray_started_with_the_training_code_imported(tmp_path):
-    """A Ray the backend starts: its workers start with the command's code imported and the
-    thread environment, and Ray Tune's trials run in those prestarted workers rather than in
-    processes started on demand (which import torch with their first trial: ~4 s, measured)."""
+@pytest.fixture(scope="module")
+def tune_probe(tmp_path_factory) -> list[dict]:
+    """The trials of a Ray the backend starts, as they saw their worker."""
+    tmp_path = tmp_path_factory.mktemp("tune-probe")
     script = tmp_path / "probe.py"  # a file: Tune pickles the trial function by reference
     script.write_text(TRIAL_PROBE)
     done = subprocess.run(
         [sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path, timeout=300
     )
     assert done.returncode == 0, done.stderr[-2000:]
-    trials = json.loads(done.stdout.strip().splitlines()[-1])
-    for trial in trials:  # what every worker must have, prestarted or not
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.slow
+def test_tune_trials_run_in_workers_ray_started_with_the_training_code_imported(tune_probe):
+    """A Ray the backend starts: its workers start with the command's code imported and the
+    thread environment, so a trial imports no torch of its own (~4 s, measured), whichever
+    worker Ray runs it in."""
+    assert len(tune_probe) == 2
+    for trial in tune_probe:
         assert trial["loaded"] and trial["env"] == ["1", "1", "1"]
-    # Where each trial runs is Ray's choice and timing: on a loaded machine it may start one
-    # more worker before a prestarted one has registered. A count with a margin, then: at
-    # least one of the two trials ran in a worker started before tune_map (issue 27 item 18)
-    prestarted = sum(trial["before"] for trial in trials)
+
+
+@pytest.mark.slow
+@pytest.mark.timing
+def test_tune_trials_run_in_the_prestarted_workers(tune_probe):
+    """...and Ray Tune's trials run in the workers prestarted with the backend rather than in
+    processes started on demand. Where a trial runs is Ray's choice and timing: on a loaded
+    machine it starts workers of its own before the prestarted ones have registered (seen on a
+    2-core machine shared with a training run), so this is a timing test, outside make test's
+    gate (issue 27 item 18)."""
+    prestarted = sum(trial["before"] for trial in tune_probe)
     assert prestarted >= 1, "no trial ran in a worker started before tune_map was called"
 
 
