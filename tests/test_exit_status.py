@@ -42,6 +42,8 @@ def _cases(tmp: Path, gain: Path):
     edited.mkdir()
     for name in ("config.toml", "policy.pt"):
         (edited / name).write_bytes((RUNS / "paper" / name).read_bytes())
+    sweep_file = tmp / "sweep.toml"
+    sweep_file.write_text('base = "smoke"\nseeds = 1\nepisodes = 2\nagent.lr = [1e-3]\n')
     config = edited / "config.toml"
     config.write_text(config.read_text().replace('obs_mode = "paper"', 'obs_mode = "bogus"'))
     return {
@@ -97,6 +99,18 @@ def _cases(tmp: Path, gain: Path):
             ["sweep", str(tmp / "none.toml"), "--out", str(tmp / "s"), "--quiet"],
             str(tmp / "none.toml"),
         ),
+        "sweep --workers 0": (
+            ["sweep", str(sweep_file), "--out", str(tmp / "s"), "--workers", "0", "--quiet"],
+            "--workers = 0 must be a positive integer",
+        ),
+        "reproduce --calm-episodes -1": (
+            ["reproduce", "--out", str(tmp / "r"), "--calm-episodes", "-1", "--quiet"],
+            "--calm-episodes = -1 must be at least 1",
+        ),
+        "reproduce --disturbed-episodes 0": (
+            ["reproduce", "--out", str(tmp / "r"), "--disturbed-episodes", "0", "--quiet"],
+            "--disturbed-episodes = 0 must be at least 1",
+        ),
         "reproduce --seeds 0": (
             ["reproduce", "--out", str(tmp / "r"), "--seeds", "0", "--quiet"],
             "seeds",
@@ -119,6 +133,9 @@ CASES = [
     "train --config missing",
     "sweep missing file",
     "reproduce --seeds 0",
+    "sweep --workers 0",
+    "reproduce --calm-episodes -1",
+    "reproduce --disturbed-episodes 0",
 ]
 
 

@@ -78,7 +78,13 @@ def _reproduce(args: argparse.Namespace) -> int:
     from ..experiments.reproduce import LEARNERS, reproduce
     from ..training.config import ConfigError
 
-    flags = (("--seeds", args.seeds), ("--workers", args.workers), ("--learners", args.learners))
+    flags = (
+        ("--seeds", args.seeds),
+        ("--workers", args.workers),
+        ("--learners", args.learners),
+        ("--calm-episodes", args.calm_episodes),
+        ("--disturbed-episodes", args.disturbed_episodes),
+    )
     for flag, value in flags:
         if value is not None and value < 1:
             raise ConfigError(f"{flag} = {value} must be at least 1")

@@ -121,11 +121,13 @@ def run_sweep(
     on the same ``out`` is refused at once (``RunLockedError`` naming the holder's pid), before
     it touches a trial: two sweeps would train the same trials at once, each seeing the other's
     trials as locked and reporting them failed."""
+    from ...backend.base import check_workers
     from ...fmi.builder import ensure_fmu
     from ...training.rundir import lock_run_dir
 
     if not isinstance(sweep, Sweep):
         sweep = load_sweep(sweep)
+    check_workers(workers)  # bad input writes nothing: before the lock makes out/
     out = Path(out)
     plant = str(ensure_fmu().resolve())  # once here: the workers do not race to build it
     with lock_run_dir(out, role="sweep", hint=LOCK_HINT):
