@@ -5,6 +5,7 @@ onnxruntime, the SSP file, and that file run in libcosim and in fmpy.ssp."""
 from __future__ import annotations
 
 import math
+import re
 import zipfile
 from dataclasses import replace
 from pathlib import Path
@@ -333,11 +334,13 @@ def test_an_fmu_lacking_a_variable_is_refused(exported, vessel_fmu):
     result = exported["paper"]
     with pytest.raises(
         CosimError,
-        match=r"Sensors FMU Vessel.fmu lacks the input variable"
+        match=rf"Sensors FMU {re.escape(str(vessel_fmu))} lacks the input variable"
         r"\(s\) \['x', 'y', 'psi'\]",
     ):
         ClosedLoopSystem(vessel_fmu, vessel_fmu, result.fmus[2], result.metadata)
-    with pytest.raises(CosimError, match=r"Vessel FMU Controller.fmu lacks the output .*'x'"):
+    # the whole path: the file is named (issue 27 item 9)
+    controller = re.escape(str(result.fmus[2]))
+    with pytest.raises(CosimError, match=rf"Vessel FMU {controller} lacks the output .*'x'"):
         ClosedLoopSystem(result.fmus[2], vessel_fmu, result.fmus[2], result.metadata)
 
 

@@ -123,7 +123,7 @@ def _require(fmu: FMU, role: str, causality: str, names: Sequence[str]) -> None:
     missing = [n for n in names if n not in have]
     if missing:
         raise CosimError(
-            f"{role} FMU {fmu.path.name} lacks the {causality} variable(s) {missing} "
+            f"{role} FMU {fmu.path} lacks the {causality} variable(s) {missing} "
             f"(its {causality}s: {sorted(have) or 'none'})"
         )
 
