@@ -44,6 +44,10 @@ def _cases(tmp: Path, gain: Path):
         (edited / name).write_bytes((RUNS / "paper" / name).read_bytes())
     sweep_file = tmp / "sweep.toml"
     sweep_file.write_text('base = "smoke"\nseeds = 1\nepisodes = 2\nagent.lr = [1e-3]\n')
+    far = tmp / "far.json"
+    far.write_text('{"start": {"x": 2e6, "y": 0}, "goal": {"x": 9, "y": 9}}')
+    far_config = tmp / "far.toml"
+    far_config.write_text(f'name = "far"\nepisodes = 1\n[env]\nscenario = "{far}"\n')
     config = edited / "config.toml"
     config.write_text(config.read_text().replace('obs_mode = "paper"', 'obs_mode = "bogus"'))
     return {
@@ -91,6 +95,10 @@ def _cases(tmp: Path, gain: Path):
             ["demo", "--episodes", "-1"],
             "--episodes = -1 must be >= 0",
         ),
+        "train a scenario out of range (no run folder left)": (
+            ["train", "--config", str(far_config), "--out", str(tmp / "t")],
+            f"{far}: start.x = 2000000.0 is outside",
+        ),
         "train --config missing": (
             ["train", "--config", str(tmp / "none.toml"), "--out", str(tmp / "t"), "--quiet"],
             str(tmp / "none.toml"),
@@ -131,6 +139,7 @@ CASES = [
     "demo --step 0",
     "demo --episodes -1",
     "train --config missing",
+    "train a scenario out of range (no run folder left)",
     "sweep missing file",
     "reproduce --seeds 0",
     "sweep --workers 0",

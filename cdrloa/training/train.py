@@ -47,6 +47,7 @@ from .rundir import (
     CONFIG,
     EVALUATIONS,
     LAST_POLICY,
+    LOCK_FILE,
     METRICS,
     POLICY,
     SUMMARY,
@@ -103,12 +104,31 @@ def train(
 ) -> TrainResult:
     """Train ``config`` into ``run_dir`` (see the module docstring), holding its lock. A
     ``method = "distill"`` config is trained by ``cdrloa.training.student``."""
-    if config.method == "distill":
-        from .student import train_student
-
-        return train_student(config, run_dir, resume=resume, progress=progress)
-    configure_torch_threads()
     run_dir = Path(run_dir)
+    created = not run_dir.exists()
+    try:
+        if config.method == "distill":
+            from .student import train_student
+
+            return train_student(config, run_dir, resume=resume, progress=progress)
+        return _train(config, run_dir, resume, progress)
+    except BaseException:
+        if created:  # a run refused before it wrote anything leaves no folder behind
+            _remove_if_only_lock(run_dir)
+        raise
+
+
+def _remove_if_only_lock(run_dir: Path) -> None:
+    try:
+        if [p.name for p in run_dir.iterdir()] == [LOCK_FILE]:
+            (run_dir / LOCK_FILE).unlink()
+            run_dir.rmdir()
+    except OSError:
+        pass
+
+
+def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> TrainResult:
+    configure_torch_threads()
     with lock_run_dir(run_dir):
         remove_stale_temp_files(run_dir)
         config = resolved(config)
