@@ -199,8 +199,7 @@ DESCRIPTIONS = {
     "random-relative": "relative observation on random layouts, 1500 episodes",
     "generalise": "layouts never seen: relative observation, curriculum, 30000 episodes",
     "generalise-long-sonar": "as generalise, with 32 sonar beams reaching 5 m",
-    "avoid": "distilled from the privileged MPC, then PPO: certified and cluttered layouts, "
-    "delay, latency and disturbance drawn per episode",
+    "avoid": "MPC-distilled, then PPO; cluttered layouts, delay and disturbance drawn",
     "avoid-smoke": "the avoid preset in miniature (a minute or two)",
     "smoke": "6 episodes, for checking a set-up",
 }
