@@ -145,7 +145,8 @@ class Killer(threading.Thread):
             for run in sorted((self.out / "trials").glob("c*")):
                 lock, metrics = run / ".lock", run / "metrics.csv"
                 try:
-                    pid, rows = lock.read_text().strip(), len(metrics.read_text().splitlines())
+                    holder = lock.read_text().split()  # "pid role" (lock_run_dir)
+                    pid, rows = holder[0] if holder else "", len(metrics.read_text().splitlines())
                 except OSError:
                     continue
                 if pid.isdigit() and int(pid) != os.getpid() and 8 <= rows < 25:
