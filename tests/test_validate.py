@@ -76,9 +76,18 @@ def test_policy_loop_is_the_training_environment(onnx_files, vessel_fmu, mode, g
         assert np.array_equal(trace.taus, expected.controls)
         metrics = episode_metrics(trace, scenario.name, 0.5)
         assert metrics.success == expected.success and metrics.collision == expected.collided
-        assert metrics.path_length == pytest.approx(expected.path_length, rel=1e-12)
-        assert metrics.terminal_speed == pytest.approx(expected.terminal_speed, rel=1e-12)
-        assert metrics.final_distance == pytest.approx(expected.final_distance, rel=1e-12)
+        if expected.first_collision_step is None:
+            assert metrics.path_length == pytest.approx(expected.path_length, rel=1e-12)
+            assert metrics.terminal_speed == pytest.approx(expected.terminal_speed, rel=1e-12)
+            assert metrics.final_distance == pytest.approx(expected.final_distance, rel=1e-12)
+        else:  # the validator's metrics stop at the first contact (issue 25 item 5)
+            hit = expected.first_collision_step
+            xy = expected.trajectory[: hit + 1, :2]
+            assert metrics.steps == hit and metrics.time_to_contact == hit * 0.5
+            assert metrics.path_length == pytest.approx(
+                float(np.sum(np.hypot(*np.diff(xy, axis=0).T))), rel=1e-12
+            )
+            assert metrics.final_distance == trace.distance_to_goal[hit]
         if expected.first_reach_step is not None:
             assert metrics.time_to_goal == expected.first_reach_step * 0.5
         hits = np.flatnonzero(trace.collided[1:])  # row 0 is the start, not judged
@@ -114,7 +123,7 @@ def test_torch_run_and_onnx_policy_fly_the_same_episodes(onnx_files, vessel_fmu)
 def test_actuation_delay_applies_each_command_one_sample_late(onnx_files, vessel_fmu):
     loaded = onnx_policy(onnx_files["paper"])
     with PolicyLoop(loaded.act, loaded.metadata, vessel_fmu) as loop:
-        (delayed,) = loop.run([paper_scenario()], Conditions(action_delay=1))
+        (delayed,) = loop.run([paper_scenario()], Conditions(actuation_delay=0.5))
     assert tuple(delayed.taus[0]) == (0.0, 0.0)
     thrust, commanded = 0.0, []
     for a in delayed.actions:
@@ -209,15 +218,22 @@ def test_thresholds_and_disturbance_options_are_checked():
 
 
 def test_families_plan_puts_nominal_first():
-    runs = plan([paper_scenario()], Conditions(), ("disturbance", "delay"))
+    runs = plan([paper_scenario()], Conditions(), ("disturbance", "delay", "latency"))
     assert [(f, label) for f, label, _, _ in runs] == [
         ("nominal", "nominal"),
         ("disturbance", "gain 0"),
         ("disturbance", "gain 0.5"),
         ("disturbance", "gain 1"),
         ("disturbance", "gain 2"),
-        ("delay", "1-sample delay"),
+        ("delay", "actuation delay 0.25 s"),
+        ("delay", "actuation delay 0.5 s"),
+        ("delay", "actuation delay 1 s"),
+        ("latency", "sensor latency 0.1 s"),
+        ("latency", "sensor latency 0.25 s"),
+        ("latency", "sensor latency 0.5 s"),
     ]
+    assert [c.actuation_delay for f, _, _, c in runs if f == "delay"] == [0.25, 0.5, 1.0]
+    assert [c.sensor_latency for f, _, _, c in runs if f == "latency"] == [0.1, 0.25, 0.5]
     with pytest.raises(ValueError, match="unknown families \\['wind'\\]"):
         plan([paper_scenario()], Conditions(), ("wind",))
 
@@ -380,3 +396,46 @@ def test_bad_fmus_and_files_exit_2(onnx_files, tmp_path, capsys):
     not_controller = ["validate", "--controller-fmu", str(onnx_files["paper"]), "--quiet"]
     assert cli_main(not_controller) == 2
     assert "not a Controller FMU exported by `cdrloa export`" in capsys.readouterr().err
+
+
+def _env_timed_episode(mode, vessel_fmu, policy, scenario, conditions):
+    env = gym.make(
+        "cdrloa/VesselAvoid-v0",
+        scenario=scenario,
+        obs_mode=mode,
+        reward="basic",
+        actuation_delay=conditions.actuation_delay,
+        sensor_latency=conditions.sensor_latency,
+        fmu_path=str(vessel_fmu),
+    )
+    actions = []
+
+    def recorded(obs):
+        actions.append(int(policy(obs)))
+        return actions[-1]
+
+    try:
+        return run_episode(env, recorded, seed=0, keep_arrays=True), np.array(actions)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("mode", sorted(RUNS))
+def test_delay_and_latency_families_are_the_environments_timing(onnx_files, vessel_fmu, mode):
+    """Every run of the ``delay`` and ``latency`` families (LoopTiming in both) flies the
+    training environment's episode step for step: same actions, same states, same commands."""
+    loaded = onnx_policy(onnx_files[mode])
+    scenarios = [paper_scenario()] if mode == "paper" else random_set(3, seed=8)
+    runs = plan(scenarios, Conditions(), ["delay", "latency"])[1:]  # [0]: nominal
+    assert {r[0] for r in runs} == {"delay", "latency"} and len(runs) == 6
+    policy = OnnxPolicy(onnx_files[mode])
+    with PolicyLoop(loaded.act, loaded.metadata, vessel_fmu, batch_size=4) as loop:
+        for _family, label, run_scenarios, conditions in runs:
+            assert conditions.timed, label
+            traces = loop.run(run_scenarios, conditions)
+            for scenario, trace in zip(run_scenarios, traces, strict=True):
+                expected, actions = _env_timed_episode(
+                    mode, vessel_fmu, policy, scenario, conditions
+                )
+                assert np.array_equal(trace.actions, actions), label
+                assert np.array_equal(trace.states[:, :3], expected.trajectory), label

@@ -18,6 +18,7 @@ from cdrloa.plant import Plant
 from cdrloa.validate.closed_loop import Conditions
 from cdrloa.validate.figures import (
     FIGURES,
+    family_failures,
     finite_clearances,
     outcome,
     trajectory_order,
@@ -160,6 +161,7 @@ def test_writes_every_figure_as_a_valid_png_in_display_order(results, tmp_path):
     assert list(written) == list(FIGURES)
     assert list(written) == [
         "Trajectories (failures first)",
+        "Failures in the robustness families",
         "Success and collision by family",
         "Minimum clearance",
         "Controls of the worst episodes",
@@ -238,7 +240,9 @@ def test_non_finite_clearances_are_skipped(results, tmp_path):
     written = write_figures(tmp_path, [only])
     assert "Minimum clearance" not in written
     assert not (tmp_path / FIGURES["Minimum clearance"]).exists()
-    assert list(written) == [t for t in FIGURES if t != "Minimum clearance"]
+    # one run, no robustness family: no family-failure figure either
+    skipped = ("Minimum clearance", "Failures in the robustness families")
+    assert list(written) == [t for t in FIGURES if t not in skipped]
 
 
 def test_empty_inputs_draw_nothing(results, tmp_path):
@@ -258,7 +262,7 @@ def test_limits_and_parameters(results, tmp_path):
     written = write_figures(
         tmp_path, results[:1], max_trajectories=1, worst=1, control_interval=0.1
     )
-    assert list(written) == list(FIGURES)
+    assert list(written) == [t for t in FIGURES if t != "Failures in the robustness families"]
     with pytest.raises(ValueError, match="control_interval"):
         write_figures(tmp_path, results, control_interval=0.0)
 
@@ -283,3 +287,22 @@ def _subset(run: RunResult, indices: list[int]) -> RunResult:
         episodes=episodes,
         summary=aggregate(episodes),
     )
+
+
+def test_failing_family_episodes_are_drawn_from_every_failing_run(results, tmp_path):
+    """Issue 27 item 19: the failures of the robustness families are shown, not only the
+    nominal run's; round robin so that every failing run has panels, collisions first."""
+    nominal = results[0]
+    failing = [i for i, e in enumerate(nominal.episodes) if not e.success]
+    family_a = replace(nominal, family="start", label="start noise")
+    family_b = replace(nominal, family="delay", label="actuation delay 0.5 s")
+    chosen = family_failures([family_a, family_b], 4)
+    assert [r for r, _ in chosen] == [0, 1, 0, 1]
+    assert all(i in failing for _, i in chosen)
+    first = nominal.episodes[chosen[0][1]]
+    assert first.collision or not any(nominal.episodes[i].collision for i in failing)
+    written = write_figures(tmp_path, [nominal, family_a, family_b])
+    assert "Failures in the robustness families" in written
+    png_size(written["Failures in the robustness families"])
+    all_good = _subset(nominal, [i for i, e in enumerate(nominal.episodes) if e.success])
+    assert family_failures([all_good], 4) == []

@@ -288,9 +288,9 @@ def _fmu_runner(controller_fmu: Path, plant_fmu: Path, order: str, steps: int, b
 
 
 def _check_fmu_conditions(conditions: Conditions) -> None:
-    if conditions.sensor_noise or conditions.action_delay:
+    if conditions.sensor_noise or conditions.timed:
         raise ValidationInputError(
-            "sensor noise and actuation delay families need a policy in the loop "
+            "sensor noise, actuation delay and sensor latency need a policy in the loop "
             "(--policy or --run), not a Controller FMU"
         )
 
@@ -384,22 +384,31 @@ _TRACE_ARRAYS = tuple(f.name for f in fields(EpisodeTrace) if f.name != "order")
 
 @dataclass
 class PackedTraces:
-    """Traces of one shape as one array per field (``arrays[name][i]`` is trace i's): one
-    buffer each to pickle instead of eight small objects per episode."""
+    """Traces of one shape as one array per field (``arrays[name][i]`` is trace i's; a field
+    that is None in every trace is left out): one buffer each to pickle instead of eight small
+    objects per episode."""
 
     arrays: dict
     orders: list
+
+
+def _shape(trace: EpisodeTrace, name: str):
+    value = getattr(trace, name)
+    return None if value is None else value.shape
 
 
 def pack(traces: list) -> PackedTraces | list:
     """``traces`` as a ``PackedTraces``, or as they are if their shapes differ."""
     if not traces:
         return traces
-    first = traces[0]
-    shapes = [getattr(first, name).shape for name in _TRACE_ARRAYS]
-    if any([getattr(t, name).shape for name in _TRACE_ARRAYS] != shapes for t in traces):
+    shapes = [_shape(traces[0], name) for name in _TRACE_ARRAYS]
+    if any([_shape(t, name) for name in _TRACE_ARRAYS] != shapes for t in traces):
         return traces
-    arrays = {name: np.stack([getattr(t, name) for t in traces]) for name in _TRACE_ARRAYS}
+    arrays = {
+        name: np.stack([getattr(t, name) for t in traces])
+        for name, shape in zip(_TRACE_ARRAYS, shapes, strict=True)
+        if shape is not None
+    }
     return PackedTraces(arrays, [t.order for t in traces])
 
 
@@ -408,10 +417,11 @@ def unpack(traces: PackedTraces | list) -> list:
     traces of a batch in one process are views into the batch's arrays)."""
     if not isinstance(traces, PackedTraces):
         return traces
-    arrays = [traces.arrays[name] for name in _TRACE_ARRAYS]
-    return [
-        EpisodeTrace(*(a[i] for a in arrays), order=order) for i, order in enumerate(traces.orders)
-    ]
+    out = []
+    for i, order in enumerate(traces.orders):
+        values = {name: a[i] for name, a in traces.arrays.items()}
+        out.append(EpisodeTrace(**values, order=order))
+    return out
 
 
 def chunks(runs, size: int) -> list[tuple[int, int, Sequence]]:

@@ -3,9 +3,11 @@
 ``write_figures(out, results)`` writes, in this order (keys of the returned dict):
 
 1. ``trajectories.png``: one small panel per episode of the nominal run, failures first;
-2. ``success_collision.png``: success and collision rate of every run with Wilson 95 % bars;
-3. ``min_clearance.png``: histogram of the per-episode minimum clearance;
-4. ``worst_controls.png``: tau_u, tau_r and the action of the closest-call episodes.
+2. ``family_failures.png``: the failing episodes (collisions, then timeouts) of the robustness
+   families' runs, a few of every run that has any, each panel naming its run;
+3. ``success_collision.png``: success and collision rate of every run with Wilson 95 % bars;
+4. ``min_clearance.png``: histogram of the per-episode minimum clearance;
+5. ``worst_controls.png``: tau_u, tau_r and the action of the closest-call episodes.
 
 A figure with nothing to show (no runs, no episodes, no finite clearance) is skipped, not
 drawn empty. Like ``cdrloa.env.render`` this uses only ``Figure`` + ``FigureCanvasAgg`` (no pyplot,
@@ -29,12 +31,13 @@ from ..cosim.trace import EpisodeTrace
 from ..env.observation import ACTIONS
 from ..env.render import COLORS, draw_episode, plot_controls
 from ..util.atomic import atomic_open
-from .metrics import EpisodeMetrics, aggregate
+from .metrics import EpisodeMetrics, aggregate, counted
 from .runner import RunResult
 
 __all__ = [
     "FIGURES",
     "OUTCOME_COLORS",
+    "family_failures",
     "finite_clearances",
     "outcome",
     "trajectory_order",
@@ -45,6 +48,7 @@ __all__ = [
 # title -> file name, in display order
 FIGURES = {
     "Trajectories (failures first)": "trajectories.png",
+    "Failures in the robustness families": "family_failures.png",
     "Success and collision by family": "success_collision.png",
     "Minimum clearance": "min_clearance.png",
     "Controls of the worst episodes": "worst_controls.png",
@@ -129,6 +133,9 @@ def write_figures(
     nominal = results[0]
     drawers = {
         "Trajectories (failures first)": lambda: _trajectories(nominal, max_trajectories),
+        "Failures in the robustness families": lambda: _family_failures(
+            results[1:], max_trajectories
+        ),
         "Success and collision by family": lambda: _rates(results),
         "Minimum clearance": lambda: _clearance(results),
         "Controls of the worst episodes": lambda: _controls(nominal, worst, control_interval),
@@ -217,9 +224,9 @@ def _trajectories(run: RunResult, max_panels: int) -> Figure | None:
             ax.set_xlabel("")
     counts = {k: sum(outcome(e) == k for e in run.episodes) for k in _RANK}
     title = (
-        f"{run.label}: {len(run.episodes)} episodes, {counts['collision']} collisions, "
-        f"{counts['timeout']} timeouts, {counts['success']} successes "
-        f"(showing {len(chosen)}, failures first)"
+        f"{run.label}: {counted(len(run.episodes), 'episode')}, "
+        f"{counted(counts['collision'], 'collision')}, {counted(counts['timeout'], 'timeout')}, "
+        f"{counted(counts['success'], 'success')} (showing {len(chosen)}, failures first)"
     )
     figure.suptitle(_wrap(title, figure), fontsize="medium")
     figure.legend(
@@ -228,7 +235,75 @@ def _trajectories(run: RunResult, max_panels: int) -> Figure | None:
     return figure
 
 
-def _trajectory_panel(ax, scenario, trace: EpisodeTrace, episode: EpisodeMetrics, i: int):
+def family_failures(results: Sequence[RunResult], max_panels: int) -> list[tuple[int, int]]:
+    """(run index, episode index) of the failing episodes of ``results`` to draw: round robin
+    over the runs that have failures (so every such run shows some), within a run in
+    ``trajectory_order`` (collisions first, deepest first), at most ``max_panels``."""
+    queues = [
+        [(r, i) for i in trajectory_order(run.episodes) if not run.episodes[i].success]
+        for r, run in enumerate(results)
+    ]
+    queues = [q for q in queues if q]
+    chosen: list[tuple[int, int]] = []
+    while queues and len(chosen) < max(0, max_panels):
+        for q in list(queues):
+            if len(chosen) >= max_panels:
+                break
+            chosen.append(q.pop(0))
+            if not q:
+                queues.remove(q)
+    return chosen
+
+
+def _family_failures(results: Sequence[RunResult], max_panels: int) -> Figure | None:
+    chosen = [
+        (r, i)
+        for r, i in family_failures(results, max_panels)
+        if len(_finite_prefix(results[r].traces[i].states))
+    ]
+    if not chosen:
+        return None
+    cols = min(6, len(chosen))
+    nrows = math.ceil(len(chosen) / cols)
+    legend = _trajectory_legend()
+    width = max(2.45 * cols, 4.8)
+    ncol = min(len(legend), int(width / 1.6))
+    figure = _new_figure(width, 2.75 * nrows + 0.45 + 0.25 * math.ceil(len(legend) / ncol))
+    axes = np.atleast_1d(figure.subplots(nrows, cols, squeeze=False)).ravel()
+    for slot, ax in enumerate(axes):
+        if slot >= len(chosen):
+            ax.set_visible(False)
+            continue
+        r, i = chosen[slot]
+        run = results[r]
+        _trajectory_panel(
+            ax,
+            run.scenarios[i],
+            run.traces[i],
+            run.episodes[i],
+            i,
+            run=f"{run.family}: {run.label}",
+        )
+        if slot % cols:
+            ax.set_ylabel("")
+        if slot + cols < len(chosen):
+            ax.set_xlabel("")
+    failing = sum(not e.success for run in results for e in run.episodes)
+    runs = sum(any(not e.success for e in run.episodes) for run in results)
+    title = (
+        f"Robustness families: {counted(failing, 'failing episode')} in "
+        f"{counted(runs, 'run')} (showing {len(chosen)}, collisions first)"
+    )
+    figure.suptitle(_wrap(title, figure), fontsize="medium")
+    figure.legend(
+        handles=legend, loc="outside lower center", ncol=ncol, fontsize="small", frameon=False
+    )
+    return figure
+
+
+def _trajectory_panel(
+    ax, scenario, trace: EpisodeTrace, episode: EpisodeMetrics, i: int, run: str | None = None
+):
     states = _finite_prefix(trace.states)
     kind = outcome(episode)
     draw_episode(
@@ -257,11 +332,10 @@ def _trajectory_panel(ax, scenario, trace: EpisodeTrace, episode: EpisodeMetrics
     hit = _first(trace.collided[: len(states)])
     if hit is not None:
         ax.plot(*states[hit, :2], ls="none", marker="x", ms=6, mew=1.6, color="black", zorder=6)
-    ax.set_title(
-        f"{_episode_name(scenario.name, i)}\n{kind}, {_clearance_text(episode.min_clearance)}",
-        fontsize="small",
-        color=OUTCOME_COLORS[kind],
-    )
+    title = f"{_episode_name(scenario.name, i)}\n{kind}, {_clearance_text(episode.min_clearance)}"
+    if run is not None:
+        title = f"{textwrap.shorten(run, 34)}\n{title}"
+    ax.set_title(title, fontsize="x-small" if run else "small", color=OUTCOME_COLORS[kind])
     ax.tick_params(labelsize="x-small")
     ax.locator_params(nbins=4)  # few ticks: readable at this size, and ticks dominate draw time
     ax.xaxis.label.set_size("small")

@@ -6,6 +6,11 @@ and never enters a collision disc, a *collision* when it enters one at any step,
 when it does neither. For a policy whose mission ends at the goal (metadata ``ends_at_goal``:
 trained with the episode ending there) the episode is judged up to its first entry into the goal
 disc.
+
+A collision ends the mission too: every metric of a collision episode (path length, steps,
+minimum clearance, final distance, terminal speed, drift share) is measured up to and including
+the control instant of its first contact, never over what the simulation did after it (the
+vessel would have stopped, or sunk). ``time_to_contact`` says when that was.
 """
 
 from __future__ import annotations
@@ -28,10 +33,11 @@ class EpisodeMetrics:
     time_to_goal: float  # s to first entering the goal disc; nan when never
     path_length: float  # m
     min_clearance: float  # m to the nearest collision boundary (negative: inside one)
-    final_distance: float  # m to the goal at the end
+    final_distance: float  # m to the goal at the end (at the first contact for a collision)
     terminal_speed: float  # |u| + |v| at the end, m/s
     drift_share: float  # share of steps ending with |u| < |v|
-    steps: int
+    steps: int  # control steps judged (up to the first contact, or the goal: ``until_goal``)
+    time_to_contact: float = math.nan  # s to the first contact with a collision disc; nan: none
 
     def row(self) -> dict:
         return asdict(self)
@@ -44,6 +50,9 @@ def episode_metrics(
     episode ending there), so the episode is judged up to that step."""
     if until_goal and trace.reached[1:].any():
         trace = trace.until(int(np.argmax(trace.reached[1:])) + 1)
+    contact = int(np.argmax(trace.collided[1:])) + 1 if trace.collided[1:].any() else None
+    if contact is not None:  # the mission ends at the first contact
+        trace = trace.until(contact)
     judged = slice(1, None)  # states after each step
     reached, collided = trace.reached[judged], trace.collided[judged]
     first = int(np.argmax(reached)) + 1 if reached.any() else None
@@ -57,6 +66,7 @@ def episode_metrics(
         collision=collision,
         timeout=not success and not collision,
         time_to_goal=first * control_interval if first is not None else math.nan,
+        time_to_contact=contact * control_interval if contact is not None else math.nan,
         path_length=float(np.sum(np.hypot(*np.diff(xy, axis=0).T))),
         min_clearance=float(np.min(trace.min_clearance)),
         final_distance=float(trace.distance_to_goal[-1]),
@@ -64,6 +74,13 @@ def episode_metrics(
         drift_share=float(np.mean(np.abs(u) < np.abs(v))),
         steps=len(trace.actions),
     )
+
+
+def counted(n: int, noun: str, plural: str | None = None) -> str:
+    """``1 episode``, ``2 episodes``: a count with its noun in the right number."""
+    if n == 1:
+        return f"1 {noun}"
+    return f"{n} {plural or (noun + 'es' if noun.endswith('s') else noun + 's')}"
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,13 @@ thresholds judge; the robustness families are reported each on its own:
 
 (the two stochastic families repeat a small scenario set to at least ``STOCHASTIC_EPISODES``
 episodes, each with its own draw);
-- ``delay``: a one-sample actuation delay.
+- ``delay``: the nominal scenarios with an actuation delay of each of ``DELAYS`` s (0.5 s, one
+  control interval, is the old "one-sample" delay);
+- ``latency``: the nominal scenarios with a pose-sensor latency of each of ``LATENCIES`` s.
+
+The delay and latency are ``cdrloa.plant.timing.LoopTiming``'s, as in the training
+environment; a family's runs keep the nominal run's other timing (``--actuation-delay``,
+``--sensor-latency``): the ``delay`` runs its latency, the ``latency`` runs its delay.
 """
 
 from __future__ import annotations
@@ -26,8 +32,10 @@ from ..world.sets import DrawnSet, random_set
 from .closed_loop import Conditions
 from .metrics import EpisodeMetrics, aggregate, episode_metrics
 
-FAMILIES = ("paper", "random", "disturbance", "start", "noise", "delay")
+FAMILIES = ("paper", "random", "disturbance", "start", "noise", "delay", "latency")
 GAIN_SWEEP = (0.0, 0.5, 1.0, 2.0)
+DELAYS = (0.25, 0.5, 1.0)  # s: half, one and two control intervals of 0.5 s
+LATENCIES = (0.1, 0.25, 0.5)  # s
 START_NOISE = (0.5, 0.5, 0.2)
 HELD_OUT_RANDOM = 200
 STOCHASTIC_EPISODES = 50
@@ -68,10 +76,14 @@ class Thresholds:
         return out
 
 
+class FamilyError(ValueError):
+    """A family the validator does not know; the message names it and lists the known ones."""
+
+
 def check_families(families: Sequence[str]) -> None:
     unknown = sorted(set(families) - set(FAMILIES))
     if unknown:
-        raise ValueError(f"unknown families {unknown}; known: {', '.join(FAMILIES)}")
+        raise FamilyError(f"unknown families {unknown}; known: {', '.join(FAMILIES)}")
 
 
 def plan(
@@ -104,7 +116,13 @@ def plan(
         elif family == "noise":
             runs.append((family, "sensor noise ×1", repeated, replace(base, sensor_noise=1.0)))
         elif family == "delay":
-            runs.append((family, "1-sample delay", scenarios, replace(base, action_delay=1)))
+            for delay in DELAYS:
+                timed = replace(base, actuation_delay=delay)
+                runs.append((family, f"actuation delay {delay:g} s", scenarios, timed))
+        elif family == "latency":
+            for latency in LATENCIES:
+                timed = replace(base, sensor_latency=latency)
+                runs.append((family, f"sensor latency {latency:g} s", scenarios, timed))
     return runs
 
 
