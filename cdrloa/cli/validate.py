@@ -41,6 +41,16 @@ def add_parsers(sub) -> None:
         choices=("gauss-seidel", "jacobi"),
         help="co-simulation coupling (Controller FMU only)",
     )
+    p.add_argument(
+        "--step",
+        type=float,
+        metavar="H",
+        help="communication step in s (Controller FMU only; must divide the control interval; "
+        "default the control interval, 0.5 s). Recommended with --order jacobi: 0.1 -- Jacobi "
+        "delays each hop by H (commands act H late, the pose sensors lag H), so 0.1 s keeps "
+        "that lag to 0.1 s (0.5 s makes it a whole control interval) at 5x the FMU steps; "
+        "smaller H gains little more",
+    )
     p.add_argument("--report", type=Path, help="write report.md, summary.json, episodes.csv here")
     p.add_argument("--no-figures", action="store_true", help="report without figures")
     p.add_argument("--min-success", type=float, help="fail below this success rate (0..1)")
@@ -85,6 +95,7 @@ def run_validate(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         backend=args.backend,
         workers=args.workers,
+        step=args.step,
     )
     for r in outcome.results:
         s = r.summary

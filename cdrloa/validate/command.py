@@ -88,16 +88,25 @@ def validate(
     backend: str | Backend | None = None,
     workers: int | None = None,
     chunk_episodes: int | None = None,
+    step: float | None = None,
 ) -> ValidationOutcome:
     """``backend`` (``local``, ``ray`` or a ``cdrloa.backend.Backend``) and/or ``workers``:
     the episodes run as chunks on that many worker processes (``workers`` alone: ``local``),
     each worker opening its own plants and policy; the outcome is the one-process run's
-    episode for episode. Neither: this process runs them all (batches of ``batch_size``)."""
+    episode for episode. Neither: this process runs them all (batches of ``batch_size``).
+
+    ``step``: the co-simulation's communication step H (``--controller-fmu`` only; default
+    the control interval), which must divide the control interval; the episodes are judged at
+    the control instants."""
     chosen = [x for x in (policy, controller_fmu, run) if x is not None]
     if len(chosen) != 1:
         raise ValidationInputError("give exactly one of --policy, --controller-fmu, --run")
     if order not in ORDERS:
         raise ValidationInputError(f"--order {order!r} must be one of {ORDERS}")
+    if step is not None and controller_fmu is None:
+        raise ValidationInputError(
+            "--step is the co-simulation's communication step: use it with --controller-fmu"
+        )
     thresholds = thresholds or Thresholds()
     plant_fmu = Path(fmu) if fmu is not None else fmu_builder.ensure_fmu()
     if not plant_fmu.is_file():
@@ -127,13 +136,16 @@ def validate(
             steps=steps,
             progress=progress,
             chunk_episodes=chunk_episodes,
+            step=step,
         )
     runs = plan(parse_scenarios(scenarios), base, families)
     total = sum(len(r[2]) for r in runs)
     bar = _progress(total, progress)
     started = time.perf_counter()
     if controller_fmu is not None:
-        runner, metadata, closer = _fmu_runner(Path(controller_fmu), plant_fmu, order, steps, bar)
+        runner, metadata, closer = _fmu_runner(
+            Path(controller_fmu), plant_fmu, order, steps, bar, step
+        )
         controller = f"Controller FMU {controller_fmu}"
     else:
         if order != "gauss-seidel":
@@ -168,6 +180,7 @@ def validate(
         started=started,
         report=report,
         figures=figures,
+        communication_step=_h(step, metadata) if controller_fmu is not None else None,
     )
 
 
@@ -183,6 +196,7 @@ def _outcome(
     started,
     report,
     figures,
+    communication_step=None,
 ) -> ValidationOutcome:
     """The verdict on the nominal run, the report written if asked for."""
     info = ValidationInfo(
@@ -194,6 +208,7 @@ def _outcome(
         thresholds=thresholds,
         failures=thresholds.failures(results[0].summary),
         seconds=time.perf_counter() - started,
+        communication_step=communication_step,
     )
     path = write_report(Path(report), info, results, figures) if report is not None else None
     return ValidationOutcome(info, results, path)
@@ -263,23 +278,50 @@ def open_fmu_loop(controller_fmu: Path, plant_fmu: Path):
     return system, metadata, close
 
 
-def _fmu_runner(controller_fmu: Path, plant_fmu: Path, order: str, steps: int, bar):
+def steps_per_interval(step: float | None, control_interval: float) -> int:
+    """How many communication steps of ``step`` make one control interval (1 for None); exit 2
+    when ``step`` does not divide it (the Controller FMU would then sample late)."""
+    if step is None:
+        return 1
+    h = float(step)
+    m = round(control_interval / h) if math.isfinite(h) and h > 0 else 0
+    if m < 1 or not math.isclose(m * h, control_interval, rel_tol=1e-9, abs_tol=1e-12):
+        raise ValidationInputError(
+            f"--step {step:g} must divide the control interval {control_interval:g} s "
+            f"(e.g. {control_interval / 5:g}, {control_interval / 2:g} or {control_interval:g})"
+        )
+    return m
+
+
+def _h(step: float | None, metadata: PolicyMetadata) -> float:
+    interval = metadata.control_interval
+    return interval / steps_per_interval(step, interval)
+
+
+def _fmu_runner(controller_fmu: Path, plant_fmu: Path, order: str, steps: int, bar, step=None):
     system, metadata, close = open_fmu_loop(controller_fmu, plant_fmu)
+    try:
+        every = steps_per_interval(step, metadata.control_interval)
+    except BaseException:
+        close()
+        raise
+    h = metadata.control_interval / every
 
     def runner(scenarios, conditions: Conditions, offset: int = 0):
         _check_fmu_conditions(conditions)
         traces = []
         for i, scenario in enumerate(scenarios):
             scenario = perturbed_start(scenario, conditions, offset + i)
-            traces.append(
-                system.run_episode(
-                    scenario,
-                    disturbance_gain=conditions.disturbance_gain,
-                    steps=steps,
-                    h=metadata.control_interval,
-                    order=order,
-                )
+            # ``steps`` control intervals of ``every`` communication steps, judged at the
+            # control instants (where the Controller samples and the env would judge)
+            trace = system.run_episode(
+                scenario,
+                disturbance_gain=conditions.disturbance_gain,
+                steps=steps * every,
+                h=h,
+                order=order,
             )
+            traces.append(trace.at_control_instants(every))
             if bar is not None:
                 bar.update(1)
         return traces
@@ -310,6 +352,7 @@ class LoopSpec:
     steps: int
     order: str
     stamp: tuple = ()  # the files' sizes and mtimes: a worker reopens a loop on changed files
+    step: float | None = None  # the co-simulation's communication step (None: the interval)
 
 
 def _stamp(*paths: Path) -> tuple:
@@ -333,7 +376,7 @@ def _worker_runner(spec: LoopSpec):
     plant_fmu = Path(spec.plant_fmu)
     if spec.kind == "fmu":
         runner, metadata, close = _fmu_runner(
-            Path(spec.source), plant_fmu, spec.order, spec.steps, None
+            Path(spec.source), plant_fmu, spec.order, spec.steps, None, spec.step
         )
     else:
         loaded = onnx_policy(spec.source) if spec.kind == "onnx" else torch_policy(spec.source)
@@ -463,6 +506,7 @@ def _validate_on_backend(
     steps: int,
     progress: bool,
     chunk_episodes: int | None,
+    step: float | None = None,
 ) -> ValidationOutcome:
     """The workers start and open their loops (``open_loop``, one task each); then the chunks
     run on them, each worker drawing the scenarios of its chunks of a ``DrawnSet``."""
@@ -476,6 +520,7 @@ def _validate_on_backend(
                 raise ValidationInputError(f"--controller-fmu {source}: no such FMU")
             metadata = read_controller_metadata(source)
             _check_plant(metadata, plant_fmu)
+            steps_per_interval(step, metadata.control_interval)  # exit 2 before any work
             kind, controller, batch = "fmu", f"Controller FMU {controller_fmu}", 1
         else:
             if order != "gauss-seidel":
@@ -491,7 +536,7 @@ def _validate_on_backend(
                 raise ValueError(f"batch_size = {batch_size} must be >= 1")
         source, plant = Path(source).resolve(), plant_fmu.resolve()
         spec = LoopSpec(
-            kind, str(source), str(plant), batch_size, steps, order, _stamp(source, plant)
+            kind, str(source), str(plant), batch_size, steps, order, _stamp(source, plant), step
         )
         parallel = backend.workers or getattr(backend, "cluster_cpus", 1)
         # not waited for: a worker that is up takes a chunk at once; a loop that cannot open
@@ -539,6 +584,7 @@ def _validate_on_backend(
         started=started,
         report=report,
         figures=figures,
+        communication_step=_h(step, metadata) if controller_fmu is not None else None,
     )
 
 
