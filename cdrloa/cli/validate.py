@@ -23,6 +23,20 @@ def add_parsers(sub) -> None:
         type=Path,
         help="a training run (its kept torch policy), or a .pt policy file in one",
     )
+    controller.add_argument(
+        "--policy-dir",
+        type=Path,
+        help="an export folder (policy.onnx and c/, what `cdrloa export` writes): with --pil, "
+        "its C runs on the emulated target",
+    )
+    p.add_argument(
+        "--pil",
+        choices=("qemu-m4",),
+        help="processor in the loop: the exported C of --policy-dir on the emulated Cortex-M4F "
+        "(qemu-system-arm mps2-an386, one message per control step over semihosting); the "
+        "report gives the instructions per control step. Needs arm-none-eabi-gcc and QEMU: "
+        "make embedded-toolchain",
+    )
     p.add_argument("--fmu", type=Path, help="vessel FMU (default: the built Vessel.fmu)")
     p.add_argument(
         "--scenarios",
@@ -96,6 +110,8 @@ def run_validate(args: argparse.Namespace) -> int:
         backend=args.backend,
         workers=args.workers,
         step=args.step,
+        pil=args.pil,
+        policy_dir=args.policy_dir,
     )
     for r in outcome.results:
         s = r.summary
@@ -105,8 +121,20 @@ def run_validate(args: argparse.Namespace) -> int:
             f"timeout {s['timeout']['rate']:.3f}"
         )
     print(f"coupling {outcome.info.coupling}; {outcome.info.seconds:.1f} s")
+    stats = outcome.info.instructions
+    if stats:
+        ms = stats["estimate_ms"]
+        print(
+            f"target instructions per control step: min {stats['min']}, median "
+            f"{stats['median']:.0f}, max {stats['max']} (estimate at "
+            f"{stats['clock_hz'] / 1e6:g} MHz: {ms['median']:.2f} ms median; QEMU is not "
+            "cycle-accurate)"
+        )
     if outcome.report is not None:
         print(f"report: {outcome.report}")
+    if not outcome.info.judged:  # nothing to fail: not a pass either (issue 27 item 14)
+        print("verdict: no thresholds: not judged (--min-success / --max-collision make a gate)")
+        return 0
     if outcome.passed:
         print("verdict: pass")
         return 0

@@ -89,6 +89,9 @@ def validate(
     workers: int | None = None,
     chunk_episodes: int | None = None,
     step: float | None = None,
+    pil: str | None = None,
+    policy_dir: str | Path | None = None,
+    pil_test_cflags: str = "",
 ) -> ValidationOutcome:
     """``backend`` (``local``, ``ray`` or a ``cdrloa.backend.Backend``) and/or ``workers``:
     the episodes run as chunks on that many worker processes (``workers`` alone: ``local``),
@@ -97,8 +100,18 @@ def validate(
 
     ``step``: the co-simulation's communication step H (``--controller-fmu`` only; default
     the control interval), which must divide the control interval; the episodes are judged at
-    the control instants."""
-    chosen = [x for x in (policy, controller_fmu, run) if x is not None]
+    the control instants.
+
+    ``pil`` (``qemu-m4``) with ``policy_dir`` (an export folder): the exported C on the
+    emulated Cortex-M4F is the controller (``validate.pil``); ``pil_test_cflags`` builds its
+    image with a test hook (tests only)."""
+    if pil is not None or policy_dir is not None:
+        if pil is None or policy_dir is None:
+            raise ValidationInputError("--pil TARGET and --policy-dir DIR go together")
+        if any(x is not None for x in (policy, controller_fmu, run)):
+            raise ValidationInputError("--pil replaces --policy, --controller-fmu and --run")
+        _check_pil(pil, policy_dir)
+    chosen = [x for x in (policy, controller_fmu, run, policy_dir) if x is not None]
     if len(chosen) != 1:
         raise ValidationInputError("give exactly one of --policy, --controller-fmu, --run")
     if order not in ORDERS:
@@ -137,6 +150,7 @@ def validate(
             progress=progress,
             chunk_episodes=chunk_episodes,
             step=step,
+            pil=(pil, str(policy_dir), pil_test_cflags) if pil is not None else None,
         )
     runs = plan(parse_scenarios(scenarios), base, families)
     total = sum(len(r[2]) for r in runs)
@@ -147,6 +161,11 @@ def validate(
             Path(controller_fmu), plant_fmu, order, steps, bar, step
         )
         controller = f"Controller FMU {controller_fmu}"
+    elif pil is not None:
+        runner, metadata, closer = _pil_runner(
+            Path(policy_dir), plant_fmu, batch_size, steps, bar, pil_test_cflags
+        )
+        controller = f"PIL {pil}: the C of {policy_dir} on the emulated Cortex-M4F"
     else:
         if order != "gauss-seidel":
             raise ValidationInputError(
@@ -181,6 +200,7 @@ def validate(
         report=report,
         figures=figures,
         communication_step=_h(step, metadata) if controller_fmu is not None else None,
+        pil=pil is not None,
     )
 
 
@@ -197,6 +217,7 @@ def _outcome(
     report,
     figures,
     communication_step=None,
+    pil: bool = False,
 ) -> ValidationOutcome:
     """The verdict on the nominal run, the report written if asked for."""
     info = ValidationInfo(
@@ -209,6 +230,7 @@ def _outcome(
         failures=thresholds.failures(results[0].summary),
         seconds=time.perf_counter() - started,
         communication_step=communication_step,
+        instructions=_instruction_stats(results) if pil else None,
     )
     path = write_report(Path(report), info, results, figures) if report is not None else None
     return ValidationOutcome(info, results, path)
@@ -337,6 +359,68 @@ def _check_fmu_conditions(conditions: Conditions) -> None:
         )
 
 
+def _check_pil(pil: str, policy_dir) -> None:
+    """Bad input of ``--pil`` (exit 2) before any work: the target, the toolchain, the folder."""
+    from .pil import PIL_TARGETS, PilSetupError, check_toolchain, export_files
+
+    if pil not in PIL_TARGETS:
+        raise ValidationInputError(f"--pil {pil!r} must be one of {', '.join(PIL_TARGETS)}")
+    try:
+        check_toolchain()
+        export_files(policy_dir)
+    except PilSetupError as exc:
+        raise ValidationInputError(str(exc)) from None
+
+
+def _pil_runner(policy_dir: Path, plant_fmu: Path, batch_size: int, steps: int, bar, cflags=""):
+    """The exported C on one QEMU (its lanes: the episodes of a batch) closed with the plants;
+    the policy's metadata from DIR/policy.onnx, whose hash the image must hold."""
+    import shutil
+
+    from .pil import MAX_LANES, PilController, PilSetupError, build, export_files
+
+    try:
+        onnx_path, c_dir, sha = export_files(policy_dir)
+    except PilSetupError as exc:
+        raise ValidationInputError(str(exc)) from None
+    metadata = onnx_policy(onnx_path).metadata
+    _check_plant(metadata, plant_fmu)
+    lanes = max(1, min(batch_size, MAX_LANES))
+    try:
+        image, folder = build(c_dir, lanes, cflags)
+    except PilSetupError as exc:
+        raise ValidationInputError(str(exc)) from None
+    try:
+        target = PilController(
+            image, sha, n_sensors=len(metadata.sensors), allow_test_hooks=bool(cflags)
+        )
+        loop = PolicyLoop(
+            None, metadata, plant_fmu, batch_size=lanes, steps=steps, controller=target
+        )
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
+
+    def runner(scenarios, conditions, offset=0):
+        update = bar.update if bar is not None else None
+        return loop.run(scenarios, conditions, progress=update, offset=offset)
+
+    def close() -> None:
+        try:
+            loop.close()
+            target.close()
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)
+
+    return runner, metadata, close
+
+
+def _instruction_stats(results) -> dict | None:
+    from .pil import instruction_stats
+
+    return instruction_stats([t for r in results for t in r.traces])
+
+
 # --- on a backend: chunks of episodes as tasks ------------------------------------------------
 
 
@@ -353,12 +437,15 @@ class LoopSpec:
     order: str
     stamp: tuple = ()  # the files' sizes and mtimes: a worker reopens a loop on changed files
     step: float | None = None  # the co-simulation's communication step (None: the interval)
+    pil_cflags: str = ""  # kind "pil": the image's test hook (tests only)
 
 
 def _stamp(*paths: Path) -> tuple:
     out = []
     for path in paths:
         target = path / "policy.pt" if path.is_dir() else path
+        if path.is_dir() and not target.exists():  # an export folder (--pil --policy-dir)
+            target = path / "policy.onnx"
         stat = target.stat()
         out.append((str(target), stat.st_size, stat.st_mtime_ns))
     return tuple(out)
@@ -374,7 +461,11 @@ def _worker_runner(spec: LoopSpec):
         return _WORKER_LOOP[0][1:3]
     _close_worker_loop()
     plant_fmu = Path(spec.plant_fmu)
-    if spec.kind == "fmu":
+    if spec.kind == "pil":  # each worker builds its image and keeps its own QEMU
+        runner, metadata, close = _pil_runner(
+            Path(spec.source), plant_fmu, spec.batch_size, spec.steps, None, spec.pil_cflags
+        )
+    elif spec.kind == "fmu":
         runner, metadata, close = _fmu_runner(
             Path(spec.source), plant_fmu, spec.order, spec.steps, None, spec.step
         )
@@ -507,6 +598,7 @@ def _validate_on_backend(
     progress: bool,
     chunk_episodes: int | None,
     step: float | None = None,
+    pil: tuple | None = None,
 ) -> ValidationOutcome:
     """The workers start and open their loops (``open_loop``, one task each); then the chunks
     run on them, each worker drawing the scenarios of its chunks of a ``DrawnSet``."""
@@ -522,6 +614,15 @@ def _validate_on_backend(
             _check_plant(metadata, plant_fmu)
             steps_per_interval(step, metadata.control_interval)  # exit 2 before any work
             kind, controller, batch = "fmu", f"Controller FMU {controller_fmu}", 1
+        elif pil is not None:
+            from .pil import export_files
+
+            onnx_path, _, _ = export_files(pil[1])
+            metadata = onnx_policy(onnx_path).metadata
+            _check_plant(metadata, plant_fmu)
+            source = Path(pil[1])
+            kind, batch = "pil", None
+            controller = f"PIL {pil[0]}: the C of {pil[1]} on the emulated Cortex-M4F"
         else:
             if order != "gauss-seidel":
                 raise ValidationInputError(
@@ -536,7 +637,15 @@ def _validate_on_backend(
                 raise ValueError(f"batch_size = {batch_size} must be >= 1")
         source, plant = Path(source).resolve(), plant_fmu.resolve()
         spec = LoopSpec(
-            kind, str(source), str(plant), batch_size, steps, order, _stamp(source, plant), step
+            kind,
+            str(source),
+            str(plant),
+            batch_size,
+            steps,
+            order,
+            _stamp(source, plant),
+            step,
+            pil[2] if pil is not None else "",
         )
         parallel = backend.workers or getattr(backend, "cluster_cpus", 1)
         # not waited for: a worker that is up takes a chunk at once; a loop that cannot open
@@ -585,6 +694,7 @@ def _validate_on_backend(
         report=report,
         figures=figures,
         communication_step=_h(step, metadata) if controller_fmu is not None else None,
+        pil=pil is not None,
     )
 
 

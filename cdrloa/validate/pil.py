@@ -47,6 +47,7 @@ from ..export.pil import (
 
 PIL_TARGETS = ("qemu-m4",)  # the kit's Cortex-M4F image under qemu-system-arm
 CLOCK_HZ = 168e6  # the clock of the time estimate (an STM32F4-class Cortex-M4F)
+MAX_LANES = 64  # the kit's PIL image holds at most this many lane states (its RAM)
 POLICY_CONFIG = "cdrloa_policy_config.h"
 _SHA = re.compile(r'#define CDRLOA_POLICY_ONNX_SHA256 "([0-9a-f]{64})"')
 
@@ -95,12 +96,12 @@ def check_toolchain(qemu: str = QEMU) -> None:
             raise PilSetupError(f"--pil: {tool} not found: {TOOLCHAIN_HINT}")
 
 
-def build(c_dir: Path, lanes: int) -> tuple[Path, Path]:
+def build(c_dir: Path, lanes: int, cflags: str = "") -> tuple[Path, Path]:
     """The PIL image of ``c_dir`` with ``lanes`` lanes, built in a new temporary folder;
-    returns (image, that folder: the caller removes it)."""
+    returns (image, that folder: the caller removes it). ``cflags``: a test hook (tests)."""
     folder = Path(tempfile.mkdtemp(prefix="cdrloa-pil-"))
     try:
-        image = build_image(c_dir, folder, lanes=lanes)
+        image = build_image(c_dir, folder, lanes=lanes, cflags=cflags)
     except PilError as exc:
         shutil.rmtree(folder, ignore_errors=True)
         raise PilSetupError(f"--pil: {one_line(exc)}") from None
@@ -195,6 +196,7 @@ def instruction_stats(traces: list[EpisodeTrace], clock_hz: float = CLOCK_HZ) ->
 
 __all__ = [
     "CLOCK_HZ",
+    "MAX_LANES",
     "PIL_TARGETS",
     "PilController",
     "PilRunError",
