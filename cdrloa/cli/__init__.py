@@ -32,6 +32,7 @@ BAD_INPUT_ERRORS = (
     ("cdrloa.policy.metadata", "PolicyMetadataError"),
     ("cdrloa.world.scenario", "ScenarioError"),
     ("cdrloa.validate.command", "ValidationInputError"),
+    ("cdrloa.validate.report", "ReportFolderError"),
     ("cdrloa.cosim.master", "CosimError"),
     ("cdrloa.cosim.ssp", "SSPError"),
     ("cdrloa.training.config", "ConfigError"),

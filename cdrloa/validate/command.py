@@ -19,8 +19,9 @@ from ..policy.metadata import PolicyMetadata, PolicyMetadataError
 from ..world.sets import DrawnSet, parse_scenarios
 from .closed_loop import DEFAULT_STEPS, Conditions, PolicyLoop, perturbed_start
 from .policies import onnx_policy, torch_policy
-from .report import ValidationInfo, write_report
+from .report import ReportFolder, ReportFolderError, ValidationInfo
 from .runner import (
+    FamilyError,
     RunResult,
     Thresholds,
     check_families,
@@ -50,6 +51,19 @@ class ValidationOutcome:
     @property
     def passed(self) -> bool:
         return self.info.passed
+
+
+MAX_SEED = 2**63 - 1  # what the README bounds seeds by (numpy takes larger, the CLI does not)
+
+
+def _check_arguments(seed, families) -> None:
+    """``--seed`` and ``--families``, checked before any file is opened (exit 2)."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        raise ValidationInputError(f"--seed {seed} must be an integer in [0, 2**63 - 1]")
+    try:
+        check_families(families)
+    except FamilyError as exc:
+        raise ValidationInputError(f"--families: {exc}") from None
 
 
 def disturbance_gain(value: str | float | bool) -> float:
@@ -104,13 +118,30 @@ def validate(
 
     ``pil`` (``qemu-m4``) with ``policy_dir`` (an export folder): the exported C on the
     emulated Cortex-M4F is the controller (``validate.pil``); ``pil_test_cflags`` builds its
-    image with a test hook (tests only)."""
+    image with a test hook (tests only).
+
+    ``report``: the folder is checked and locked before any episode runs (``ReportFolder``:
+    a file, an unwritable folder or one another validation holds is refused at once) and the
+    report swapped in at the end; a validation killed midway leaves the previous report."""
+    if report is not None and not isinstance(report, ReportFolder):
+        arguments = dict(locals())
+        _check_arguments(seed, families)  # bad input before the report folder is touched
+        try:
+            folder = ReportFolder(report)
+            folder.__enter__()
+        except ReportFolderError as exc:
+            raise ValidationInputError(str(exc)) from None
+        try:
+            return validate(**{**arguments, "report": folder})
+        finally:
+            folder.__exit__(None, None, None)
     if pil is not None or policy_dir is not None:
         if pil is None or policy_dir is None:
             raise ValidationInputError("--pil TARGET and --policy-dir DIR go together")
         if any(x is not None for x in (policy, controller_fmu, run)):
             raise ValidationInputError("--pil replaces --policy, --controller-fmu and --run")
         _check_pil(pil, policy_dir)
+    _check_arguments(seed, families)
     chosen = [x for x in (policy, controller_fmu, run, policy_dir) if x is not None]
     if len(chosen) != 1:
         raise ValidationInputError("give exactly one of --policy, --controller-fmu, --run")
@@ -124,6 +155,7 @@ def validate(
     plant_fmu = Path(fmu) if fmu is not None else fmu_builder.ensure_fmu()
     if not plant_fmu.is_file():
         raise ValidationInputError(f"--fmu {plant_fmu}: no such FMU")
+    _check_vessel(plant_fmu)
     base = Conditions(disturbance_gain=disturbance_gain(disturbance), seed=seed)
     if backend is not None or workers is not None:
         check_families(families)
@@ -232,7 +264,7 @@ def _outcome(
         communication_step=communication_step,
         instructions=_instruction_stats(results) if pil else None,
     )
-    path = write_report(Path(report), info, results, figures) if report is not None else None
+    path = report.write(info, results, figures) if report is not None else None
     return ValidationOutcome(info, results, path)
 
 
@@ -248,15 +280,7 @@ def _policy_summary(m: PolicyMetadata) -> dict:
 
 def _check_plant(metadata: PolicyMetadata, plant_fmu: Path) -> None:
     """The policy's actuator range must fit the plant's inputs."""
-    from fmpy import read_model_description
-
-    try:
-        variables = {v.name: v for v in read_model_description(str(plant_fmu)).modelVariables}
-    except Exception as exc:  # fmpy raises bare Exceptions for unreadable files
-        raise ValidationInputError(f"--fmu {plant_fmu}: not a readable FMU ({exc})") from None
-    missing = [n for n in ("x", "y", "psi", "u", "v", "r", "tau_u", "tau_r") if n not in variables]
-    if missing:
-        raise ValidationInputError(f"--fmu {plant_fmu} lacks the vessel variables {missing}")
+    variables = _check_vessel(plant_fmu)
     for name, lo, hi in (
         ("tau_u", *metadata.thrust_range),
         ("tau_r", -metadata.rudder_moment, metadata.rudder_moment),
@@ -269,6 +293,37 @@ def _check_plant(metadata: PolicyMetadata, plant_fmu: Path) -> None:
                 f"the policy commands {name} in [{lo:g}, {hi:g}] but {plant_fmu} accepts "
                 f"[{vmin:g}, {vmax:g}]"
             )
+
+
+def _check_vessel(plant_fmu: Path) -> dict:
+    """``--fmu`` must be a vessel FMU (checked before scenarios are drawn); its variables."""
+    from fmpy import read_model_description
+
+    try:
+        variables = {v.name: v for v in read_model_description(str(plant_fmu)).modelVariables}
+    except Exception as exc:  # fmpy raises bare Exceptions for unreadable files
+        raise ValidationInputError(f"--fmu {plant_fmu}: not a readable FMU ({exc})") from None
+    missing = [n for n in ("x", "y", "psi", "u", "v", "r", "tau_u", "tau_r") if n not in variables]
+    if missing:
+        raise ValidationInputError(f"--fmu {plant_fmu} lacks the vessel variables {missing}")
+    # a Controller.fmu or Sensors.fmu has some of these names too, with other causalities
+    wrong = [
+        f"{name} ({variables[name].causality}, not {causality})"
+        for names, causality in (
+            (("x", "y", "psi", "u", "v", "r"), "output"),
+            (("tau_u", "tau_r"), "input"),
+        )
+        for name in names
+        if variables[name].causality != causality
+    ]
+    if "disturbance_gain" not in variables:
+        wrong.append("no disturbance_gain parameter")
+    if wrong:
+        raise ValidationInputError(
+            f"--fmu {plant_fmu} is not a vessel FMU: {', '.join(wrong)} (the vessel is "
+            "build/Vessel.fmu, `cdrloa build-fmu`)"
+        )
+    return variables
 
 
 def open_fmu_loop(controller_fmu: Path, plant_fmu: Path):
