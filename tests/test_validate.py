@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 from pathlib import Path
 
 import gymnasium as gym
@@ -439,3 +440,20 @@ def test_delay_and_latency_families_are_the_environments_timing(onnx_files, vess
                 )
                 assert np.array_equal(trace.actions, actions), label
                 assert np.array_equal(trace.states[:, :3], expected.trajectory), label
+
+
+def test_workers_are_capped_by_the_chunks_and_the_cpus(onnx_files, vessel_fmu):
+    """Issue 27 item 8: ``--workers 1000`` on 4 episodes starts one worker, not 1000."""
+    from cdrloa.validate.command import capped_workers
+
+    runs = plan(random_set(4, seed=2), Conditions(), ())
+    assert capped_workers(1000, runs, 128, None) == 1
+    many = plan(random_set(600, seed=2), Conditions(), ())
+    assert capped_workers(1000, many, 1, None) == os.cpu_count()
+    assert capped_workers(None, runs, 128, None) is None
+    with pytest.raises(ValidationInputError, match="--workers 0"):
+        capped_workers(0, runs, 128, None)
+    outcome = validate(
+        policy=onnx_files["relative"], fmu=vessel_fmu, scenarios="random:4:3", workers=1000
+    )
+    assert outcome.info.workers == 1 and len(outcome.results[0].episodes) == 4

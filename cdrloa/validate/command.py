@@ -5,6 +5,7 @@ verdict. ``cdrloa validate`` is this function on the command line."""
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
@@ -250,6 +251,7 @@ def _outcome(
     figures,
     communication_step=None,
     pil: bool = False,
+    workers: int | None = None,
 ) -> ValidationOutcome:
     """The verdict on the nominal run, the report written if asked for."""
     info = ValidationInfo(
@@ -263,6 +265,7 @@ def _outcome(
         seconds=time.perf_counter() - started,
         communication_step=communication_step,
         instructions=_instruction_stats(results) if pil else None,
+        workers=workers,
     )
     path = report.write(info, results, figures) if report is not None else None
     return ValidationOutcome(info, results, path)
@@ -632,6 +635,18 @@ def chunk_size(total: int, parallel: int, batch_size: int, requested: int | None
     return batch_size * math.ceil(size / batch_size)
 
 
+def capped_workers(workers: int | None, runs, batch: int, requested: int | None) -> int | None:
+    """``--workers`` for a local backend, capped by the chunks there will be and by the cpus
+    (``--workers 1000`` on 4 episodes started 1000 processes: issue 27 item 8)."""
+    if workers is None:
+        return None
+    if workers < 1:
+        raise ValidationInputError(f"--workers {workers} must be at least 1")
+    total = sum(len(r[2]) for r in runs)
+    pieces = len(chunks(runs, chunk_size(total, workers, batch, requested))) if total else 1
+    return max(1, min(workers, pieces, os.cpu_count() or 1))
+
+
 def _validate_on_backend(
     backend: str | Backend,
     workers: int | None,
@@ -657,6 +672,11 @@ def _validate_on_backend(
 ) -> ValidationOutcome:
     """The workers start and open their loops (``open_loop``, one task each); then the chunks
     run on them, each worker drawing the scenarios of its chunks of a ``DrawnSet``."""
+    # this machine's processes: no more than there is work and there are cpus
+    if isinstance(backend, str) and backend == "local":
+        lazy_runs = plan(scenario_list, base, families, lazy=True)
+        batch = 1 if controller_fmu is not None else batch_size
+        workers = capped_workers(workers, lazy_runs, max(1, batch), chunk_episodes)
     with using_backend(backend, workers, preload=WORKER_PRELOAD) as backend:
         started = time.perf_counter()
         if controller_fmu is not None:  # metadata and checks here; the loops in the workers
@@ -750,6 +770,7 @@ def _validate_on_backend(
         figures=figures,
         communication_step=_h(step, metadata) if controller_fmu is not None else None,
         pil=pil is not None,
+        workers=parallel,
     )
 
 
