@@ -189,3 +189,27 @@ def test_controller_fmu_rebuilds_from_its_own_sources(exported, vessel_fmu, tmp_
     rebuilt = rebuild_from_sources(result.fmus[2], tmp_path)
     with FMU(rebuilt, instance_name="rebuilt") as controller:
         assert np.array_equal(_replay(controller, sensors), reference)
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_a_step_that_does_not_divide_the_sample_period_warns_once(exported, version, caplog):
+    """Issue 26 item 4: at 0.3 s the policy samples late (0.6, 1.2, 1.5 ... s); the FMU says
+    so once per instance, as a Warning, and the steps still succeed. 0.25 s says nothing."""
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="cdrloa.fmu"):
+        with _controller(exported["paper"], version) as controller:
+            controller.reset()
+            for _ in range(6):
+                controller.do_step(0.3)
+            controller.reset()
+            controller.do_step(0.3)
+        late = [r for r in caplog.records if "does not divide the sample period" in r.getMessage()]
+        assert len(late) == 1, [r.getMessage() for r in caplog.records]
+        assert "0.3" in late[0].getMessage() and "0.25" in late[0].getMessage()
+        caplog.clear()
+        with _controller(exported["paper"], version) as controller:
+            controller.reset()
+            for _ in range(4):
+                controller.do_step(0.25)
+        assert not [r for r in caplog.records if "sample period" in r.getMessage()]

@@ -8,7 +8,11 @@
  * instant (the first doStep after initialisation, then every sample period): it reads the
  * inputs set for t, and its outputs hold the commands for [t, t + period). Shorter steps
  * hold the outputs (zero-order hold) until the next sample instant; a step longer than one
- * period is an Error, since samples would be skipped. */
+ * period is an Error, since samples would be skipped. A step that does not divide the period
+ * (0.3 s for 0.5 s) makes the policy sample late, at the first communication point at or
+ * after each sample instant (0.6, 1.2, 1.5 ... s): that is logged once per instance as a
+ * Warning (the step still succeeds: masters such as libcosim take one step size for all
+ * FMUs, and some runs want exactly that). */
 #include <math.h>
 #include <stdio.h>
 #include <string.h>
@@ -57,6 +61,7 @@ static const VariableInfo variables[N_VARIABLES] = {
 typedef struct {
     cdrloa_policy_state policy;
     double next_sample; /* -INF: the first doStep samples */
+    int warned_step;    /* the late-sampling warning was logged (once per instance) */
 } Controller;
 
 static void write_outputs(const Controller *c, double *values) {
@@ -88,6 +93,15 @@ static int do_step(void *data, double *values, double t, double h, double *t_rea
                  "skipped)",
                  h, period);
         return 1;
+    }
+    const double per_period = period / h;
+    if (!c->warned_step && fabs(per_period - nearbyint(per_period)) > 1e-9 * per_period) {
+        c->warned_step = 1; /* the glue logs a message of a successful step as a Warning */
+        snprintf(msg, msg_len,
+                 "communicationStepSize = %g does not divide the sample period %g s: the "
+                 "policy samples late, at the first communication point at or after each "
+                 "sample instant; use a step that divides it (e.g. %g)",
+                 h, period, period / ceil(per_period));
     }
     if (t < c->next_sample - eps) return 0; /* between samples: hold the outputs */
     double tau_u, tau_r;

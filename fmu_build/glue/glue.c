@@ -398,6 +398,9 @@ GlueStatus glue_do_step(GlueInstance *inst, const char *fn, double t, double h) 
         glue_log(inst, GLUE_DISCARD, "%s: %s", fn, msg);
         return GLUE_DISCARD;
     }
+    if (msg[0]) { /* a successful step with a message: a warning for the master's log */
+        glue_log(inst, GLUE_WARNING, "%s: %s", fn, msg);
+    }
     inst->time = t + h;
     return GLUE_OK;
 }

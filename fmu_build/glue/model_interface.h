@@ -65,7 +65,8 @@ typedef struct {
     int (*initialize)(void *data, double *values, char *msg, size_t msg_len);
     /* Advances outputs in `values` from t to t + h; 0, -1 when the solution diverged (the
      * time of the last good state in *t_reached), or 1 when the step cannot be taken at all
-     * (values unchanged); a reason in msg for both. */
+     * (values unchanged); a reason in msg for both. A message left in msg by a successful
+     * step (0) is logged as a Warning. */
     int (*do_step)(void *data, double *values, double t, double h, double *t_reached, char *msg,
                    size_t msg_len);
     /* Optional, NULL without direct feedthrough: recomputes the INITIAL_CALCULATED outputs in
