@@ -141,7 +141,7 @@ def validate(
             raise ValidationInputError("--pil TARGET and --policy-dir DIR go together")
         if any(x is not None for x in (policy, controller_fmu, run)):
             raise ValidationInputError("--pil replaces --policy, --controller-fmu and --run")
-        _check_pil(pil, policy_dir)
+        _pil_metadata(pil, policy_dir)  # exit 2 before any work
     _check_arguments(seed, families)
     chosen = [x for x in (policy, controller_fmu, run, policy_dir) if x is not None]
     if len(chosen) != 1:
@@ -196,7 +196,7 @@ def validate(
         controller = f"Controller FMU {controller_fmu}"
     elif pil is not None:
         runner, metadata, closer = _pil_runner(
-            Path(policy_dir), plant_fmu, batch_size, steps, bar, pil_test_cflags
+            pil, Path(policy_dir), plant_fmu, batch_size, steps, bar, pil_test_cflags
         )
         controller = f"PIL {pil}: the C of {policy_dir} on the emulated Cortex-M4F"
     else:
@@ -264,7 +264,7 @@ def _outcome(
         failures=thresholds.failures(results[0].summary),
         seconds=time.perf_counter() - started,
         communication_step=communication_step,
-        instructions=_instruction_stats(results) if pil else None,
+        instructions=_instruction_stats(results) if pil else None,  # the target's cost
         workers=workers,
     )
     path = report.write(info, results, figures) if report is not None else None
@@ -417,60 +417,28 @@ def _check_fmu_conditions(conditions: Conditions) -> None:
         )
 
 
-def _check_pil(pil: str, policy_dir) -> None:
-    """Bad input of ``--pil`` (exit 2) before any work: the target, the toolchain, the folder."""
-    from .pil import PIL_TARGETS, PilSetupError, check_toolchain, export_files
+def _pil_metadata(pil: str, policy_dir) -> PolicyMetadata:
+    from .pil import PilSetupError
+    from .pil_loop import check_pil
 
-    if pil not in PIL_TARGETS:
-        raise ValidationInputError(f"--pil {pil!r} must be one of {', '.join(PIL_TARGETS)}")
     try:
-        check_toolchain()
-        export_files(policy_dir)
+        return check_pil(pil, policy_dir)
     except PilSetupError as exc:
         raise ValidationInputError(str(exc)) from None
 
 
-def _pil_runner(policy_dir: Path, plant_fmu: Path, batch_size: int, steps: int, bar, cflags=""):
-    """The exported C on one QEMU (its lanes: the episodes of a batch) closed with the plants;
-    the policy's metadata from DIR/policy.onnx, whose hash the image must hold."""
-    import shutil
+def _pil_runner(pil, policy_dir: Path, plant_fmu: Path, batch_size, steps, bar, cflags):
+    """``pil_loop.pil_runner`` after the checks (the export folder, the plant), exit 2 on bad
+    input."""
+    from .pil import PilSetupError
+    from .pil_loop import pil_runner
 
-    from .pil import MAX_LANES, PilController, PilSetupError, build, export_files
-
-    try:
-        onnx_path, c_dir, sha = export_files(policy_dir)
-    except PilSetupError as exc:
-        raise ValidationInputError(str(exc)) from None
-    metadata = onnx_policy(onnx_path).metadata
+    metadata = _pil_metadata(pil, policy_dir)
     _check_plant(metadata, plant_fmu)
-    lanes = max(1, min(batch_size, MAX_LANES))
     try:
-        image, folder = build(c_dir, lanes, cflags)
+        return pil_runner(policy_dir, metadata, plant_fmu, batch_size, steps, bar, cflags)
     except PilSetupError as exc:
         raise ValidationInputError(str(exc)) from None
-    try:
-        target = PilController(
-            image, sha, n_sensors=len(metadata.sensors), allow_test_hooks=bool(cflags)
-        )
-        loop = PolicyLoop(
-            None, metadata, plant_fmu, batch_size=lanes, steps=steps, controller=target
-        )
-    except BaseException:
-        shutil.rmtree(folder, ignore_errors=True)
-        raise
-
-    def runner(scenarios, conditions, offset=0):
-        update = bar.update if bar is not None else None
-        return loop.run(scenarios, conditions, progress=update, offset=offset)
-
-    def close() -> None:
-        try:
-            loop.close()
-            target.close()
-        finally:
-            shutil.rmtree(folder, ignore_errors=True)
-
-    return runner, metadata, close
 
 
 def _instruction_stats(results) -> dict | None:
@@ -521,7 +489,13 @@ def _worker_runner(spec: LoopSpec):
     plant_fmu = Path(spec.plant_fmu)
     if spec.kind == "pil":  # each worker builds its image and keeps its own QEMU
         runner, metadata, close = _pil_runner(
-            Path(spec.source), plant_fmu, spec.batch_size, spec.steps, None, spec.pil_cflags
+            "qemu-m4",
+            Path(spec.source),
+            plant_fmu,
+            spec.batch_size,
+            spec.steps,
+            None,
+            spec.pil_cflags,
         )
     elif spec.kind == "fmu":
         runner, metadata, close = _fmu_runner(
@@ -690,10 +664,7 @@ def _validate_on_backend(
             steps_per_interval(step, metadata.control_interval)  # exit 2 before any work
             kind, controller, batch = "fmu", f"Controller FMU {controller_fmu}", 1
         elif pil is not None:
-            from .pil import export_files
-
-            onnx_path, _, _ = export_files(pil[1])
-            metadata = onnx_policy(onnx_path).metadata
+            metadata = _pil_metadata(pil[0], pil[1])
             _check_plant(metadata, plant_fmu)
             source = Path(pil[1])
             kind, batch = "pil", None
