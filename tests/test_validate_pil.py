@@ -14,6 +14,7 @@ import pytest
 
 from cdrloa.cli import main as cli_main
 from cdrloa.export import export
+from cdrloa.export.pil import INSTRUCTIONS_RESOLUTION
 from cdrloa.validate.command import validate
 
 RUNS_DIR = Path(__file__).resolve().parent / "data" / "runs"  # tests/data/make_fixtures.py
@@ -129,3 +130,30 @@ def test_cli_pil_validation_and_its_bad_inputs(exported, vessel_fmu, tmp_path, c
         assert cli_main(bad) == 2, bad
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and "--p" in err, err
+
+
+@needs_cross
+def test_pil_on_worker_processes_is_the_one_process_run(exported, vessel_fmu):
+    """``--workers 2``: each worker builds its image and keeps its own QEMU; the episodes
+    (sensor noise seeded by the episode index) are the same, the instruction counts within one
+    tick."""
+    settings = dict(
+        pil="qemu-m4",
+        policy_dir=exported["relative"],
+        fmu=vessel_fmu,
+        scenarios="random:12:34",
+        families=("noise",),
+        figures=False,
+    )
+    one = validate(**settings)
+    two = validate(workers=2, chunk_episodes=16, **settings)
+    assert two.info.workers == 2
+    for a, b in zip(one.results, two.results, strict=True):
+        for ta, tb in zip(a.traces, b.traces, strict=True):
+            assert np.array_equal(ta.actions, tb.actions)
+            assert np.array_equal(_bits(ta.states), _bits(tb.states))
+            # counted in SysTick ticks of 40 instructions: where the call falls within a tick
+            # depends on the session's history, so a count may differ by one tick
+            gap = np.abs(ta.instructions - tb.instructions)
+            assert gap.max() <= INSTRUCTIONS_RESOLUTION
+    assert abs(one.info.instructions["median"] - two.info.instructions["median"]) <= 40
