@@ -157,3 +157,22 @@ def test_pil_on_worker_processes_is_the_one_process_run(exported, vessel_fmu):
             gap = np.abs(ta.instructions - tb.instructions)
             assert gap.max() <= INSTRUCTIONS_RESOLUTION
     assert abs(one.info.instructions["median"] - two.info.instructions["median"]) <= 40
+
+
+@needs_cross
+def test_a_fault_on_the_target_fails_the_validation_with_one_line(exported, vessel_fmu, capsys):
+    """A HardFault on the target (the image's test hook, at its 3rd step record) is a failed
+    validation (exit 1, PilRunError), one line naming the fault; QEMU does not linger."""
+    from cdrloa.validate.pil import PilRunError
+
+    with pytest.raises(PilRunError) as caught:
+        validate(
+            pil="qemu-m4",
+            policy_dir=exported["paper"],
+            fmu=vessel_fmu,
+            scenarios="random:4:35",
+            figures=False,
+            pil_test_cflags="-DCDRLOA_PIL_TEST_FAULT_STEP=3",
+        )
+    message = str(caught.value)
+    assert len(message.splitlines()) == 1 and "fault" in message.lower(), message

@@ -85,6 +85,7 @@ def add_parsers(sub) -> None:
 
 def run_validate(args: argparse.Namespace) -> int:
     from ..validate.command import ValidationInputError, validate
+    from ..validate.metrics import counted
 
     families = (
         FAMILIES if args.families == "all" else tuple(f for f in args.families.split(",") if f)
@@ -116,7 +117,7 @@ def run_validate(args: argparse.Namespace) -> int:
     for r in outcome.results:
         s = r.summary
         print(
-            f"{r.family:>11} | {r.label:<24} | {s['episodes']:>5} episodes | success "
+            f"{r.family:>11} | {r.label:<24} | {counted(s['episodes'], 'episode'):>14} | success "
             f"{s['success']['rate']:.3f} | collision {s['collision']['rate']:.3f} | "
             f"timeout {s['timeout']['rate']:.3f}"
         )
