@@ -23,6 +23,20 @@ def add_parsers(sub) -> None:
         type=Path,
         help="a training run (its kept torch policy), or a .pt policy file in one",
     )
+    controller.add_argument(
+        "--policy-dir",
+        type=Path,
+        help="an export folder (policy.onnx and c/, what `cdrloa export` writes): with --pil, "
+        "its C runs on the emulated target",
+    )
+    p.add_argument(
+        "--pil",
+        choices=("qemu-m4",),
+        help="processor in the loop: the exported C of --policy-dir on the emulated Cortex-M4F "
+        "(qemu-system-arm mps2-an386, one message per control step over semihosting); the "
+        "report gives the instructions per control step. Needs arm-none-eabi-gcc and QEMU: "
+        "make embedded-toolchain",
+    )
     p.add_argument("--fmu", type=Path, help="vessel FMU (default: the built Vessel.fmu)")
     p.add_argument(
         "--scenarios",
@@ -40,6 +54,16 @@ def add_parsers(sub) -> None:
         default="gauss-seidel",
         choices=("gauss-seidel", "jacobi"),
         help="co-simulation coupling (Controller FMU only)",
+    )
+    p.add_argument(
+        "--step",
+        type=float,
+        metavar="H",
+        help="communication step in s (Controller FMU only; must divide the control interval; "
+        "default the control interval, 0.5 s). Recommended with --order jacobi: 0.1 -- Jacobi "
+        "delays each hop by H (commands act H late, the pose sensors lag H), so 0.1 s keeps "
+        "that lag to 0.1 s (0.5 s makes it a whole control interval) at 5x the FMU steps; "
+        "smaller H gains little more",
     )
     p.add_argument("--report", type=Path, help="write report.md, summary.json, episodes.csv here")
     p.add_argument("--no-figures", action="store_true", help="report without figures")
@@ -67,6 +91,7 @@ def add_parsers(sub) -> None:
 
 def run_validate(args: argparse.Namespace) -> int:
     from ..validate.command import ValidationInputError, validate
+    from ..validate.metrics import counted
 
     families = (
         FAMILIES if args.families == "all" else tuple(f for f in args.families.split(",") if f)
@@ -91,17 +116,32 @@ def run_validate(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         backend=args.backend,
         workers=args.workers,
+        step=args.step,
+        pil=args.pil,
+        policy_dir=args.policy_dir,
     )
     for r in outcome.results:
         s = r.summary
         print(
-            f"{r.family:>11} | {r.label:<24} | {s['episodes']:>5} episodes | success "
+            f"{r.family:>11} | {r.label:<24} | {counted(s['episodes'], 'episode'):>14} | success "
             f"{s['success']['rate']:.3f} | collision {s['collision']['rate']:.3f} | "
             f"timeout {s['timeout']['rate']:.3f}"
         )
     print(f"coupling {outcome.info.coupling}; {outcome.info.seconds:.1f} s")
+    stats = outcome.info.instructions
+    if stats:
+        ms = stats["estimate_ms"]
+        print(
+            f"target instructions per control step: min {stats['min']}, median "
+            f"{stats['median']:.0f}, max {stats['max']} (estimate at "
+            f"{stats['clock_hz'] / 1e6:g} MHz: {ms['median']:.2f} ms median; QEMU is not "
+            "cycle-accurate)"
+        )
     if outcome.report is not None:
         print(f"report: {outcome.report}")
+    if not outcome.info.judged:  # nothing to fail: not a pass either (issue 27 item 14)
+        print("verdict: no thresholds: not judged (--min-success / --max-collision make a gate)")
+        return 0
     if outcome.passed:
         print("verdict: pass")
         return 0
