@@ -145,7 +145,8 @@ def test_every_preset_matches_its_own_written_config(tmp_path, name):
     config = preset(name)
     (tmp_path / "config.toml").write_text(to_toml(resolved(config)))
     check_same_run(tmp_path, config, "test")  # no spurious difference after the TOML trip
-    check_same_run(tmp_path, config.replace(episodes=config.episodes + 5), "test")
+    if config.method == "dqn":  # a longer budget is the same run; distill has no episodes
+        check_same_run(tmp_path, config.replace(episodes=config.episodes + 5), "test")
 
 
 def test_same_run_check_names_nested_keys_and_survives_awkward_values(tmp_path):
