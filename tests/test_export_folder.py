@@ -102,7 +102,7 @@ def test_an_export_over_another_leaves_nothing_of_the_old_policy(tmp_path, capsy
     assert (out / "notes.txt").read_text() == "mine\n"
     (out / "notes.txt").unlink()
     third = assert_one_policy(out)
-    assert set(third["files"]) == {"policy.onnx"} and third["fmus"] == {}
+    assert set(third["files"]) == {"policy.onnx", "README.md"} and third["fmus"] == {}
     assert third["metadata"]["obs_mode"] == "paper"
 
 
@@ -131,7 +131,7 @@ def test_a_failed_export_leaves_no_file_behind(tmp_path, capsys):
     with pytest.raises(ExportError, match="not the trained policy"):
         export(run, kept, c_code=False, fmu_versions=())
     assert snapshot(kept) == before
-    assert sorted(p.name for p in kept.iterdir()) == [".lock", "export.json", "policy.onnx"]
+    assert sorted(p.name for p in kept.iterdir()) == [".lock", "README.md", "export.json", "policy.onnx"]
 
 
 def test_a_c_folder_that_is_not_an_exports_is_refused_not_deleted(tmp_path, capsys):
@@ -176,7 +176,7 @@ def test_a_killed_export_leaves_the_old_export_and_the_next_cleans_up(tmp_path):
     assert list(out.glob(".export-*"))  # the dead export's staging folder
     export(RUNS / "paper", out, c_code=False, fmu_versions=())
     assert not list(out.glob(".export-*"))
-    assert set(assert_one_policy(out)["files"]) == {"policy.onnx"}
+    assert set(assert_one_policy(out)["files"]) == {"policy.onnx", "README.md"}
 
 
 def test_export_sanitize_builds_instrumented_controller_and_sensors_fmus(tmp_path):

@@ -77,7 +77,7 @@ def _start(exported, vessel_fmu, report: Path) -> subprocess.Popen:
 def _wait_for_lock(report: Path, proc: subprocess.Popen) -> None:
     for _ in range(600):
         lock = report / ".lock"
-        if lock.is_file() and lock.read_text().strip() == str(proc.pid):
+        if lock.is_file() and lock.read_text().split()[:1] == [str(proc.pid)]:
             return
         assert proc.poll() is None, proc.stderr.read()
         time.sleep(0.1)

@@ -267,7 +267,7 @@ class ReportFolder:
         self._lock = None
 
     def __enter__(self) -> ReportFolder:
-        from ..training.rundir import LOCK_FILE, RunLockedError, lock_run_dir
+        from ..training.rundir import RunDirectoryError, RunLockedError, lock_run_dir
 
         path = self.path
         if path.exists() and not path.is_dir():
@@ -278,19 +278,18 @@ class ReportFolder:
             raise ReportFolderError(
                 f"--report {path}: cannot create the folder ({exc.strerror})"
             ) from None
-        self._lock = lock_run_dir(path)
+        self._lock = lock_run_dir(path, role="validation", hint="use another --report")
         try:
             self._lock.__enter__()
-        except RunLockedError:
+        except RunLockedError as exc:  # names the holder's pid
             self._lock = None
-            holder = _holder(path / LOCK_FILE)
-            raise ReportFolderError(
-                f"--report {path} is in use by another validation (pid {holder}): wait for it "
-                "or use another --report"
-            ) from None
+            raise ReportFolderError(f"--report {exc}") from None
         except OSError as exc:
             self._lock = None
             raise ReportFolderError(f"--report {path} is not writable ({exc.strerror})") from None
+        except RunDirectoryError as exc:  # a .lock that cannot be opened or is a link
+            self._lock = None
+            raise ReportFolderError(f"--report {path} is not writable: {exc}") from None
         try:
             self._probe()
             self._clean()
@@ -371,14 +370,6 @@ def _old_files(out: Path) -> list[str]:
     except (OSError, ValueError, KeyError, TypeError):
         pass
     return [*REPORT_FILES, *FIGURES.values()]
-
-
-def _holder(lock: Path) -> str:
-    try:
-        text = lock.read_text().strip()
-    except OSError:
-        return "unknown"
-    return text if text.isdigit() else "unknown"
 
 
 def write_report(out: Path, info: ValidationInfo, results: list[RunResult], figures=True) -> Path:
