@@ -457,3 +457,21 @@ def test_workers_are_capped_by_the_chunks_and_the_cpus(onnx_files, vessel_fmu):
         policy=onnx_files["relative"], fmu=vessel_fmu, scenarios="random:4:3", workers=1000
     )
     assert outcome.info.workers == 1 and len(outcome.results[0].episodes) == 4
+
+
+def test_a_nominal_delay_and_latency_fly_the_family_runs_episodes(onnx_files, vessel_fmu, capsys):
+    """``--actuation-delay`` / ``--sensor-latency`` set the nominal run's timing: the same
+    episodes as the ``delay`` / ``latency`` family run at that value; a value LoopTiming
+    refuses exits 2 naming the option."""
+    common = dict(policy=onnx_files["relative"], fmu=vessel_fmu, scenarios="random:3:8")
+    family = validate(**common, families=["delay"]).results
+    run = next(r for r in family if r.label == "actuation delay 0.5 s")
+    nominal = validate(**common, actuation_delay=0.5).results[0]
+    assert [e.success for e in nominal.episodes] == [e.success for e in run.episodes]
+    assert [e.path_length for e in nominal.episodes] == [e.path_length for e in run.episodes]
+    latent = validate(**common, sensor_latency=0.25).results[0]
+    later = next(r for r in validate(**common, families=["latency"]).results if "0.25" in r.label)
+    assert [e.path_length for e in latent.episodes] == [e.path_length for e in later.episodes]
+    args = ["validate", "--policy", str(onnx_files["relative"]), "--fmu", str(vessel_fmu)]
+    assert cli_main([*args, "--actuation-delay", "-1", "--quiet"]) == 2
+    assert "--actuation-delay" in capsys.readouterr().err

@@ -47,6 +47,21 @@ def add_parsers(sub) -> None:
     )
     p.add_argument("--disturbance", default="off", help="off | on | GAIN (default off)")
     p.add_argument(
+        "--actuation-delay",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="seconds from a control instant until its command acts, in the nominal run "
+        "(default 0; the environment's actuation_delay)",
+    )
+    p.add_argument(
+        "--sensor-latency",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="seconds by which the pose sensors lag the vessel in the nominal run (default 0)",
+    )
+    p.add_argument(
         "--families", default="", help=f"comma list of families, or 'all': {','.join(FAMILIES)}"
     )
     p.add_argument(
@@ -107,6 +122,8 @@ def run_validate(args: argparse.Namespace) -> int:
         fmu=args.fmu,
         scenarios=args.scenarios,
         disturbance=args.disturbance,
+        actuation_delay=args.actuation_delay,
+        sensor_latency=args.sensor_latency,
         families=families,
         order=args.order,
         thresholds=thresholds,

@@ -91,6 +91,8 @@ def validate(
     fmu: str | Path | None = None,
     scenarios: str = "random:200",
     disturbance: str | float = "off",
+    actuation_delay: float = 0.0,
+    sensor_latency: float = 0.0,
     families: Sequence[str] = (),
     order: str = "gauss-seidel",
     thresholds: Thresholds | None = None,
@@ -160,7 +162,7 @@ def validate(
     if not plant_fmu.is_file():
         raise ValidationInputError(f"--fmu {plant_fmu}: no such FMU")
     _check_vessel(plant_fmu)
-    base = Conditions(disturbance_gain=disturbance_gain(disturbance), seed=seed)
+    base = _nominal(disturbance, actuation_delay, sensor_latency, seed)
     if backend is not None or workers is not None:
         check_families(families)
         # a drawn set (random:, certified:) is checked now and drawn by the workers, each
@@ -414,6 +416,26 @@ def _fmu_runner(
         return traces
 
     return runner, metadata, close
+
+
+def _nominal(disturbance, actuation_delay, sensor_latency, seed: int) -> Conditions:
+    """The nominal run's conditions; a delay or latency that LoopTiming refuses is bad input
+    named by its option."""
+    gain = disturbance_gain(disturbance)
+    for option, value in (
+        ("--actuation-delay", actuation_delay),
+        ("--sensor-latency", sensor_latency),
+    ):
+        try:
+            Conditions(**{option[2:].replace("-", "_"): value})
+        except (ValueError, TypeError) as exc:
+            raise ValidationInputError(f"{option} {value!r}: {exc}") from None
+    return Conditions(
+        disturbance_gain=gain,
+        actuation_delay=actuation_delay,
+        sensor_latency=sensor_latency,
+        seed=seed,
+    )
 
 
 def _check_fmu_conditions(conditions: Conditions) -> None:
