@@ -98,7 +98,8 @@ def counts(episodes) -> tuple[int, int, int]:
     return n, success, collision
 
 
-def policy_episodes(export_dir: Path, case: Case, gain: float, report: Path):
+def policy_run(export_dir: Path, case: Case, gain: float, report: Path):
+    """The validator's nominal run (episodes, traces, scenarios) of the exported policy."""
     from cdrloa.validate.command import validate
 
     common = dict(scenarios=case.spec, disturbance=gain, report=report, figures=True)
@@ -111,7 +112,7 @@ def policy_episodes(export_dir: Path, case: Case, gain: float, report: Path):
         )
     else:
         outcome = validate(policy=export_dir / "policy.onnx", actuation_delay=case.delay, **common)
-    return outcome.results[0].episodes
+    return outcome.results[0]
 
 
 def controller_counts(make, scenarios, env_kwargs) -> tuple[int, int, int]:
@@ -122,6 +123,34 @@ def controller_counts(make, scenarios, env_kwargs) -> tuple[int, int, int]:
     return len(results), sum(r.success for r in results), sum(r.collided for r in results)
 
 
+BASELINES = (
+    ("model-predictive (sonar + model)", "cdrloa.control.mpc", "ModelPredictiveController"),
+    ("rule-based (sonar)", "cdrloa.control.rule_based", "RuleBasedController"),
+    ("planner + tracker (privileged ceiling)", "cdrloa.control.tracker", "PathTrackerController"),
+)
+
+
+def baseline_rows(case: Case, gain: float, env: dict, episodes: int, cache: Path):
+    """(name, n, success, collision) of each classical controller on the case's first
+    ``episodes`` scenarios, in the env with the case's delay and disturbance; kept in
+    ``cache`` (they do not depend on the policy, so a rerun for another policy reuses them)."""
+    import importlib
+
+    key = json.dumps([case.spec, gain, case.delay, episodes, env], sort_keys=True, default=str)
+    known = json.loads(cache.read_text()) if cache.is_file() else {}
+    if key not in known:
+        scenarios = parse_scenarios(case.spec)[:episodes]
+        kwargs = {**env, "disturbance": gain, "actuation_delay": case.delay, "sensor_latency": 0.0}
+        rows = []
+        for name, module, cls in BASELINES:
+            make = getattr(importlib.import_module(module), cls).from_env
+            rows.append([name, *controller_counts(make, scenarios, kwargs)])
+        known[key] = rows
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        cache.write_text(json.dumps(known, indent=1))
+    return [tuple(row) for row in known[key]]
+
+
 def verdict(n: int, success: int, collision: int, target) -> str:
     if target is None:
         return "measured"
@@ -130,15 +159,41 @@ def verdict(n: int, success: int, collision: int, target) -> str:
     return f"{'meets' if ok else 'MISSES'} ≥ {100 * low:g} % / ≤ {100 * high:g} %"
 
 
-def libcosim_check(export_dir: Path, case: Case, gain: float, episodes: int) -> str:
-    """Our Jacobi master against libcosim on the same SSP, first ``episodes`` scenarios."""
-    from cdrloa.cosim.libcosim_check import compare_with_libcosim
+def libcosim_check(export_dir: Path, run, case: Case, gain: float, episodes: int) -> str:
+    """The same SSP system in libcosim as the validator's Jacobi run, first ``episodes``:
+    identical actions and commands, states within 1e-9."""
+    import tempfile
 
-    scenarios = parse_scenarios(case.spec)[:episodes]
-    same = compare_with_libcosim(
-        export_dir / "Controller.fmu", scenarios, disturbance=gain, step=case.jacobi_step
-    )
-    return f"libcosim: identical episodes in {sum(same)} of {len(same)}"
+    import numpy as np
+
+    from cdrloa.cosim.ssp import run_ssp_libcosim, write_ssp
+    from cdrloa.fmi.builder import ensure_fmu
+    from cdrloa.validate.command import open_fmu_loop
+
+    every = round(0.5 / case.jacobi_step)
+    system, _, close = open_fmu_loop(export_dir / "Controller.fmu", ensure_fmu())
+    same = 0
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            pairs = list(zip(run.scenarios, run.traces, strict=True))[:episodes]
+            for i, (scenario, ours) in enumerate(pairs):
+                ssp = write_ssp(
+                    system,
+                    scenario,
+                    Path(tmp) / f"{i}.ssp",
+                    disturbance_gain=gain,
+                    steps=50 * every,
+                    h=case.jacobi_step,
+                )
+                theirs = run_ssp_libcosim(ssp).at_control_instants(every).until(len(ours.actions))
+                same += bool(
+                    np.array_equal(ours.actions, theirs.actions)
+                    and np.array_equal(ours.taus, theirs.taus)
+                    and np.max(np.abs(ours.states - theirs.states)) <= 1e-9
+                )
+    finally:
+        close()
+    return f"libcosim on the same SSP: identical episodes in {same} of {len(pairs)}"
 
 
 def layout_shares(spec: str) -> str:
@@ -183,89 +238,73 @@ def main() -> None:
     parser.add_argument("--run", type=Path, default=RUN)
     parser.add_argument("--stream", type=int, default=20261224, help="held-out streams' seed")
     parser.add_argument("--baseline-episodes", type=int, default=1000)
+    parser.add_argument(
+        "--baselines-only",
+        action="store_true",
+        help="only the classical controllers, into the cache (they need the run's config only)",
+    )
     parser.add_argument("--libcosim-episodes", type=int, default=20)
     parser.add_argument("--out", type=Path, default=ROOT / "build" / "bench-avoid")
     parser.add_argument("--reports", type=Path, help="keep the validation reports here")
     parser.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md")
     args = parser.parse_args()
-    from cdrloa.control.mpc import ModelPredictiveController
-    from cdrloa.control.rule_based import RuleBasedController
-    from cdrloa.control.tracker import PathTrackerController
+    env = load_config(args.run / "config.toml").env
+    cache = args.out / "baselines.json"
+    if args.baselines_only:
+        for case in cases(args.stream):
+            for _, gain in GAINS if case.baselines else ():
+                baseline_rows(case, gain, env, args.baseline_episodes, cache)
+                print(f"baselines: {case.label}, gain {gain:g}", flush=True)
+        return
     from cdrloa.export import export
 
     export_dir = args.out / "export"
     export(args.run, export_dir)
     reports = args.reports or args.out / "reports"
-    env = load_config(args.run / "config.toml").env
-    baselines = (
-        ("model-predictive (sonar + model)", ModelPredictiveController.from_env),
-        ("rule-based (sonar)", RuleBasedController.from_env),
-        ("planner + tracker (privileged ceiling)", PathTrackerController.from_env),
-    )
-    header = (
+    lines = [
         "| set | controller | conditions | episodes | success [95 % CI] | "
-        "collision [95 % CI] | target |"
-    )
-    lines = [header, "|---|---|---|---|---|---|---|"]
-    data = []
+        "collision [95 % CI] | target |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    data, notes = [], []
     for case in cases(args.stream):
         for (label, gain), target in zip(GAINS, case.targets or (None, None), strict=True):
             started = time.perf_counter()
             conditions = label + (f", delay {case.delay:g} s" if case.delay else "")
-            episodes = policy_episodes(
+            run = policy_run(
                 export_dir, case, gain, reports / f"{case.spec.replace(':', '-')}-g{gain:g}"
             )
-            n, s, c = counts(episodes)
+            n, s, c = counts(run.episodes)
             how = "onnxruntime, Gauss–Seidel"
             if case.jacobi_step is not None:
                 how = f"Controller.fmu, Jacobi H = {case.jacobi_step:g} s"
                 if args.libcosim_episodes:
-                    how += "; " + libcosim_check(export_dir, case, gain, args.libcosim_episodes)
+                    check = libcosim_check(export_dir, run, case, gain, args.libcosim_episodes)
+                    how += "; " + check
             lines.append(
                 f"| `{case.spec}` | **policy** ({how}) | {conditions} | {n} | {rate(s, n)} | "
                 f"{rate(c, n)} | {verdict(n, s, c, target)} |"
             )
-            data.append(
-                dict(
-                    set=case.spec,
-                    controller="policy",
-                    gain=gain,
-                    n=n,
-                    success=s,
-                    collision=c,
-                    delay=case.delay,
-                    jacobi_step=case.jacobi_step,
-                )
-            )
+            row = dict(set=case.spec, gain=gain, delay=case.delay, jacobi_step=case.jacobi_step)
+            data.append({**row, "controller": "policy", "n": n, "success": s, "collision": c})
+            policy_success = s / n
             if not case.baselines:
                 continue
-            scenarios = parse_scenarios(case.spec)[: args.baseline_episodes]
-            kwargs = {
-                **env,
-                "disturbance": gain,
-                "actuation_delay": case.delay,
-                "sensor_latency": 0.0,
-            }
-            for name, make in baselines:
-                n, s, c = controller_counts(make, scenarios, kwargs)
+            for name, n, s, c in baseline_rows(case, gain, env, args.baseline_episodes, cache):
                 lines.append(
                     f"| `{case.spec}` | {name} | {conditions} | {n} | {rate(s, n)} | "
                     f"{rate(c, n)} | |"
                 )
-                data.append(
-                    dict(
-                        set=case.spec,
-                        controller=name,
-                        gain=gain,
-                        n=n,
-                        success=s,
-                        collision=c,
-                        delay=case.delay,
-                        jacobi_step=None,
+                data.append({**row, "controller": name, "n": n, "success": s, "collision": c})
+                if case.label == "cluttered" and name.startswith("model-predictive"):
+                    margin = 100 * (policy_success - s / n)
+                    notes.append(
+                        f"`{case.spec}`, {label}: the policy's success is {margin:+.1f} points "
+                        f"over the model-predictive controller's (target on calm: ≥ +20)."
                     )
-                )
             print(f"{case.label}, {label}: {time.perf_counter() - started:.0f} s", flush=True)
     kit_lines, kit = footprint(export_dir, args.out / "kit")
+    shares = "; ".join(layout_shares(c.spec) for c in cases(args.stream)[:2])
     body = "\n".join(
         [
             "## The shipped avoidance policy on held-out streams "
@@ -276,14 +315,17 @@ def main() -> None:
             f"Held-out streams of seed {args.stream} (and the next three), drawn by "
             "`--scenarios` from streams training and its validation never use; nothing was "
             "chosen on them. Success = the goal disc reached before any contact; Wilson 95 % "
-            "intervals. The policy is unguided at run time (its sensors only); the "
-            "planner + tracker is privileged.",
+            "intervals. The policy flies on its own sensors (unguided); the planner + tracker "
+            f"is privileged. Classical controllers: the first {args.baseline_episodes} "
+            "scenarios of each set, in the environment with the same delay and disturbance.",
             "",
             *lines,
             "",
+            *notes,
+            "",
             *kit_lines,
             "",
-            "Layouts: " + "; ".join(layout_shares(c.spec) for c in cases(args.stream)[:2]) + ".",
+            f"Layouts: {shares}.",
         ]
     )
     print(body)

@@ -102,7 +102,7 @@ def main() -> None:
         "the median. Target: reliable within 300 episodes for ≥ 4 of 5 seeds, calm and "
         f"disturbed ({len(seeds)} seeds here). Learning curves (median and interquartile "
         "band over the seeds): "
-        f"`{args.out.relative_to(ROOT).as_posix()}/curves.png`, `curves_disturbed.png`.",
+        f"`{args.out.resolve().relative_to(ROOT).as_posix()}/curves.png`, `curves_disturbed.png`.",
         "",
         "| exploration | water | reliable per seed | reliable seeds | median |",
         "|---|---|---|---|---|",
