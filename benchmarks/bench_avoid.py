@@ -102,7 +102,7 @@ def policy_run(export_dir: Path, case: Case, gain: float, report: Path):
     """The validator's nominal run (episodes, traces, scenarios) of the exported policy."""
     from cdrloa.validate.command import validate
 
-    common = dict(scenarios=case.spec, disturbance=gain, report=report, figures=True)
+    common = dict(scenarios=case.spec, disturbance=gain, report=report, figures=False)
     if case.jacobi_step is not None:
         outcome = validate(
             controller_fmu=export_dir / "Controller.fmu",

@@ -131,7 +131,12 @@ def test_a_failed_export_leaves_no_file_behind(tmp_path, capsys):
     with pytest.raises(ExportError, match="not the trained policy"):
         export(run, kept, c_code=False, fmu_versions=())
     assert snapshot(kept) == before
-    assert sorted(p.name for p in kept.iterdir()) == [".lock", "README.md", "export.json", "policy.onnx"]
+    assert sorted(p.name for p in kept.iterdir()) == [
+        ".lock",
+        "README.md",
+        "export.json",
+        "policy.onnx",
+    ]
 
 
 def test_a_c_folder_that_is_not_an_exports_is_refused_not_deleted(tmp_path, capsys):
