@@ -27,19 +27,19 @@ def _experiment_args(start_time, tolerance, stop_time) -> tuple:
     )
 
 
-TIME_VALUE_REFERENCE = 0  # every model's (fmu_build/*/model.c)
+TIME_VALUE_REFERENCE = 0  # the vessel's, the controller's and the sensors' (their bindings)
 
 
 class RawFmu:
     """Loads the FMU's library once; instances are created and freed explicitly."""
 
-    def __init__(self, fmu_path: Path):
+    def __init__(self, fmu_path: Path, time_value_reference: int = TIME_VALUE_REFERENCE):
         self.md = read_model_description(str(fmu_path))
         self.version = int(self.md.fmiVersion[0])
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
         # FMI 2 descriptions leave the independent variable out (describe.c says why); the
         # glue serves it at its value reference all the same
-        self.vr.setdefault("time", TIME_VALUE_REFERENCE)
+        self.vr.setdefault("time", time_value_reference)
         self._dir = tempfile.TemporaryDirectory(prefix="cdrloa-raw-")
         extract(str(fmu_path), unzipdir=self._dir.name)
         cls = FMU2Slave if self.version == 2 else FMU3Slave

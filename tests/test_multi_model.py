@@ -33,6 +33,9 @@ GAIN = ModelSpec(
 )
 
 
+GAIN_TIME_VR = 3  # the test model's variable table puts time last
+
+
 @pytest.fixture(scope="module")
 def generated_dir(tmp_path_factory) -> Path:
     """Stands in for an export directory of generated C, outside fmu_build/."""
@@ -58,7 +61,7 @@ def gain_fmu(request, gain_spec, tmp_path_factory) -> Path:
 
 @pytest.fixture
 def raw(gain_fmu):
-    fmu = RawFmu(gain_fmu)
+    fmu = RawFmu(gain_fmu, time_value_reference=GAIN_TIME_VR)
     assert fmu.instantiate()
     yield fmu
     fmu.free_instance()
@@ -85,11 +88,13 @@ def test_gain_fmu_validates_and_ships_its_sources(gain_fmu):
 def test_model_description_follows_the_variable_table(gain_fmu):
     md = read_model_description(str(gain_fmu))
     variables = {v.name: v for v in md.modelVariables}
+    fmi3 = md.fmiVersion.startswith("3")
+    # FMI 2 descriptions leave the optional independent variable out (fmu_build/tools/describe.c)
     assert {n: v.valueReference for n, v in variables.items()} == {
         "u": 0,
         "y": 1,
         "k": 2,
-        "time": 3,
+        **({"time": GAIN_TIME_VR} if fmi3 else {}),
     }
     y = variables["y"]
     assert (y.causality, y.initial, y.start) == ("output", "calculated", None)
@@ -97,7 +102,7 @@ def test_model_description_follows_the_variable_table(gain_fmu):
     assert [o.variable.name for o in md.outputs] == ["y"]
     assert (variables["k"].causality, variables["k"].initial) == ("parameter", "exact")
     assert float(variables["k"].start) == 2.0
-    assert variables["time"].causality == "independent"
+    assert not fmi3 or variables["time"].causality == "independent"
     assert md.defaultExperiment.stopTime is None
     assert float(md.defaultExperiment.stepSize) == 0.1
     with zipfile.ZipFile(gain_fmu) as z:

@@ -200,8 +200,10 @@ def test_variables_are_the_contract(case):
         by_causality.setdefault(v.causality, []).append(v.name)
         assert v.type in ("Real", "Float64")
     slots = [f"obstacle_{k}_{c}" for k in range(MAX) for c in "xyr"]
+    # FMI 2 descriptions leave the optional independent variable out (tools/describe.c)
+    independent = {"independent": ["time"]} if md.fmiVersion.startswith("3") else {}
     assert by_causality == {
-        "independent": ["time"],
+        **independent,
         "input": ["x", "y", "psi"],
         "output": list(output_names(config)),
         "parameter": ["goal_x", "goal_y", "goal_tolerance", "n_obstacles", *slots],
@@ -340,7 +342,7 @@ def test_outputs_follow_the_pose_without_a_step(sensors_fmus, version):
         before = fmu.get(out_port).copy()
         fmu.do_step(0.5)  # a step changes nothing: no state
         assert np.array_equal(fmu.get(out_port), before)
-        assert fmu.get_value("time") == 0.5
+        assert fmu.time == 0.5
         pose_port.values[:] = second
         fmu.set(pose_port)
         assert _mismatch(config, fmu.get(out_port), _expected(config, scenario, second)) == 0
