@@ -511,6 +511,7 @@ def test_validation_on_workers_is_the_one_process_run(
         outcome = validate(report=tmp_path / name, **common, **extra, **chunks)
         summary = json.loads((tmp_path / name / "summary.json").read_text())
         summary.pop("seconds")
+        summary.pop("workers")  # how it ran, not what it found
         reports[name] = (summary, (tmp_path / name / "episodes.csv").read_text(), outcome)
     one = reports["one"]
     assert [r["episodes"] for r in one[0]["runs"]] == [40, 80, 80]

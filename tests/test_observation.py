@@ -334,6 +334,7 @@ def test_the_module_needs_no_plant_no_gymnasium_env_and_no_torch():
         "'cdrloa.env.observation',",
         "'cdrloa.util',",
         "'cdrloa.util.checks',",
+        "'cdrloa.util.shadowing',",  # cdrloa.env checks the package is not a shadowing folder
         "'cdrloa.world',",
         "'cdrloa.world.geometry']",
     ]
