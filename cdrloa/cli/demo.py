@@ -126,10 +126,13 @@ def _demo(args: argparse.Namespace) -> int:
         report=out / "validation",
         progress=not args.quiet,
     )
+    from ..validate.metrics import counted
+
     for r in outcome.results:
         s = r.summary
         print(
-            f"  {r.label:<16} {s['episodes']:>3} episodes: success {s['success']['rate']:.2f},"
+            f"  {r.label:<16} {counted(s['episodes'], 'episode'):>12}: success "
+            f"{s['success']['rate']:.2f},"
             f" collision {s['collision']['rate']:.2f}"
         )
     print(f"validation report: {outcome.report}")
