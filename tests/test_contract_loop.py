@@ -3,7 +3,8 @@
 numpy and the standard library for the rest, every constant read from ``policy.onnx``'s metadata
 - flies the same episodes as ``cdrloa validate``: the same action at every step and the same
 outcome (success, collision, timeout), on random and certified scenarios, in both observation
-modes, at the disturbance gain each policy was trained under.
+modes, at the disturbance gain each policy was trained under, and with an actuation delay and a
+sensor latency (contract section 7: fractions of the interval and more than one).
 
 The ``SpecLoop`` section below imports nothing from cdrloa (checked by a test that reads this
 file); only the harness at the bottom uses cdrloa, to export the fixture runs, to build the
@@ -87,11 +88,6 @@ class SpecLoop:
         self.actions = [tuple(a) for a in m["actions"]]
         self.beam_angles = np.array(m["beam_angles"], dtype=float)
         self.sonar_range = float(m["sonar_range"])
-        # the loop runs the policy without a delay or latency: only a policy trained so (or
-        # with ranges containing 0) is driven in its training conditions here
-        for key in ("actuation_delay", "sensor_latency"):
-            if m[key][0] != 0.0:
-                raise ValueError(f"cdrloa.{key} = {m[key]}: this loop has no delay or latency")
         description = read_model_description(str(fmu_path))
         self.vr = {v.name: v.valueReference for v in description.modelVariables}
         self.unzipped = extract(str(fmu_path))
@@ -126,7 +122,12 @@ class SpecLoop:
     def _state(self) -> np.ndarray:
         return np.array(self.fmu.getReal([self.vr[n] for n in STATE]), dtype=float)
 
-    # --- the sensors (the pose sampled now: no latency) ---
+    def _advance(self, t: float, dt: float, command: tuple[float, float]) -> np.ndarray:
+        self.fmu.setReal([self.vr[n] for n in COMMANDS], list(command))
+        self.fmu.doStep(currentCommunicationPoint=t, communicationStepSize=dt)
+        return self._state()
+
+    # --- the sensors (the pose given: sampled ``latency`` s before the instant) ---
 
     def _sensors(self, layout: Layout, state: np.ndarray) -> dict[str, float]:
         x, y, psi, u, v, r = (float(s) for s in state)
@@ -193,22 +194,40 @@ class SpecLoop:
 
     # --- the episode ---
 
-    def run(self, layout: Layout, gain: float) -> Episode:
+    def run(self, layout: Layout, gain: float, delay: float = 0.0, latency: float = 0.0) -> Episode:
+        """One episode. With ``delay`` d the command issued at t_k acts from t_k + d; with
+        ``latency`` l the pose sensed at t_k is the pose of t_k - l (the start pose before 0),
+        the velocities current. The plant steps from event to event: the instants, the times
+        commands take effect and the times poses are sampled."""
         m = self.meta
+        h, eps = self.h, 1e-9 * self.h
         delta, moment = float(m["delta_thrust"]), float(m["rudder_moment"])
         low, high = (float(t) for t in m["thrust_range"])
         tau_u, tau_r = (float(t) for t in m["tau_initial"])
         stack = np.zeros((self.frames, len(self.features)), np.float32)  # padding: zeros
-
-        def push(state: np.ndarray) -> None:
-            stack[1:] = stack[:-1].copy()  # newest first
-            stack[0] = self._frame(self._sensors(layout, state), tau_u, tau_r)
-
         state = self._start(layout, gain)
         states, actions, collided, reached = [state], [], [], []
-        push(state)
+        pending: list[tuple[float, tuple[float, float]]] = []  # (time it acts, command)
+        in_force = (tau_u, tau_r)  # tau_initial until the first command acts
+        between: dict[int, np.ndarray] = {}  # instant j -> the pose of t_j - l, sampled mid-step
+
+        def push(j: int) -> None:
+            """The frame of instant j, from the pose of t_j - l and the velocities of t_j."""
+            true = states[j]
+            when = j * h - latency
+            if when < eps:
+                pose = states[0][:3]
+            elif abs(when / h - round(when / h)) * h < eps:
+                pose = states[round(when / h)][:3]
+            else:
+                pose = between[j]
+            sensed = np.concatenate([pose, true[3:]])
+            stack[1:] = stack[:-1].copy()  # newest first
+            stack[0] = self._frame(self._sensors(layout, sensed), tau_u, tau_r)
+
+        push(0)
         t = 0.0
-        for _ in range(self.steps):
+        for k in range(self.steps):
             q = self.session.run(None, {self.input_name: stack[None]})[0][0]
             if not np.isfinite(q).all():
                 raise ValueError("non-finite Q-values: no greedy action")
@@ -216,10 +235,25 @@ class SpecLoop:
             s_u, s_r = self.actions[a]
             tau_u = min(max(tau_u + s_u * delta, low), high)  # integrate, saturate
             tau_r = s_r * moment  # set
-            self.fmu.setReal([self.vr[n] for n in COMMANDS], [tau_u, tau_r])
-            self.fmu.doStep(currentCommunicationPoint=t, communicationStepSize=self.h)
-            t += self.h
-            state = self._state()
+            pending.append((k * h + delay, (tau_u, tau_r)))
+            end = (k + 1) * h
+            # events in [t_k, t_k+1): commands taking effect, poses later instants sense
+            events = [(when, 0, c) for when, c in pending if when < end - eps]
+            pending = [(when, c) for when, c in pending if when >= end - eps]
+            for j in range(k + 1, self.steps + 1):
+                when = j * h - latency
+                if k * h + eps < when < end - eps:
+                    events.append((when, 1, j))
+            for when, kind, what in sorted(events, key=lambda e: (e[0], e[1])):
+                if when > t + eps:
+                    state = self._advance(t, when - t, in_force)
+                    t = when
+                if kind == 0:
+                    in_force = what
+                else:
+                    between[what] = state[:3].copy()
+            state = self._advance(t, end - t, in_force)
+            t = end
             actions.append(a)
             states.append(state)
             # judged on the true state at the control instant t_k
@@ -230,7 +264,7 @@ class SpecLoop:
             )
             gx, gy = layout.goal
             reached.append(math.hypot(gx - x, gy - y) < layout.goal_tolerance)
-            push(state)
+            push(k + 1)
         if m["ends_at_goal"] and any(reached):
             last = reached.index(True) + 1
             collided, reached = collided[:last], reached[:last]
@@ -296,13 +330,7 @@ def test_the_spec_loop_flies_the_episodes_of_cdrloa_validate(
         for scenario, trace, metrics in zip(
             result.scenarios, result.traces, result.episodes, strict=True
         ):
-            layout = Layout(
-                start=tuple(scenario.start),
-                goal=tuple(scenario.goal),
-                goal_tolerance=scenario.goal_tolerance,
-                obstacles=tuple((o.x, o.y, o.radius) for o in scenario.obstacles),
-            )
-            episode = loop.run(layout, gain)
+            episode = loop.run(_layout(scenario), gain)
             assert episode.actions == trace.actions.tolist(), scenario.name
             assert (episode.success, episode.collision, episode.timeout) == (
                 metrics.success,
@@ -313,3 +341,62 @@ def test_the_spec_loop_flies_the_episodes_of_cdrloa_validate(
     finally:
         loop.close()
     assert len(result.episodes) == 30
+
+
+def _layout(scenario) -> Layout:
+    return Layout(
+        start=tuple(scenario.start),
+        goal=tuple(scenario.goal),
+        goal_tolerance=scenario.goal_tolerance,
+        obstacles=tuple((o.x, o.y, o.radius) for o in scenario.obstacles),
+    )
+
+
+AVOID = Path(__file__).resolve().parent.parent / "policies" / "avoid"
+
+
+@pytest.fixture(scope="module")
+def avoid_onnx(tmp_path_factory) -> Path:
+    """The shipped policy, trained under drawn delays and latencies."""
+    return export(
+        AVOID, tmp_path_factory.mktemp("spec-avoid"), c_code=False, fmu_versions=()
+    ).onnx_path
+
+
+@pytest.mark.parametrize("delay, latency", [(0.5, 0.0), (0.3, 0.1), (0.7, 0.25), (0.0, 0.5)])
+def test_the_spec_loop_flies_delayed_episodes_as_cdrloa_validate(
+    avoid_onnx, vessel_fmu, delay, latency
+):
+    """Delays and latencies off the interval, of a whole interval and beyond it: the plant is
+    stepped at other event times (summed differently), so states agree to rounding and every
+    action is the same."""
+    outcome = validate(
+        policy=avoid_onnx,
+        fmu=vessel_fmu,
+        scenarios="cluttered:12:5",
+        disturbance=1.0,
+        actuation_delay=delay,
+        sensor_latency=latency,
+        figures=False,
+    )
+    (result,) = outcome.results
+    loop = SpecLoop(avoid_onnx, vessel_fmu)
+    try:
+        for scenario, trace, metrics in zip(
+            result.scenarios, result.traces, result.episodes, strict=True
+        ):
+            episode = loop.run(_layout(scenario), 1.0, delay, latency)
+            assert episode.actions == trace.actions.tolist(), scenario.name
+            assert (episode.success, episode.collision, episode.timeout) == (
+                metrics.success,
+                metrics.collision,
+                metrics.timeout,
+            ), scenario.name
+            np.testing.assert_allclose(episode.states, trace.states, rtol=0, atol=1e-9)
+        undelayed = loop.run(_layout(result.scenarios[0]), 1.0)
+        assert undelayed.states.shape != trace.states.shape or not np.allclose(
+            undelayed.states, result.traces[0].states
+        )  # the timing changed the episode
+    finally:
+        loop.close()
+    assert len(result.episodes) == 12

@@ -128,12 +128,68 @@ def test_the_checkpoint_carries_its_format(smoke_run):
     assert state["format"] == CHECKPOINT_FORMAT and state["update"] == 4
 
 
+def _continued(start_from, **finetune) -> TrainConfig:
+    tune = {"updates": 2, "lanes": 8, "eval_every": 2, "value_warmup": 1, **finetune}
+    return _smoke(distill={"iterations": 0}, finetune={**tune, "start_from": str(start_from)})
+
+
+def test_a_run_continues_from_a_given_policy_and_keeps_it_unless_beaten(smoke_run, tmp_path):
+    """start_from: no DAgger stage; the given policy is evaluated before any update, so the
+    kept policy is never worse on the validation layouts than the one the run started from."""
+    import torch
+
+    out, _ = smoke_run
+    run = tmp_path / "continued"
+    train(_continued(out / "policy.pt"), run, progress=False)
+    evaluations = _rows(run / "evaluations.csv")
+    assert [(int(r["stage"]), int(r["round"])) for r in evaluations] == [(1, 0), (1, 2)]
+    given, first = _best(out), evaluations[0]
+    assert [first[k] for k in FIELDS_PER_CONDITION] == [given[k] for k in FIELDS_PER_CONDITION]
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["dagger_iterations"] == 0 and summary["labelled_states"] == 0
+    assert summary["start_from"] == str(out / "policy.pt")
+    assert len(summary["start_from_sha256"]) == 64
+    assert not (run / "dagger").exists()
+    anchor = torch.load(run / "checkpoint.pt", weights_only=False)["anchor"]
+    start = load_run(out).agent.q_net.state_dict()
+    assert all(torch.equal(anchor[k], start[k]) for k in start)
+
+
+FIELDS_PER_CONDITION = [f"{m}_c{c}" for c in range(4) for m in ("success", "collided")]
+
+
+def _best(run: Path) -> dict:
+    """The evaluation row of a run's kept policy."""
+    kept = json.loads((run / "summary.json").read_text())["selected_evaluation"]
+    rows = _rows(run / "evaluations.csv")
+    return next(r for r in rows if [int(r["stage"]), int(r["round"])] == [kept[k] for k in KEY])
+
+
+KEY = ("stage", "round")
+
+
+def test_a_start_policy_that_does_not_fit_the_run_is_refused_in_one_line(smoke_run, tmp_path):
+    out, _ = smoke_run
+    with pytest.raises(ConfigError, match="start_from = .*missing.pt.: no such file"):
+        train(_continued(tmp_path / "missing.pt"), tmp_path / "a", progress=False)
+    other = _continued(out / "policy.pt").replace(agent={"hidden": 64})
+    with pytest.raises(ConfigError, match="its network is not this run's"):
+        train(other, tmp_path / "b", progress=False)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
 @pytest.mark.parametrize(
     "changes, message",
     [
         (dict(episodes=50), "episodes = 50 is a setting of method = 'dqn'"),
         (dict(agent={"gamma": 0.5}), r"agent keys \['gamma'\] are settings of method = 'dqn'"),
-        (dict(distill={"iterations": 0}), "distill.iterations = 0 must be an integer >= 1"),
+        (dict(distill={"iterations": -1}), "distill.iterations = -1 must be an integer >= 0"),
+        (dict(distill={"iterations": 0}), "a run either distills .* or fine-tunes"),
+        (
+            dict(finetune={"updates": 4, "start_from": "policy.pt"}),
+            "distill.iterations = 2 with finetune.start_from = 'policy.pt'",
+        ),
+        (dict(finetune={"start_from": 3}), "finetune.start_from = 3 must be a file path"),
         (dict(distill={"teacher_share": [1.5]}), "must lie within"),
         (dict(finetune={"gamma": 2.0}), "finetune.gamma = 2.0 must lie within"),
         (dict(finetune={"bogus": 1}), r"unknown finetune keys \['bogus'\]"),

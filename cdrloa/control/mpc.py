@@ -122,14 +122,7 @@ class ModelPredictiveController:
         self.sonar_range = observation.sonar_range
         self.dt = checks.positive("control_interval", control_interval)
         self.thrust_range = observation.thrust_range
-        self._beam = ActionSearch(
-            model,
-            self.search,
-            self.dt,
-            observation.delta_thrust,
-            observation.rudder_moment,
-            observation.thrust_range,
-        )
+        self._beam = ActionSearch.for_observation(model, self.search, self.dt, observation)
         self.echoes = EchoMap(np.asarray(observation.beam_angles), observation.sonar_range)
         self._last_frame: np.ndarray | None = None
         self._heading = 0.0  # since the episode began

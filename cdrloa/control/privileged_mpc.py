@@ -63,14 +63,8 @@ class PrivilegedMPC:
         self.dt = checks.positive("control_interval", control_interval)
         self.model, self.truth = model, truth
         self._tau_u = observation.features.index("tau_u_prev")
-        self._beam = ActionSearch(
-            model,
-            self.search,
-            self.dt,
-            observation.delta_thrust,
-            observation.rudder_moment,
-            observation.thrust_range,
-            per_action=True,
+        self._beam = ActionSearch.for_observation(
+            model, self.search, self.dt, observation, per_action=True
         )
         self._route_for: object = None
         self._route: RouteMap | None = None

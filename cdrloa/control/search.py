@@ -70,6 +70,21 @@ class ActionSearch:
         if per_action and settings.width % len(ACTIONS):
             raise ValueError(f"width = {settings.width} must be a multiple of {len(ACTIONS)}")
 
+    @classmethod
+    def for_observation(
+        cls, model: VesselModel, settings: SearchSettings, dt: float, observation, **kwargs
+    ) -> ActionSearch:
+        """The search over the actions of an observation config (``ObservationConfig``)."""
+        return cls(
+            model,
+            settings,
+            dt,
+            observation.delta_thrust,
+            observation.rudder_moment,
+            observation.thrust_range,
+            **kwargs,
+        )
+
     def run(
         self,
         state,

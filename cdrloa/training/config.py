@@ -281,9 +281,15 @@ class TrainConfig:
                 f"the network's {list(NETWORK_KEYS)} from [agent]"
             )
         try:
-            self.distill_settings(), self.finetune_settings()
+            distill, finetune = self.distill_settings(), self.finetune_settings()
         except (ValueError, TypeError) as exc:
             raise ConfigError(str(exc)) from None
+        if bool(finetune.start_from) == (distill.iterations > 0):
+            raise ConfigError(
+                f"distill.iterations = {distill.iterations} with finetune.start_from = "
+                f"{finetune.start_from!r}: a run either distills (iterations >= 1) or fine-tunes "
+                "a given policy (start_from set, iterations = 0)"
+            )
         conditions = self.eval_conditions
         if not isinstance(conditions, list | tuple) or not all(
             isinstance(c, list | tuple)

@@ -47,7 +47,7 @@ from ..util.atomic import (
 )
 from ..util.threads import configure_torch_threads
 from . import distill, finetune
-from .config import TrainConfig, resolved, to_toml
+from .config import ConfigError, TrainConfig, resolved, to_toml
 from .lanes import EnvLanes, Episode
 from .rundir import (
     CHECKPOINT,
@@ -191,8 +191,11 @@ class _StudentRun:
         self.data_files: list[tuple[str, str]] = []
         self.evaluations: list[dict[str, float]] = []
         self.best: dict[str, Any] | None = None
+        self.start_digest = ""
         if state is not None:
             self._restore(state)
+        elif self.tune.start_from:
+            self._load_start(Path(self.tune.start_from))
         metrics_prefix, eval_prefix = self._history(state is not None)
         write_text_atomic(run_dir / CONFIG, self.config_text)
         self.metrics = CsvLog(run_dir / METRICS, metric_fields(), metrics_prefix)
@@ -201,11 +204,35 @@ class _StudentRun:
         stack.callback(self.eval_log.close)
         from tqdm import tqdm
 
-        total = self.distill.iterations + self.tune.updates
+        total = self.distill.iterations + self.tune.updates + bool(self.tune.start_from)
         done = self.iteration + self.update
         self.bar = tqdm(total=total, initial=done, disable=not progress, unit="round")
         stack.callback(self.bar.close)
         self.started, self.episodes_before = time.perf_counter(), self.episodes
+
+    def _load_start(self, path: Path) -> None:
+        """The student from the policy file ``start_from``, refused unless it is this run's
+        network on this run's observation (same shape, normalisation and actions)."""
+        name = f"finetune.start_from = {str(path)!r}"
+        try:
+            data = path.read_bytes()
+            policy = DQN.load(path).q_net.state_dict()
+        except FileNotFoundError:
+            raise ConfigError(f"{name}: no such file") from None
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"{name}: {exc}") from None
+        mine = self.student.state_dict()
+        shapes = {k: tuple(v.shape) for k, v in mine.items()}
+        if {k: tuple(v.shape) for k, v in policy.items()} != shapes:
+            raise ConfigError(
+                f"{name}: its network is not this run's [agent] network on this run's "
+                f"observation {tuple(self.obs_shape)} and {self.n_actions} actions"
+            )
+        for buffer in ("obs_scale", "obs_offset"):
+            if not torch.equal(policy[buffer], mine[buffer]):
+                raise ConfigError(f"{name}: its {buffer} is not this run's observation's")
+        self.student.load_state_dict(policy)
+        self.start_digest = hashlib.sha256(data).hexdigest()
 
     def _network(self, outputs: int, dueling: bool | None = None) -> QNetwork:
         agent = self.config.dqn_config()
@@ -245,8 +272,11 @@ class _StudentRun:
     def train(self) -> None:
         while self.iteration < self.distill.iterations:
             self._dagger_round()
-        if self.anchor is None:  # the distilled policy, which fine-tuning stays near
+        if self.anchor is None:  # the distilled (or given) policy, which fine-tuning stays near
             self.anchor = _frozen_copy(self.student, self._network(self.n_actions))
+        if self.tune.start_from and not self.evaluations:  # the given policy may stay the best
+            self._evaluate(FINETUNE, 0)
+            self._advance()
         while self.update < self.tune.updates:
             self._ppo_round()
 
@@ -376,6 +406,7 @@ class _StudentRun:
             "anchor": None if self.anchor is None else self.anchor.state_dict(),
             "best": self.best,
             "data": self.data_files,
+            "start_from_sha256": self.start_digest,
         }
         buffer = io.BytesIO()
         torch.save(state, buffer)
@@ -397,6 +428,7 @@ class _StudentRun:
                 self.anchor.load_state_dict(state["anchor"])
                 self.anchor.requires_grad_(False)
             self.best = state["best"]
+            self.start_digest = state.get("start_from_sha256", "")
             files = [tuple(f) for f in state["data"]]
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise RunDirectoryError(f"{path}: a damaged checkpoint ({exc})") from None
@@ -428,6 +460,11 @@ class _StudentRun:
             "dagger_iterations": self.iteration,
             "ppo_updates": self.update,
             "labelled_states": int(sum(len(d) for d in self.data)),
+            **(
+                {"start_from": self.tune.start_from, "start_from_sha256": self.start_digest}
+                if self.tune.start_from
+                else {}
+            ),
             "selected_evaluation": {k: kept[k] for k in ("episode", "stage", "round")},
             "selected_success_rate": kept["success_rate"],
             "selected_collided_rate": kept["collided_rate"],

@@ -37,7 +37,9 @@ class DistillSettings:
     teacher_settings: dict[str, Any] = field(default_factory=dict)  # PrivilegedMPC keywords
 
     def __post_init__(self) -> None:
-        for name in ("iterations", "first_episodes", "episodes", "epochs", "batch_size", "lanes"):
+        # 0 iterations: no DAgger stage, for fine-tuning a given policy ([finetune].start_from)
+        _set(self, "iterations", checks.integer("distill.iterations", self.iterations, minimum=0))
+        for name in ("first_episodes", "episodes", "epochs", "batch_size", "lanes"):
             _set(self, name, checks.count(f"distill.{name}", getattr(self, name)))
         shares = self.teacher_share
         if isinstance(shares, str) or not isinstance(shares, list | tuple) or not shares:
@@ -70,7 +72,11 @@ class FinetuneSettings:
     passes of clipped (``clip``) policy-gradient steps in minibatches of ``minibatch``, plus
     ``kl_weight`` times the KL divergence from the distilled policy (so the policy improves on
     it without forgetting it). The first ``value_warmup`` updates fit the value network alone.
-    Every ``eval_every`` updates the greedy policy is evaluated and the best one kept."""
+    Every ``eval_every`` updates the greedy policy is evaluated and the best one kept.
+
+    ``start_from`` (a policy file, e.g. a run's ``policy.pt``, with the run's network and
+    observation) fine-tunes that policy instead of a distilled one, and anchors the KL term to
+    it; the DAgger stage is then skipped (``[distill].iterations = 0``)."""
 
     updates: int = 1000
     lanes: int = 64
@@ -86,8 +92,11 @@ class FinetuneSettings:
     value_warmup: int = 20
     max_grad_norm: float = 1.0
     eval_every: int = 25
+    start_from: str = ""  # a policy file to fine-tune, relative to where training runs
 
     def __post_init__(self) -> None:
+        if not isinstance(self.start_from, str):
+            raise ValueError(f"finetune.start_from = {self.start_from!r} must be a file path")
         for name in ("lanes", "epochs", "minibatch", "eval_every"):
             _set(self, name, checks.count(f"finetune.{name}", getattr(self, name)))
         for name in ("updates", "value_warmup"):
@@ -115,9 +124,12 @@ def settings_from(cls, table: dict[str, Any], name: str):
 
 
 def as_table(settings) -> dict[str, Any]:
-    """The settings as their TOML table (tuples as lists), every default written out."""
+    """The settings as their TOML table (tuples as lists), every default written out but an
+    unset ``start_from`` (so run folders written before it existed still resume)."""
     return {
-        k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(settings).items()
+        k: list(v) if isinstance(v, tuple) else v
+        for k, v in dataclasses.asdict(settings).items()
+        if not (k == "start_from" and not v)
     }
 
 
