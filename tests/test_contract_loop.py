@@ -327,20 +327,24 @@ def test_the_spec_loop_flies_the_episodes_of_cdrloa_validate(
     (result,) = outcome.results
     loop = SpecLoop(policy, vessel_fmu)
     try:
-        for scenario, trace, metrics in zip(
-            result.scenarios, result.traces, result.episodes, strict=True
-        ):
-            episode = loop.run(_layout(scenario), gain)
-            assert episode.actions == trace.actions.tolist(), scenario.name
-            assert (episode.success, episode.collision, episode.timeout) == (
-                metrics.success,
-                metrics.collision,
-                metrics.timeout,
-            ), scenario.name
-            np.testing.assert_array_equal(episode.states, trace.states, err_msg=scenario.name)
+        for episode, trace in _same_episodes(loop, result, gain):
+            np.testing.assert_array_equal(episode.states, trace.states)
     finally:
         loop.close()
     assert len(result.episodes) == 30
+
+
+def _same_episodes(loop: SpecLoop, result, gain: float, delay: float = 0.0, latency: float = 0.0):
+    """Flies each of the validation's scenarios in the spec loop, asserts the same actions and
+    outcome, and yields (spec episode, validate's trace) for the states to be compared."""
+    for scenario, trace, metrics in zip(
+        result.scenarios, result.traces, result.episodes, strict=True
+    ):
+        episode = loop.run(_layout(scenario), gain, delay, latency)
+        assert episode.actions == trace.actions.tolist(), scenario.name
+        outcome = (metrics.success, metrics.collision, metrics.timeout)
+        assert (episode.success, episode.collision, episode.timeout) == outcome, scenario.name
+        yield episode, trace
 
 
 def _layout(scenario) -> Layout:
@@ -382,16 +386,7 @@ def test_the_spec_loop_flies_delayed_episodes_as_cdrloa_validate(
     (result,) = outcome.results
     loop = SpecLoop(avoid_onnx, vessel_fmu)
     try:
-        for scenario, trace, metrics in zip(
-            result.scenarios, result.traces, result.episodes, strict=True
-        ):
-            episode = loop.run(_layout(scenario), 1.0, delay, latency)
-            assert episode.actions == trace.actions.tolist(), scenario.name
-            assert (episode.success, episode.collision, episode.timeout) == (
-                metrics.success,
-                metrics.collision,
-                metrics.timeout,
-            ), scenario.name
+        for episode, trace in _same_episodes(loop, result, 1.0, delay, latency):
             np.testing.assert_allclose(episode.states, trace.states, rtol=0, atol=1e-9)
         undelayed = loop.run(_layout(result.scenarios[0]), 1.0)
         assert undelayed.states.shape != trace.states.shape or not np.allclose(
