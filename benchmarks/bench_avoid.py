@@ -8,9 +8,10 @@ Every row flies the same scenarios:
   under the environment's Gauss–Seidel semantics, with a nominal actuation delay where the set
   says so, or Controller.fmu + Sensors.fmu + Vessel.fmu under Jacobi coupling at a
   communication step H, and the same SSP system in libcosim on the first episodes;
-- the model-predictive controller (the policy's sensors and actions), the rule-based
-  controller and the privileged planner + tracker (true map and pose: the ceiling), in the
-  environment with the same episode rules, the same delay and disturbance.
+- the model-predictive controller (the policy's sensors and actions; under a delay also told
+  the delay), the rule-based controller and the privileged planner + tracker (true map and
+  pose: the ceiling), in the environment with the same episode rules, the same delay and
+  disturbance.
 
 Then the footprint of the export's C in the embedded kit (flash, worst stack), and the share
 of layouts with overlapping discs and with the straight start→goal line blocked per set.
@@ -128,27 +129,43 @@ BASELINES = (
     ("rule-based (sonar)", "cdrloa.control.rule_based", "RuleBasedController"),
     ("planner + tracker (privileged ceiling)", "cdrloa.control.tracker", "PathTrackerController"),
 )
+DELAY_AWARE = "model-predictive, delay-aware (sonar + model + the delay)"
+
+
+def baselines(case: Case) -> list[tuple[str, str, str, dict]]:
+    """(name, module, class, keywords) of the classical controllers a case flies: under a
+    delay, the model-predictive controller also as told the delay."""
+    rows = [(name, module, cls, {}) for name, module, cls in BASELINES]
+    if case.delay:
+        mpc = BASELINES[0]
+        rows.insert(1, (DELAY_AWARE, mpc[1], mpc[2], {"actuation_delay": case.delay}))
+    return rows
 
 
 def baseline_rows(case: Case, gain: float, env: dict, episodes: int, cache: Path):
     """(name, n, success, collision) of each classical controller on the case's first
     ``episodes`` scenarios, in the env with the case's delay and disturbance; kept in
-    ``cache`` (they do not depend on the policy, so a rerun for another policy reuses them)."""
+    ``cache`` (they do not depend on the policy, so a rerun for another policy reuses them;
+    a controller added since is flown and added)."""
+    import functools
     import importlib
 
     key = json.dumps([case.spec, gain, case.delay, episodes, env], sort_keys=True, default=str)
     known = json.loads(cache.read_text()) if cache.is_file() else {}
-    if key not in known:
+    done = {row[0]: row for row in known.get(key, [])}
+    wanted = baselines(case)
+    if any(name not in done for name, *_ in wanted):
         scenarios = parse_scenarios(case.spec)[:episodes]
         kwargs = {**env, "disturbance": gain, "actuation_delay": case.delay, "sensor_latency": 0.0}
-        rows = []
-        for name, module, cls in BASELINES:
-            make = getattr(importlib.import_module(module), cls).from_env
-            rows.append([name, *controller_counts(make, scenarios, kwargs)])
-        known[key] = rows
+        for name, module, cls, keywords in wanted:
+            if name not in done:
+                factory = getattr(importlib.import_module(module), cls).from_env
+                make = functools.partial(factory, **keywords)
+                done[name] = [name, *controller_counts(make, scenarios, kwargs)]
+        known[key] = [done[name] for name, *_ in wanted]
         cache.parent.mkdir(parents=True, exist_ok=True)
         cache.write_text(json.dumps(known, indent=1))
-    return [tuple(row) for row in known[key]]
+    return [tuple(done[name]) for name, *_ in wanted]
 
 
 def verdict(n: int, success: int, collision: int, target) -> str:

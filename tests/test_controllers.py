@@ -12,8 +12,9 @@ import pytest
 import cdrloa
 from cdrloa.control.mpc import ModelPredictiveController
 from cdrloa.control.rule_based import RuleBasedController
-from cdrloa.training.evaluation import evaluate, success_rate
+from cdrloa.training.evaluation import evaluate, run_episode, success_rate
 from cdrloa.world.scenario import Scenario, paper_scenario
+from cdrloa.world.sets import parse_scenarios
 
 # the environments here run on the session's FMU, not build/Vessel.fmu in the checkout
 pytestmark = pytest.mark.usefixtures("library_fmu")
@@ -249,6 +250,34 @@ def test_model_predictive_controller_flies_each_episode_like_a_fresh_one():
     for action in fresh["actions"][:20]:
         assert controller.predict(obs) == controller.predict(obs) == action
         obs = env.step(action)[0]
+    env.close()
+
+
+def test_model_predictive_controller_refuses_a_delay_longer_than_an_interval():
+    env = relative_env()
+    with pytest.raises(ValueError, match=r"^actuation_delay = 0.75 s: .* up to one control"):
+        ModelPredictiveController.from_env(env, actuation_delay=0.75)
+    env.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("delay", [0.25, 0.5])
+def test_a_delay_aware_model_predictive_controller_holds_where_the_plain_one_collides(delay):
+    """Certified layouts under an actuation delay, with the shipped policy's sonar (32 beams to
+    5 m) and thrust range: measured on certified:60:424242, 0.98 (0.25 s) and 0.97 (0.5 s)
+    success for the delay-aware controller, no collisions, against 0.50 and 0.23 for the one
+    planning as if commands acted at once."""
+    env = relative_env(
+        actuation_delay=delay, sonar_range=5.0, n_beams=32, thrust_range=(-10.0, 15.0)
+    )
+    scenarios = parse_scenarios("certified:20:424242")
+    rates = {}
+    for known in (0.0, delay):
+        controller = ModelPredictiveController.from_env(env, actuation_delay=known)
+        runs = [run_episode(env, controller.predict, 0, scenario=s) for s in scenarios]
+        rates[known] = (np.mean([r.success for r in runs]), np.mean([r.collided for r in runs]))
+    assert rates[delay][0] >= 0.9 and rates[delay][1] <= 0.05, rates
+    assert rates[delay][0] >= rates[0.0][0] + 0.3, rates
     env.close()
 
 

@@ -63,6 +63,12 @@ class ModelPredictiveController:
        and the route's first leg; entering the goal disc earns ``REACH_BONUS``. The first
        action of the best sequence is applied.
 
+    ``actuation_delay`` (a design constant, like the model; at most one control interval): the
+    commands act that long after they are issued. The controller then predicts each interval
+    with the command issued an instant earlier for its first ``actuation_delay`` seconds, and
+    plans from where the vessel will be when the command it issues now acts. Left at 0 under a
+    delay, it plans as if every command acted at once.
+
     ``max_speed`` is the main trade-off: the sonar sees 3 m, an obstacle between two beams may
     show only ~2 m off, and a vessel much above ~1.2 m/s can no longer turn clear of it, while
     a slower one runs out of the 50 steps.
@@ -101,6 +107,7 @@ class ModelPredictiveController:
         w_heading: float = 0.5,
         route_inflate: float = 0.15,
         estimate_disturbance: bool = True,
+        actuation_delay: float = 0.0,
     ):
         observation = observation_config(observation, "ModelPredictiveController")
         if observation.obs_mode != "relative":
@@ -121,6 +128,12 @@ class ModelPredictiveController:
         self._beams = np.array([i for i, n in enumerate(features) if n.startswith("sonar_")])
         self.sonar_range = observation.sonar_range
         self.dt = checks.positive("control_interval", control_interval)
+        self.actuation_delay = checks.non_negative("actuation_delay", actuation_delay)
+        if self.actuation_delay > self.dt:
+            raise ValueError(
+                f"actuation_delay = {actuation_delay!r} s: the controller models delays up to "
+                f"one control interval ({self.dt:g} s)"
+            )
         self.thrust_range = observation.thrust_range
         self._beam = ActionSearch.for_observation(model, self.search, self.dt, observation)
         self.echoes = EchoMap(np.asarray(observation.beam_angles), observation.sonar_range)
@@ -176,7 +189,11 @@ class ModelPredictiveController:
         zero = np.zeros(valid)
         state = (zero, zero, zero, before[:, f["u"]], before[:, f["v"]], before[:, f["r"]])
         thrusts = (after[:, f["tau_u_prev"]], after[:, f["tau_r_prev"]])
-        predicted = self.model.step(state, *thrusts, self.dt)
+        d = self.actuation_delay
+        if d:  # the command issued an instant earlier acts for the interval's first d seconds
+            earlier = (before[:, f["tau_u_prev"]], before[:, f["tau_r_prev"]])
+            state = self.model.step(state, *earlier, d)
+        predicted = self.model.step(state, *thrusts, self.dt - d) if d < self.dt else state
         observed = (after[:, f["u"]], after[:, f["v"]], after[:, f["r"]])
         return predicted, observed
 
@@ -223,9 +240,12 @@ class ModelPredictiveController:
     def _search(self, frame, goal, centres, route, disturbance) -> int:
         f = self._index
         state = one_state(0.0, 0.0, 0.0, frame[f["u"]], frame[f["v"]], frame[f["r"]])
+        previous = (frame[f["tau_u_prev"]], frame[f["tau_r_prev"]])
+        if self.actuation_delay:  # plan from where the vessel is when this command acts
+            state = self.model.step(state, *previous, self.actuation_delay, disturbance)
         first, score = self._beam.run(
             state,
-            frame[f["tau_u_prev"]],
+            previous[0],
             centres,
             2 * OBSTACLE_RADIUS,
             goal,
