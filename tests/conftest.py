@@ -1,4 +1,5 @@
-"""Shared fixtures: the vessel FMUs, built once per test session from this checkout.
+"""Shared fixtures: the vessel FMUs, built once per test session from this checkout, and the
+fixture runs exported to ONNX once.
 
 CDRLOA_TEST_FMU2 / CDRLOA_TEST_FMU3 point the suite at prebuilt FMUs instead (the sanitizer
 test uses this to rerun the error-contract tests against an ASan/UBSan build).
@@ -19,6 +20,7 @@ from pathlib import Path
 
 import pytest
 
+from cdrloa.export import export
 from cdrloa.fmi.builder import BuildOptions, build_fmu
 
 # Tests over ~4 s (``pytest --durations=30``) in files that do not mark themselves ``slow``:
@@ -122,3 +124,26 @@ def ray_started(request):
     yield ray
     ray.shutdown()
     cloudpickle.unregister_pickle_by_value(request.module)
+
+
+FIXTURE_RUNS = Path(__file__).resolve().parent / "data" / "runs"  # tests/data/make_fixtures.py
+
+
+@pytest.fixture(scope="session")
+def onnx_exports(tmp_path_factory) -> dict:
+    """The two fixture runs (paper and relative observation) exported once, policy.onnx only;
+    tests read them and write their edits elsewhere."""
+    return {
+        mode: export(
+            FIXTURE_RUNS / mode,
+            tmp_path_factory.mktemp(f"onnx-{mode}"),
+            c_code=False,
+            fmu_versions=(),
+        )
+        for mode in ("paper", "relative")
+    }
+
+
+@pytest.fixture(scope="session")
+def onnx_files(onnx_exports) -> dict[str, Path]:
+    return {mode: result.onnx_path for mode, result in onnx_exports.items()}

@@ -30,16 +30,6 @@ RUNS = {"paper": RUNS_DIR / "paper", "relative": RUNS_DIR / "relative"}
 SCHEMA = REPO / "cdrloa" / "policy" / "schema" / "policy-metadata.schema.json"
 
 
-@pytest.fixture(scope="module")
-def exports(tmp_path_factory) -> dict:
-    return {
-        mode: export(
-            run, tmp_path_factory.mktemp(f"contract-{mode}"), c_code=False, fmu_versions=()
-        )
-        for mode, run in RUNS.items()
-    }
-
-
 def _document(onnx_path: Path) -> dict:
     """The metadata as the schema sees it, decoded with the standard json module alone."""
     props = {p.key: p.value for p in onnx.load(onnx_path).metadata_props}
@@ -64,8 +54,8 @@ def test_the_schema_is_versioned_and_ships_as_package_data():
 
 
 @pytest.mark.parametrize("mode", ["paper", "relative"])
-def test_exported_metadata_keeps_the_schema_and_states_everything(exports, mode):
-    document = _document(exports[mode].onnx_path)
+def test_exported_metadata_keeps_the_schema_and_states_everything(onnx_exports, mode):
+    document = _document(onnx_exports[mode].onnx_path)
     jsonschema.validate(document, json.loads(SCHEMA.read_text()))
     assert document["cdrloa.format"] == "cdrloa.policy/2"
     assert document["cdrloa.obs_mode"] == mode
@@ -81,13 +71,13 @@ def test_exported_metadata_keeps_the_schema_and_states_everything(exports, mode)
     assert features == document["cdrloa.features"]
     assert all(d["formula"] for d in document["cdrloa.feature_definitions"])
     # the network's own record of what it was trained with, in the graph
-    graph = {p.key: p.value for p in onnx.load(exports[mode].onnx_path).graph.metadata_props}
+    graph = {p.key: p.value for p in onnx.load(onnx_exports[mode].onnx_path).graph.metadata_props}
     record = json.loads(graph[contract.TRAINED_KEY])
     assert record == {k: document[f"cdrloa.{k}"] for k in contract.TRAINED_FIELDS}
 
 
-def test_export_checks_its_own_metadata(exports):
-    metadata = exports["paper"].metadata
+def test_export_checks_its_own_metadata(onnx_exports):
+    metadata = onnx_exports["paper"].metadata
     assert check_metadata(metadata) is metadata
     for change, field in (
         ({"episode_steps": 0}, "cdrloa.episode_steps"),
@@ -152,21 +142,25 @@ EDITS = {  # (mode, metadata key -> edited JSON text, the field the refusal name
 
 @pytest.mark.parametrize("case", EDITS, ids=list(EDITS))
 def test_validate_refuses_edited_metadata_naming_the_field(
-    exports, vessel_fmu, tmp_path, capsys, case
+    onnx_exports, vessel_fmu, tmp_path, capsys, case
 ):
     mode, values, field = EDITS[case]
-    policy = _edited(exports[mode].onnx_path, tmp_path / "edited.onnx", **values)
+    policy = _edited(onnx_exports[mode].onnx_path, tmp_path / "edited.onnx", **values)
     code, err = _validate(policy, vessel_fmu, capsys)
     assert code == 2, err
     assert err.count("\n") == 1 and err.startswith("cdrloa validate: error: "), err
     assert field in err, err
 
 
-def test_the_obs_mode_edited_with_every_field_consistent_is_refused(exports, vessel_fmu, tmp_path):
+def test_the_obs_mode_edited_with_every_field_consistent_is_refused(
+    onnx_exports, vessel_fmu, tmp_path
+):
     """A relative-mode document complete and consistent (it passes the schema) on a paper-mode
     network: the network's own record names the field."""
-    relative = {p.key: p.value for p in onnx.load(exports["relative"].onnx_path).metadata_props}
-    model = onnx.load(exports["paper"].onnx_path)
+    relative = {
+        p.key: p.value for p in onnx.load(onnx_exports["relative"].onnx_path).metadata_props
+    }
+    model = onnx.load(onnx_exports["paper"].onnx_path)
     for prop in model.metadata_props:
         prop.value = relative.get(prop.key, prop.value)
     onnx.save(model, tmp_path / "swapped.onnx")
@@ -174,16 +168,16 @@ def test_the_obs_mode_edited_with_every_field_consistent_is_refused(exports, ves
         OnnxPolicy(tmp_path / "swapped.onnx")
 
 
-def test_a_network_without_its_record_is_refused(exports, tmp_path):
-    model = onnx.load(exports["paper"].onnx_path)
+def test_a_network_without_its_record_is_refused(onnx_exports, tmp_path):
+    model = onnx.load(onnx_exports["paper"].onnx_path)
     del model.graph.metadata_props[:]
     onnx.save(model, tmp_path / "bare-graph.onnx")
     with pytest.raises(PolicyFileError, match=f"no {contract.TRAINED_KEY} record"):
         OnnxPolicy(tmp_path / "bare-graph.onnx")
 
 
-def test_validate_refuses_a_network_with_nan_q_values(exports, vessel_fmu, tmp_path, capsys):
-    model = onnx.load(exports["paper"].onnx_path)
+def test_validate_refuses_a_network_with_nan_q_values(onnx_exports, vessel_fmu, tmp_path, capsys):
+    model = onnx.load(onnx_exports["paper"].onnx_path)
     for init in model.graph.initializer:
         if init.name == "obs_scale":  # every Q-value NaN, whatever the observation
             nan = np.full_like(numpy_helper.to_array(init), np.nan)
@@ -194,9 +188,9 @@ def test_validate_refuses_a_network_with_nan_q_values(exports, vessel_fmu, tmp_p
     assert err.count("\n") == 1 and "Q-values are not finite (NaN)" in err, err
 
 
-def test_validate_accepts_the_unedited_policies(exports, vessel_fmu, capsys):
+def test_validate_accepts_the_unedited_policies(onnx_exports, vessel_fmu, capsys):
     for mode in RUNS:
-        code, err = _validate(exports[mode].onnx_path, vessel_fmu, capsys)
+        code, err = _validate(onnx_exports[mode].onnx_path, vessel_fmu, capsys)
         assert code == 0, err
 
 

@@ -287,16 +287,6 @@ RUNS = {"paper": RUNS_DIR / "paper", "relative": RUNS_DIR / "relative"}
 SETS = ("random:30:11", "certified:30:5")
 
 
-@pytest.fixture(scope="module")
-def onnx_files(tmp_path_factory) -> dict[str, Path]:
-    return {
-        mode: export(
-            run, tmp_path_factory.mktemp(f"spec-{mode}"), c_code=False, fmu_versions=()
-        ).onnx_path
-        for mode, run in RUNS.items()
-    }
-
-
 def test_the_spec_loop_imports_nothing_from_cdrloa():
     source = Path(__file__).read_text()
     loop = source.split("# ================================ the harness")[0]

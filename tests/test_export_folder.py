@@ -11,13 +11,13 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
 import zipfile
 from pathlib import Path
 
 import pytest
 import torch
+from cli_process import cli
 
 from cdrloa.cli import main
 from cdrloa.export import ExportError, export
@@ -56,16 +56,6 @@ def assert_one_policy(folder: Path) -> dict:
         assert networks == [f"{manifest['c']['network_symbol']}.c"]
     assert set(manifest["fmus"].values()) <= {p.name for p in folder.glob("*.fmu")}
     return manifest
-
-
-def cli(*args: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "cdrloa.cli", *args],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
 
 
 def wait_for_lock(folder: Path, proc: subprocess.Popen, what: str = "export") -> None:

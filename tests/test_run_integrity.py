@@ -22,6 +22,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from cli_process import cli
 
 from cdrloa.agent.dqn import DQN, CheckpointError
 from cdrloa.cli import main
@@ -54,18 +55,6 @@ def dead_pid() -> int:
     child = subprocess.Popen([sys.executable, "-c", "pass"])
     child.wait()
     return child.pid
-
-
-def cli(*args: str, env: dict | None = None, **kwargs) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "cdrloa.cli", *args],
-        cwd=REPO,
-        env={**os.environ, **(env or {})},
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        **kwargs,
-    )
 
 
 def config_file(tmp_path: Path, episodes: int, checkpoint_every: int = 1) -> Path:

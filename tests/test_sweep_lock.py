@@ -5,16 +5,13 @@ finished. Real processes."""
 from __future__ import annotations
 
 import csv
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
+from cli_process import cli
 
 pytestmark = pytest.mark.slow
 
-REPO = Path(__file__).resolve().parent.parent
 
 SWEEP = """
 name = "lock"
@@ -23,16 +20,6 @@ seeds = 2
 episodes = 12
 agent.lr = [1e-3]
 """
-
-
-def cli(*args: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "cdrloa.cli", *args],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
 
 
 def test_a_second_sweep_on_one_out_is_refused_naming_the_first(tmp_path):

@@ -37,16 +37,6 @@ RUNS_DIR = Path(__file__).resolve().parent / "data" / "runs"  # tests/data/make_
 RUNS = {"paper": RUNS_DIR / "paper", "relative": RUNS_DIR / "relative"}
 
 
-@pytest.fixture(scope="module")
-def onnx_files(tmp_path_factory) -> dict[str, Path]:
-    return {
-        mode: export(
-            run, tmp_path_factory.mktemp(f"val-{mode}"), c_code=False, fmu_versions=()
-        ).onnx_path
-        for mode, run in RUNS.items()
-    }
-
-
 def _env_episode(mode, vessel_fmu, policy, scenario, gain):
     env = gym.make(
         "cdrloa/VesselAvoid-v0",

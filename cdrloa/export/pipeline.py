@@ -38,7 +38,7 @@ import numpy as np
 
 from ..policy.metadata import PolicyMetadata
 from ..policy.onnx_policy import OnnxPolicy
-from ..training.rundir import LOCK_FILE, lock_run_dir
+from ..training.rundir import LOCK_FILE, lock_run_dir, remove_if_only_lock
 from ..util import checks
 from ..util.atomic import fsync_directory, write_text_atomic
 from .c_code import CONFIG_HEADER, GeneratedC, generate_c
@@ -130,7 +130,7 @@ def export(
         except BaseException:
             shutil.rmtree(stage, ignore_errors=True)
             if created:
-                _remove_if_only_lock(out)
+                remove_if_only_lock(out)
             raise
         shutil.rmtree(stage, ignore_errors=True)
     return result
@@ -246,16 +246,6 @@ def _remove_staging(out: Path) -> None:
     for entry in out.iterdir():
         if entry.name.startswith(STAGING_PREFIX) and entry.is_dir() and not entry.is_symlink():
             shutil.rmtree(entry, ignore_errors=True)
-
-
-def _remove_if_only_lock(out: Path) -> None:
-    """A failed export into a folder it created leaves no folder behind."""
-    try:
-        if [p.name for p in out.iterdir()] == [LOCK_FILE]:
-            (out / LOCK_FILE).unlink()
-            out.rmdir()
-    except OSError:
-        pass
 
 
 def _load_runs(run_dir: str | Path | Sequence[str | Path]) -> list[TrainedRun]:

@@ -237,6 +237,17 @@ def lock_run_dir(
         os.close(fd)
 
 
+def remove_if_only_lock(folder: Path) -> None:
+    """A command refused in a folder it created leaves no folder behind: ``folder`` goes if
+    all it holds is the lock file (left by ``lock_run_dir``)."""
+    try:
+        if [p.name for p in folder.iterdir()] == [LOCK_FILE]:
+            (folder / LOCK_FILE).unlink()
+            folder.rmdir()
+    except OSError:
+        pass
+
+
 def _open_lock_file(path: Path) -> int:
     """The lock file, opened read-write (created if missing): never through a symbolic link,
     and only a regular file that has no other name (a hard link to another file would be

@@ -47,7 +47,6 @@ from .rundir import (
     CONFIG,
     EVALUATIONS,
     LAST_POLICY,
-    LOCK_FILE,
     METRICS,
     POLICY,
     SUMMARY,
@@ -62,6 +61,7 @@ from .rundir import (
     read_history,
     read_summary,
     reliable_episode,
+    remove_if_only_lock,
 )
 from .selection import PolicySelector
 from .wrappers import Curriculum, EpisodeRecorder, StartNoise, fixed_scenario
@@ -114,17 +114,8 @@ def train(
         return _train(config, run_dir, resume, progress)
     except BaseException:
         if created:  # a run refused before it wrote anything leaves no folder behind
-            _remove_if_only_lock(run_dir)
+            remove_if_only_lock(run_dir)
         raise
-
-
-def _remove_if_only_lock(run_dir: Path) -> None:
-    try:
-        if [p.name for p in run_dir.iterdir()] == [LOCK_FILE]:
-            (run_dir / LOCK_FILE).unlink()
-            run_dir.rmdir()
-    except OSError:
-        pass
 
 
 def _train(config: TrainConfig, run_dir: Path, resume: bool, progress: bool) -> TrainResult:
