@@ -179,6 +179,22 @@ def test_a_start_policy_that_does_not_fit_the_run_is_refused_in_one_line(smoke_r
 
 
 @pytest.mark.parametrize(
+    "settings, message",
+    [
+        ({"assume_delay": 0.2}, "unexpected keyword argument 'assume_delay'"),
+        ({"assume_delays": [0.0, 0.9]}, r"must lie within one control interval \(0.5 s\)"),
+    ],
+)
+def test_teacher_settings_it_does_not_take_are_refused_before_the_run_starts(
+    settings, message, tmp_path
+):
+    config = _smoke(distill={"iterations": 1, "lanes": 2, "teacher_settings": settings})
+    with pytest.raises(ConfigError, match="distill.teacher_settings: .*" + message):
+        train(config, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize(
     "changes, message",
     [
         (dict(episodes=50), "episodes = 50 is a setting of method = 'dqn'"),

@@ -132,6 +132,9 @@ def test_pending_and_in_force_describe_the_delay_line(vessel_fmu):
         timing.step(plant, 10.0, -5.0)  # issued at 0.5, acts at 1.3
         assert timing.in_force == (5.0, 5.0)
         assert timing.pending() == [(pytest.approx(0.3), 10.0, -5.0)]
+        assert timing.last_issued == (10.0, -5.0)  # issued, not acting yet
+        timing.reset(plant.reset())
+        assert timing.last_issued == (0.0, 0.0)
 
 
 @pytest.mark.parametrize(

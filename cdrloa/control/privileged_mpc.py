@@ -18,12 +18,19 @@ reads only the previous thrust, the one its action changes. Each decision:
    of each first action so that every action keeps a score: ``scores(obs)`` returns them (lower
    is better), which a student can learn as soft targets.
 
+``assume_delays`` (each up to one control interval) makes it a teacher that is not told the
+delay, like a student without the delay among its inputs: for each assumed delay d it searches
+from where the vessel will be once the command issued last has held for d s, and scores an
+action by the mean over the delays.
+
 Sensor latency does not reach it: it reads the true state, not the sensors. Settings were chosen
 on the tuning stream (certified and cluttered layouts, delays up to 0.6 s, disturbance gains up
 to 1.5): 100 % of the episodes there, against 47 % for the planner + tracker at a 0.5 s delay.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -52,6 +59,7 @@ class PrivilegedMPC:
         w_clear: float = 10.0,
         w_heading: float = 0.5,
         route_inflate: float = 0.3,
+        assume_delays: Sequence[float] | None = None,
     ):
         observation = observation_config(observation, "PrivilegedMPC")
         if not isinstance(model, VesselModel):
@@ -61,6 +69,7 @@ class PrivilegedMPC:
         self.search = SearchSettings(horizon, width, max_speed, margin, w_clear, w_heading)
         self.route_inflate = checks.non_negative("route_inflate", route_inflate)
         self.dt = checks.positive("control_interval", control_interval)
+        self.assume_delays = check_assumed_delays(assume_delays, self.dt)
         self.model, self.truth = model, truth
         self._tau_u = observation.features.index("tau_u_prev")
         self._beam = ActionSearch.for_observation(
@@ -91,20 +100,32 @@ class PrivilegedMPC:
         disturbance = _scaled_eq11(gain)
         timing = self.truth.timing()
         now = float(self.truth.time())
-        delay = timing.actuation_delay if timing is not None else 0.0
-        start = self._ahead(self.truth.state(), now, timing, disturbance)
-        first, score = self._beam.run(
-            start,
-            float(np.asarray(obs)[0][self._tau_u]),
-            obstacles[:, :2].T,
-            2.0 * obstacles[:, 2],
-            scenario.goal,
-            scenario.goal_tolerance - GOAL_MARGIN,
-            self._route_map(scenario, obstacles),
-            disturbance,
-            now + delay,
-        )
-        return action_scores(first, score)
+        state = self.truth.state()
+
+        def search(start: tuple, acts_at: float) -> np.ndarray:
+            first, score = self._beam.run(
+                start,
+                float(np.asarray(obs)[0][self._tau_u]),
+                obstacles[:, :2].T,
+                2.0 * obstacles[:, 2],
+                scenario.goal,
+                scenario.goal_tolerance - GOAL_MARGIN,
+                self._route_map(scenario, obstacles),
+                disturbance,
+                acts_at,
+            )
+            return action_scores(first, score)
+
+        if self.assume_delays is None:
+            delay = timing.actuation_delay if timing is not None else 0.0
+            return search(self._ahead(state, now, timing, disturbance), now + delay)
+        last = timing.last_issued if timing is not None else (0.0, 0.0)
+        # a delay d <= one interval: the command issued last acts now and holds for d s
+        rows = [
+            search(self._hold(state, now, last, d, disturbance), now + d)
+            for d in self.assume_delays
+        ]
+        return np.mean(rows, axis=0)  # +inf where an action has no sequence under some delay
 
     def _ahead(self, state, now: float, timing, disturbance) -> tuple:
         """The true state when the next command acts: the model over the issued commands."""
@@ -119,12 +140,33 @@ class PrivilegedMPC:
             command = (tau_u, tau_r)
         return s
 
+    def _hold(self, state, now: float, command, seconds: float, disturbance) -> tuple:
+        """The true state after ``command`` has acted for ``seconds`` from ``now``."""
+        s = one_state(*state)
+        if seconds:
+            s = self.model.step(s, *command, seconds, disturbance, now)
+        return s
+
     def _route_map(self, scenario, obstacles: np.ndarray) -> RouteMap:
         if self._route_for is not scenario:
             radii = 2.0 * obstacles[:, 2] + self.route_inflate
             self._route = RouteMap(scenario.goal, obstacles[:, :2].T, radii)
             self._route_for = scenario
         return self._route
+
+
+def check_assumed_delays(delays, interval: float) -> tuple[float, ...] | None:
+    """``assume_delays`` checked: None, or a non-empty list of delays within one interval."""
+    if delays is None:
+        return None
+    if isinstance(delays, (str, bytes)) or not isinstance(delays, Sequence) or not delays:
+        raise ValueError(f"assume_delays = {delays!r} must be a non-empty list of seconds")
+    out = tuple(checks.non_negative("assume_delays", d) for d in delays)
+    if max(out) > interval:
+        raise ValueError(
+            f"assume_delays = {list(delays)} must lie within one control interval ({interval:g} s)"
+        )
+    return out
 
 
 def _scaled_eq11(gain: float):

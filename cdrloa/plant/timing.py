@@ -77,6 +77,12 @@ class LoopTiming:
         """(tau_u, tau_r) acting on the plant just before this instant."""
         return self._in_force
 
+    @property
+    def last_issued(self) -> tuple[float, float]:
+        """(tau_u, tau_r) of the latest command issued, acting yet or not; before any, the
+        initial command."""
+        return tuple(self._issued[-1][1:]) if self._issued else (0.0, 0.0)
+
     def pending(self) -> list[tuple[float, float, float]]:
         """(seconds from this instant until it acts, tau_u, tau_r) of every issued command that
         has not acted yet, oldest first (0 s: it acts at this very instant)."""

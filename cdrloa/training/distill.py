@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from ..control.privileged_mpc import PrivilegedMPC
+from .config import ConfigError
 from .lanes import EnvLanes, Episode
 from .student_config import DistillSettings
 
@@ -36,7 +37,11 @@ class Labelled:
 
 
 def make_teachers(lanes: EnvLanes, settings: DistillSettings) -> list[PrivilegedMPC]:
-    return [PrivilegedMPC.from_env(env, **settings.teacher_settings) for env in lanes.envs]
+    """One teacher per lane; settings it does not take are the run config's fault."""
+    try:
+        return [PrivilegedMPC.from_env(env, **settings.teacher_settings) for env in lanes.envs]
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"distill.teacher_settings: {exc}") from None
 
 
 def rollouts(

@@ -1,0 +1,97 @@
+"""The privileged teacher told the actuation delay against the delay-agnostic one
+(``PrivilegedMPC(assume_delays=...)``: it plans under each assumed delay and scores each action
+by its mean), flown on validation layouts (seeds >= 10**9, never a held-out set) under delays
+it is told nothing about. A student without the delay among its inputs can only learn what
+the second one does.
+
+    python research/delay_agnostic_teacher.py --layouts 200 --assume 0,0.25,0.5
+
+Prints success and collisions with Wilson 95 % intervals per (scenario, delay, disturbance)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from cdrloa.control.privileged_mpc import PrivilegedMPC, check_assumed_delays
+from cdrloa.training.lanes import EnvLanes
+from cdrloa.training.presets import preset
+from cdrloa.util.stats import wilson_interval
+
+CONDITIONS = (  # (scenario, actuation delay s, disturbance gain)
+    ("certified", 0.0, 0.0),
+    ("certified", 0.25, 0.0),
+    ("certified", 0.5, 0.0),
+    ("certified", 0.6, 0.0),
+    ("certified", 0.5, 1.0),
+    ("cluttered", 0.0, 0.0),
+    ("cluttered", 0.5, 0.0),
+)
+
+
+def rate(hits: int, n: int) -> str:
+    lo, hi = wilson_interval(hits, n)
+    return f"{100 * hits / n:5.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def fly(env: dict, seeds: list[int], lanes: int, teacher_settings: dict) -> list[str]:
+    """The outcomes of the teacher acting alone on ``seeds``."""
+    pool = EnvLanes(env, lanes)
+    teachers = [PrivilegedMPC.from_env(e, **teacher_settings) for e in pool.envs]
+    try:
+        outcomes = []
+        for start in range(0, len(seeds), len(pool)):
+            episodes = pool.run(
+                seeds[start : start + len(pool)],
+                lambda obs, index: np.array(
+                    [teachers[i].predict(o) for o, i in zip(obs, index, strict=True)]
+                ),
+            )
+            outcomes += [e.outcome for e in episodes]
+        return outcomes
+    finally:
+        pool.close()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--layouts", type=int, default=200)
+    parser.add_argument("--first-seed", type=int, default=1_000_003_000)
+    parser.add_argument("--assume", default="0,0.25,0.5", help="assumed delays, s")
+    parser.add_argument("--lanes", type=int, default=10)
+    args = parser.parse_args()
+    try:
+        assumed = [float(d) for d in args.assume.split(",")]
+        check_assumed_delays(assumed, 0.5)
+    except ValueError as exc:
+        print(f"delay_agnostic_teacher: --assume: {exc}", file=sys.stderr)
+        return 2
+    if args.first_seed < 10**9 or args.layouts < 1 or args.lanes < 1:
+        print(
+            "delay_agnostic_teacher: --first-seed must be >= 10**9 and --layouts, --lanes >= 1",
+            file=sys.stderr,
+        )
+        return 2
+    seeds = list(range(args.first_seed, args.first_seed + args.layouts))
+    base = preset("avoid").env
+    for scenario, delay, gain in CONDITIONS:
+        env = {**base, "scenario": scenario, "sensor_latency": 0.0}
+        env.update(actuation_delay=delay, disturbance=gain)
+        for name, settings in (
+            ("told the delay", {}),
+            (f"assumes {assumed}", {"assume_delays": assumed}),
+        ):
+            out = fly(env, seeds, args.lanes, settings)
+            n = len(out)
+            print(
+                f"{scenario:9} delay {delay:4g} s gain {gain:g}  {name:26} success "
+                f"{rate(out.count('success'), n)}, collision {rate(out.count('collision'), n)}",
+                flush=True,
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
