@@ -14,11 +14,11 @@ import argparse
 import sys
 
 import numpy as np
+from compare_policies import rate  # research/, beside this script
 
 from cdrloa.control.privileged_mpc import PrivilegedMPC, check_assumed_delays
 from cdrloa.training.lanes import EnvLanes
 from cdrloa.training.presets import preset
-from cdrloa.util.stats import wilson_interval
 
 CONDITIONS = (  # (scenario, actuation delay s, disturbance gain)
     ("certified", 0.0, 0.0),
@@ -29,11 +29,6 @@ CONDITIONS = (  # (scenario, actuation delay s, disturbance gain)
     ("cluttered", 0.0, 0.0),
     ("cluttered", 0.5, 0.0),
 )
-
-
-def rate(hits: int, n: int) -> str:
-    lo, hi = wilson_interval(hits, n)
-    return f"{100 * hits / n:5.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
 
 
 def fly(env: dict, seeds: list[int], lanes: int, teacher_settings: dict) -> list[str]:
