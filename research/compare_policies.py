@@ -32,6 +32,21 @@ def rate(hits: int, n: int) -> str:
     return f"{100 * hits / n:5.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
 
 
+def condition_env(env: dict, scenario: str, delay: float, gain: float) -> dict:
+    """``env`` (a run's env settings) fixed to one condition, without sensor latency."""
+    fixed = dict(scenario=scenario, actuation_delay=delay, disturbance=gain, sensor_latency=0.0)
+    return {**env, **fixed}
+
+
+def outcome_rates(outcomes: list[str]) -> str:
+    """ "success S, collision C" of episode outcomes, each with its Wilson 95 % interval."""
+    n = len(outcomes)
+    return (
+        f"success {rate(outcomes.count('success'), n)}, "
+        f"collision {rate(outcomes.count('collision'), n)}"
+    )
+
+
 def refuse(message: str) -> int:
     print(f"compare_policies: {message}", file=sys.stderr)
     return 2
@@ -57,22 +72,14 @@ def main() -> int:
     for run_dir, run in zip(args.runs, runs, strict=True):
         net = run.agent.q_net.eval()
         for scenario, delay, gain in CONDITIONS:
-            env = {**run.config.env, "scenario": scenario, "sensor_latency": 0.0}
-            env.update(actuation_delay=delay, disturbance=gain)
-            lanes = EnvLanes(env, args.lanes)
-            outcomes = []
+            lanes = EnvLanes(condition_env(run.config.env, scenario, delay, gain), args.lanes)
             try:
-                for start in range(0, len(seeds), len(lanes)):
-                    chunk = seeds[start : start + len(lanes)]
-                    episodes = lanes.run(chunk, lambda obs, _, net=net: greedy(net, obs))
-                    outcomes += [e.outcome for e in episodes]
+                episodes = lanes.run_all(seeds, lambda obs, _, net=net: greedy(net, obs))
             finally:
                 lanes.close()
-            n = len(outcomes)
             print(
-                f"{str(run_dir):28} {scenario:9} delay {delay:g} s gain {gain:g}: success "
-                f"{rate(outcomes.count('success'), n)}, collision "
-                f"{rate(outcomes.count('collision'), n)}",
+                f"{str(run_dir):28} {scenario:9} delay {delay:g} s gain {gain:g}: "
+                f"{outcome_rates([e.outcome for e in episodes])}",
                 flush=True,
             )
     return 0

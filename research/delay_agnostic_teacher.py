@@ -14,7 +14,7 @@ import argparse
 import sys
 
 import numpy as np
-from compare_policies import rate  # research/, beside this script
+from compare_policies import condition_env, outcome_rates  # research/, beside this script
 
 from cdrloa.control.privileged_mpc import PrivilegedMPC, check_assumed_delays
 from cdrloa.training.lanes import EnvLanes
@@ -36,16 +36,13 @@ def fly(env: dict, seeds: list[int], lanes: int, teacher_settings: dict) -> list
     pool = EnvLanes(env, lanes)
     teachers = [PrivilegedMPC.from_env(e, **teacher_settings) for e in pool.envs]
     try:
-        outcomes = []
-        for start in range(0, len(seeds), len(pool)):
-            episodes = pool.run(
-                seeds[start : start + len(pool)],
-                lambda obs, index: np.array(
-                    [teachers[i].predict(o) for o, i in zip(obs, index, strict=True)]
-                ),
-            )
-            outcomes += [e.outcome for e in episodes]
-        return outcomes
+        episodes = pool.run_all(
+            seeds,
+            lambda obs, index: np.array(
+                [teachers[i].predict(o) for o, i in zip(obs, index, strict=True)]
+            ),
+        )
+        return [e.outcome for e in episodes]
     finally:
         pool.close()
 
@@ -72,17 +69,15 @@ def main() -> int:
     seeds = list(range(args.first_seed, args.first_seed + args.layouts))
     base = preset("avoid").env
     for scenario, delay, gain in CONDITIONS:
-        env = {**base, "scenario": scenario, "sensor_latency": 0.0}
-        env.update(actuation_delay=delay, disturbance=gain)
+        env = condition_env(base, scenario, delay, gain)
         for name, settings in (
             ("told the delay", {}),
             (f"assumes {assumed}", {"assume_delays": assumed}),
         ):
-            out = fly(env, seeds, args.lanes, settings)
-            n = len(out)
+            outcomes = fly(env, seeds, args.lanes, settings)
             print(
-                f"{scenario:9} delay {delay:4g} s gain {gain:g}  {name:26} success "
-                f"{rate(out.count('success'), n)}, collision {rate(out.count('collision'), n)}",
+                f"{scenario:9} delay {delay:4g} s gain {gain:g}  {name:26} "
+                f"{outcome_rates(outcomes)}",
                 flush=True,
             )
     return 0

@@ -54,7 +54,7 @@ def rollouts(
 ) -> tuple[list[Episode], Labelled]:
     """Fly ``seeds`` (in batches of the lanes), label every state with the teacher's scores,
     act with the teacher with probability ``share`` per step, else with the student."""
-    observations, scores, episodes = [], [], []
+    observations, scores = [], []
 
     def act(obs: np.ndarray, index: np.ndarray) -> np.ndarray:
         teacher = np.stack([teachers[i].scores(o) for o, i in zip(obs, index, strict=True)])
@@ -66,8 +66,7 @@ def rollouts(
             chosen[by_student] = greedy(student, obs[by_student])
         return chosen
 
-    for start in range(0, len(seeds), len(lanes)):
-        episodes += lanes.run(seeds[start : start + len(lanes)], act)
+    episodes = lanes.run_all(seeds, act)
     return episodes, Labelled(np.concatenate(observations), np.concatenate(scores))
 
 

@@ -96,6 +96,19 @@ class EnvLanes:
             running = still
         return episodes
 
+    def run_all(
+        self,
+        seeds: Sequence[int],
+        act: BatchAct,
+        options: Sequence[dict[str, Any] | None] | None = None,
+    ) -> list[Episode]:
+        """``run`` over any number of seeds, one batch of the lanes at a time, in order."""
+        n, episodes = len(self.envs), []
+        for start in range(0, len(seeds), n):
+            batch = slice(start, start + n)
+            episodes += self.run(seeds[batch], act, None if options is None else options[batch])
+        return episodes
+
     def close(self) -> None:
         for env in self.envs:
             env.close()

@@ -334,14 +334,11 @@ class _StudentRun:
             for d, lat, g in self.conditions
             for seed in self.config.eval_seeds
         ]
-        episodes: list[Episode] = []
-        for start in range(0, len(plan), len(self.eval_lanes)):
-            chunk = plan[start : start + len(self.eval_lanes)]
-            episodes += self.eval_lanes.run(
-                [seed for seed, _ in chunk],
-                lambda obs, _: distill.greedy(self.student, obs),
-                [options for _, options in chunk],
-            )
+        episodes = self.eval_lanes.run_all(
+            [seed for seed, _ in plan],
+            lambda obs, _: distill.greedy(self.student, obs),
+            [options for _, options in plan],
+        )
         row: dict[str, float] = {"episode": self.episodes, "stage": stage, "round": round_}
         outcomes = [e.outcome for e in episodes]
         row.update(_rates(outcomes))
