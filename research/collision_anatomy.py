@@ -8,8 +8,10 @@ obstacle on a sonar beam one step before the collision (seen, not slipped betwee
 and quantiles.
 
 Run: ``python research/collision_anatomy.py RUN_DIR POLICY.onnx REPORT_DIR [--scenarios S]
-[--disturbance G]``, with the REPORT_DIR that ``cdrloa validate --report`` wrote for the same
-policy, scenarios and disturbance (default: certified:1000, calm).
+[--disturbance G] [--actuation-delay D]``, with the REPORT_DIR that ``cdrloa validate --report``
+wrote for the same policy, scenarios, disturbance and delay (default: certified:1000, calm, no
+delay). The replay fixes the delay and the sensor latency (0) whatever ranges the run trained
+under, as the validator does.
 """
 
 from __future__ import annotations
@@ -30,8 +32,9 @@ from cdrloa.world.sets import parse_scenarios
 
 
 def collision_step(env, policy, scenario) -> tuple[float, float, float, float]:
-    """(bearing of the struck obstacle [deg], surge u, sway v) at the first collision, and what
-    the sonar read on that obstacle alone one step before (``sonar_range``: no beam on it)."""
+    """(bearing of the struck obstacle [deg], surge u, sway v, yaw rate r) at the first
+    collision, and what the sonar read on that obstacle alone one step before (``sonar_range``:
+    no beam on it)."""
     unwrapped = env.unwrapped
     obs, _ = env.reset(seed=0, options={"scenario": scenario})
     obstacles = scenario.obstacle_array()
@@ -40,14 +43,14 @@ def collision_step(env, policy, scenario) -> tuple[float, float, float, float]:
         obs, _, terminated, truncated, info = env.step(policy(obs))
         if info["collided"] or terminated or truncated:
             break
-    x, y, psi, u, v, _ = unwrapped.plant.state
+    x, y, psi, u, v, r = unwrapped.plant.state
     gaps = np.hypot(obstacles[:, 0] - x, obstacles[:, 1] - y) - 2 * obstacles[:, 2]
     struck = obstacles[int(np.argmin(gaps))]
     bearing = wrap_angle(math.atan2(struck[1] - y, struck[0] - x) - psi)
     read = sonar_ranges(
         before[0], before[1], before[2], struck[None], unwrapped.beam_angles, unwrapped.sonar_range
     ).min()
-    return math.degrees(bearing), float(u), float(v), float(read)
+    return math.degrees(bearing), float(u), float(v), float(r), float(read)
 
 
 def main() -> None:
@@ -57,6 +60,7 @@ def main() -> None:
     parser.add_argument("report", type=Path, help="the validation report directory")
     parser.add_argument("--scenarios", default="certified:1000")
     parser.add_argument("--disturbance", type=float, default=0.0, help="gain")
+    parser.add_argument("--actuation-delay", type=float, default=0.0, help="s")
     args = parser.parse_args()
     with open(args.report / "episodes.csv") as f:
         rows = [r for r in csv.DictReader(f) if r["family"] == "nominal"]
@@ -64,7 +68,10 @@ def main() -> None:
     env_settings = {
         k: v for k, v in load_config(args.run / "config.toml").env.items() if k != "scenario"
     }
-    env = gym.make(cdrloa.ENV_ID, **{**env_settings, "disturbance": args.disturbance})
+    fixed = dict(
+        disturbance=args.disturbance, actuation_delay=args.actuation_delay, sensor_latency=0.0
+    )
+    env = gym.make(cdrloa.ENV_ID, **{**env_settings, **fixed})
     policy = OnnxPolicy(args.policy)
     hits = [
         collision_step(env, policy, scenarios[r["scenario"]])
@@ -75,7 +82,7 @@ def main() -> None:
     if not hits:
         print(f"no collisions in {len(rows)} episodes")
         return
-    bearing, u, v, read = (np.array(c) for c in zip(*hits, strict=True))
+    bearing, u, v, r, read = (np.array(c) for c in zip(*hits, strict=True))
     seen = read < env.unwrapped.sonar_range
     print(
         f"{len(hits)} collisions in {len(rows)} episodes: going astern (u < 0) "
@@ -87,6 +94,7 @@ def main() -> None:
         ("|bearing| deg", np.abs(bearing)),
         ("u m/s", u),
         ("v m/s", v),
+        ("|r| rad/s", np.abs(r)),
         ("beam range on it one step before, m", read[seen]),
     ):
         q = np.percentile(values, [10, 25, 50, 75, 90])

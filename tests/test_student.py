@@ -17,6 +17,7 @@ import pytest
 from cdrloa.export.run import load_run
 from cdrloa.training.config import ConfigError, TrainConfig, load_config
 from cdrloa.training.distill import soft_targets
+from cdrloa.training.finetune import value_inputs
 from cdrloa.training.presets import preset
 from cdrloa.training.student import CHECKPOINT_FORMAT, eval_fields, metric_fields
 from cdrloa.training.train import train
@@ -155,6 +156,25 @@ def test_a_run_continues_from_a_given_policy_and_keeps_it_unless_beaten(smoke_ru
     assert all(torch.equal(anchor[k], start[k]) for k in start)
 
 
+def test_a_privileged_value_network_is_told_the_conditions_and_the_policy_is_not(
+    smoke_run, tmp_path
+):
+    """privileged_value: the checkpoint's value network reads 3 more features per frame (the
+    drawn delay, latency and gain); the kept policy keeps the run's observation, so export and
+    validate take it as before."""
+    import torch
+
+    out, _ = smoke_run
+    run = tmp_path / "privileged"
+    train(_continued(out / "policy.pt", privileged_value=True), run, progress=False)
+    value = torch.load(run / "checkpoint.pt", weights_only=False)["value"]
+    assert value["obs_scale"].shape == (4, 43)
+    assert value["obs_scale"][0, 40:].tolist() == pytest.approx([0.5, 0.2, 1.0])
+    assert load_run(run).agent.q_net.obs_shape == (4, 40)
+    assert "privileged_value = true" in (run / "config.toml").read_text()
+    assert "privileged_value" not in (out / "config.toml").read_text()  # unset: not written
+
+
 FIELDS_PER_CONDITION = [f"{m}_c{c}" for c in range(4) for m in ("success", "collided")]
 
 
@@ -208,6 +228,7 @@ def test_teacher_settings_it_does_not_take_are_refused_before_the_run_starts(
         (dict(finetune={"start_from": 3}), "finetune.start_from = 3 must be a file path"),
         (dict(distill={"teacher_share": [1.5]}), "must lie within"),
         (dict(finetune={"gamma": 2.0}), "finetune.gamma = 2.0 must lie within"),
+        (dict(finetune={"privileged_value": 1}), "privileged_value = 1 must be true or false"),
         (dict(finetune={"bogus": 1}), r"unknown finetune keys \['bogus'\]"),
         (dict(eval_conditions=[[0.5, 0.0]]), "eval_conditions = "),
         (dict(method="ppo"), "method = 'ppo' must be one of"),
@@ -232,6 +253,16 @@ def test_a_distill_config_reads_back_as_written(tmp_path):
     assert not {"episodes", "guide", "eval_every", "selection_seeds"} & set(data)
     assert set(data["agent"]) == {"conv_channels", "kernel_sizes", "hidden", "dueling"}
     assert resolved(load_config(path)) == config
+
+
+def test_the_value_input_appends_the_drawn_conditions_to_every_frame():
+    states = np.arange(2 * 4 * 3, dtype=np.float32).reshape(2, 4, 3)
+    info = {"actuation_delay": 0.4, "sensor_latency": 0.1, "disturbance_gain": 1.5}
+    told = value_inputs(states, info, privileged=True)
+    assert told.shape == (2, 4, 6)
+    assert np.array_equal(told[..., :3], states)
+    assert np.allclose(told[..., 3:], [0.4, 0.1, 1.5])
+    assert value_inputs(states, info, privileged=False) is states
 
 
 def test_soft_targets_weigh_near_equal_actions_alike_and_pruned_ones_not_at_all():

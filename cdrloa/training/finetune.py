@@ -7,7 +7,12 @@ gradient on the task's return lets it find, from its own observations, what work
 training conditions, after PPO 94-100 %). Each update flies one episode per lane with actions
 sampled from softmax(student logits), and steps the clipped surrogate (Schulman et al. 2017)
 plus ``kl_weight`` x KL(distilled || student), which keeps what imitation taught; a separate
-value network (the Q-network's architecture with one output) gives the GAE baseline."""
+value network (the Q-network's architecture with one output) gives the GAE baseline.
+
+With ``privileged_value`` the value network is also told the episode's drawn conditions
+(actuation delay, sensor latency, disturbance gain), which the policy cannot see: an
+asymmetric critic (Pinto et al. 2018), so the baseline stops averaging over worlds and the
+advantages keep less of the world's luck. Only the policy is exported; its inputs do not change."""
 
 from __future__ import annotations
 
@@ -20,10 +25,28 @@ from ..agent.network import QNetwork
 from .lanes import EnvLanes, Episode
 from .student_config import FinetuneSettings
 
+# what a privileged value network is told, per episode, and each one's typical scale
+PRIVILEGED = (("actuation_delay", 0.5), ("sensor_latency", 0.2), ("disturbance_gain", 1.0))
+
+
+def privileged_scale(obs_scale: np.ndarray) -> np.ndarray:
+    """The value network's per-feature scale: the observation's, then the conditions'."""
+    return np.concatenate([obs_scale, np.array([scale for _, scale in PRIVILEGED], np.float32)])
+
+
+def value_inputs(states: np.ndarray, info: dict, privileged: bool) -> np.ndarray:
+    """The value network's input for an episode's ``states`` (n, frames, features): the
+    observations, with the drawn conditions appended to every frame when ``privileged``."""
+    if not privileged:
+        return states
+    told = np.array([info[name] for name, _ in PRIVILEGED], np.float32)
+    return np.concatenate([states, np.broadcast_to(told, (*states.shape[:-1], len(told)))], -1)
+
 
 @dataclass
 class Batch:
     observations: torch.Tensor
+    value_observations: torch.Tensor
     actions: torch.Tensor
     log_probs: torch.Tensor
     advantages: torch.Tensor
@@ -58,11 +81,12 @@ def advantages(
     episodes: list[Episode], log_probs: list[np.ndarray], value: QNetwork, s: FinetuneSettings
 ) -> Batch:
     """GAE(gamma, lambda) per episode; a truncated episode bootstraps from its last state."""
-    obs, actions, logp, adv, ret = [], [], [], [], []
+    obs, value_obs, actions, logp, adv, ret = [], [], [], [], [], []
     for episode, lp in zip(episodes, log_probs, strict=True):
         states = np.stack([*episode.observations, episode.final_observation])
+        told = value_inputs(states, episode.info, s.privileged_value)
         with torch.inference_mode():
-            v = value(torch.as_tensor(states))[:, 0].numpy().astype(np.float64)
+            v = value(torch.as_tensor(told))[:, 0].numpy().astype(np.float64)
         if episode.terminated:
             v[-1] = 0.0
         rewards = np.asarray(episode.rewards)
@@ -73,6 +97,7 @@ def advantages(
             running = delta[t] + s.gamma * s.gae_lambda * running
             a[t] = running
         obs.append(states[:-1])
+        value_obs.append(told[:-1])
         actions.append(episode.actions)
         logp.append(lp)
         adv.append(a)
@@ -81,6 +106,7 @@ def advantages(
     advantage = (advantage - advantage.mean()) / (advantage.std() + 1e-8)
     return Batch(
         torch.as_tensor(np.concatenate(obs)),
+        torch.as_tensor(np.concatenate(value_obs)),
         torch.as_tensor(np.concatenate(actions)),
         torch.as_tensor(np.concatenate(logp), dtype=torch.float32),
         torch.as_tensor(advantage, dtype=torch.float32),
@@ -116,7 +142,7 @@ def update(
         order = torch.randperm(n, generator=generator)
         for i in range(0, n, s.minibatch):
             idx = order[i : i + s.minibatch]
-            predicted = learners.value(batch.observations[idx])[:, 0]
+            predicted = learners.value(batch.value_observations[idx])[:, 0]
             value_loss = ((predicted - batch.returns[idx]) ** 2).mean()
             learners.value_optimizer.zero_grad()
             value_loss.backward()

@@ -181,7 +181,7 @@ class _StudentRun:
         self.obs_shape, self.scale = env.observation_space.shape, env.observation_scale
         self.n_actions = int(env.action_space.n)
         self.student = self._network(self.n_actions)
-        self.value = self._network(1, dueling=False)
+        self.value = self._value_network()
         self.anchor: QNetwork | None = None
         self.student_optimizer = torch.optim.Adam(self.student.parameters(), lr=self.distill.lr)
         self.value_optimizer = torch.optim.Adam(self.value.parameters(), lr=self.tune.value_lr)
@@ -234,14 +234,23 @@ class _StudentRun:
         self.student.load_state_dict(policy)
         self.start_digest = hashlib.sha256(data).hexdigest()
 
-    def _network(self, outputs: int, dueling: bool | None = None) -> QNetwork:
+    def _value_network(self) -> QNetwork:
+        if not self.tune.privileged_value:
+            return self._network(1, dueling=False)
+        frames, features = self.obs_shape
+        told = (frames, features + len(finetune.PRIVILEGED))
+        return self._network(1, False, told, finetune.privileged_scale(self.scale))
+
+    def _network(
+        self, outputs: int, dueling: bool | None = None, shape=None, scale=None
+    ) -> QNetwork:
         agent = self.config.dqn_config()
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.config.seed + outputs)
             return QNetwork(
-                self.obs_shape,
+                self.obs_shape if shape is None else shape,
                 outputs,
-                obs_scale=self.scale,
+                obs_scale=self.scale if scale is None else scale,
                 conv_channels=agent.conv_channels,
                 kernel_sizes=agent.kernel_sizes,
                 hidden=agent.hidden,

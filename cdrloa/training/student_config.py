@@ -76,7 +76,10 @@ class FinetuneSettings:
 
     ``start_from`` (a policy file, e.g. a run's ``policy.pt``, with the run's network and
     observation) fine-tunes that policy instead of a distilled one, and anchors the KL term to
-    it; the DAgger stage is then skipped (``[distill].iterations = 0``)."""
+    it; the DAgger stage is then skipped (``[distill].iterations = 0``).
+
+    ``privileged_value`` tells the value network (never the policy) each episode's drawn
+    actuation delay, sensor latency and disturbance gain."""
 
     updates: int = 1000
     lanes: int = 64
@@ -93,8 +96,13 @@ class FinetuneSettings:
     max_grad_norm: float = 1.0
     eval_every: int = 25
     start_from: str = ""  # a policy file to fine-tune, relative to where training runs
+    privileged_value: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.privileged_value, bool):
+            raise ValueError(
+                f"finetune.privileged_value = {self.privileged_value!r} must be true or false"
+            )
         if not isinstance(self.start_from, str):
             raise ValueError(f"finetune.start_from = {self.start_from!r} must be a file path")
         for name in ("lanes", "epochs", "minibatch", "eval_every"):
@@ -125,12 +133,16 @@ def settings_from(cls, table: dict[str, Any], name: str):
 
 def as_table(settings) -> dict[str, Any]:
     """The settings as their TOML table (tuples as lists), every default written out but an
-    unset ``start_from`` (so run folders written before it existed still resume)."""
+    unset ``start_from`` or ``privileged_value`` (so run folders written before they existed
+    still resume)."""
     return {
         k: list(v) if isinstance(v, tuple) else v
         for k, v in dataclasses.asdict(settings).items()
-        if not (k == "start_from" and not v)
+        if not (k in _OMITTED_WHEN_UNSET and not v)
     }
+
+
+_OMITTED_WHEN_UNSET = ("start_from", "privileged_value")
 
 
 def _set(obj, name: str, value) -> None:
