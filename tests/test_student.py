@@ -16,7 +16,7 @@ import pytest
 
 from cdrloa.export.run import load_run
 from cdrloa.training.config import ConfigError, TrainConfig, load_config
-from cdrloa.training.distill import soft_targets
+from cdrloa.training.distill import soft_targets, state_weights
 from cdrloa.training.finetune import value_inputs
 from cdrloa.training.presets import preset
 from cdrloa.training.student import CHECKPOINT_FORMAT, eval_fields, metric_fields
@@ -229,6 +229,7 @@ def test_teacher_settings_it_does_not_take_are_refused_before_the_run_starts(
         (dict(distill={"teacher_share": [1.5]}), "must lie within"),
         (dict(finetune={"gamma": 2.0}), "finetune.gamma = 2.0 must lie within"),
         (dict(finetune={"privileged_value": 1}), "privileged_value = 1 must be true or false"),
+        (dict(distill={"critical_weight": -1}), "distill.critical_weight = -1 must be"),
         (dict(finetune={"bogus": 1}), r"unknown finetune keys \['bogus'\]"),
         (dict(eval_conditions=[[0.5, 0.0]]), "eval_conditions = "),
         (dict(method="ppo"), "method = 'ppo' must be one of"),
@@ -263,6 +264,47 @@ def test_the_value_input_appends_the_drawn_conditions_to_every_frame():
     assert np.array_equal(told[..., :3], states)
     assert np.allclose(told[..., 3:], [0.4, 0.1, 1.5])
     assert value_inputs(states, info, privileged=False) is states
+
+
+def test_a_state_weighs_by_what_the_wrong_action_costs_there_capped():
+    scores = np.array(
+        [[1.0, 1.1, np.inf, 2.0], [0.0, 1000.0, 0.0, 0.0], [np.inf] * 4, [3.0, 3.0, 3.0, 3.0]]
+    )
+    assert state_weights(scores, 0.5).tolist() == pytest.approx([1.5, 6.0, 1.0, 1.0])
+    assert state_weights(scores, 0.0).tolist() == [1.0] * 4
+
+
+def test_a_weighted_fit_sides_with_the_state_where_the_wrong_action_costs_more():
+    """The same observation labelled twice, once where action 0 is the only safe one (spread
+    10) and once where action 1 is marginally better (spread 0.1): unweighted, the fit averages
+    the two targets; with critical_weight = 1 it weighs them 11 : 1.1."""
+    import torch
+
+    from cdrloa.agent.network import QNetwork
+    from cdrloa.training.distill import Labelled, fit
+
+    obs = np.zeros((2, 1, 3), np.float32)
+    scores = np.array([[0.0, 10.0, 10.0, 10.0], [0.1, 0.0, 0.1, 0.1]])
+    p0 = {}
+    for k in (0.0, 1.0):
+        settings = _smoke(distill={"critical_weight": k, "epochs": 300, "lr": 0.01})
+        torch.manual_seed(0)
+        net = QNetwork((1, 3), 4, conv_channels=(), kernel_sizes=(), hidden=8)
+        optimizer = torch.optim.Adam(net.parameters(), lr=0.01)
+        s = settings.distill_settings()
+        fit(net, optimizer, [Labelled(obs, scores)], s, torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            p0[k] = float(torch.softmax(net(torch.as_tensor(obs[:1])), dim=1)[0, 0])
+    # the soft targets' p(action 0): 1 for the first label, 0.175 for the second
+    assert p0[0.0] == pytest.approx((1 + 0.175) / 2, abs=0.02)
+    assert p0[1.0] == pytest.approx((11 * 1 + 1.1 * 0.175) / 12.1, abs=0.02)
+
+
+def test_critical_weight_is_written_only_when_set():
+    from cdrloa.training.config import resolved, to_toml
+
+    assert "critical_weight = 1.0" in to_toml(resolved(_smoke(distill={"critical_weight": 1.0})))
+    assert "critical_weight" not in to_toml(resolved(_smoke()))
 
 
 def test_soft_targets_weigh_near_equal_actions_alike_and_pruned_ones_not_at_all():

@@ -23,6 +23,9 @@ from .student_config import DistillSettings
 
 # what a pruned action scores when others kept scores: far beyond any kept one
 _UNSCORED = 1e3
+# the teacher's score spread beyond which a state weighs no more (a predicted collision
+# scores ~1000; open water spreads below 1)
+_SPREAD_CAP = 10.0
 
 
 @dataclass
@@ -86,6 +89,15 @@ def soft_targets(scores: np.ndarray, temperature: float) -> np.ndarray:
     return (p / p.sum(axis=1, keepdims=True)).astype(np.float32)
 
 
+def state_weights(scores: np.ndarray, critical_weight: float) -> np.ndarray:
+    """1 + ``critical_weight`` x min(worst kept score - best, ``_SPREAD_CAP``) per row."""
+    finite = np.isfinite(scores)
+    worst = np.max(np.where(finite, scores, -np.inf), axis=1)
+    best = np.min(np.where(finite, scores, np.inf), axis=1)
+    spread = np.where(finite.any(axis=1), np.minimum(worst - best, _SPREAD_CAP), 0.0)
+    return (1.0 + critical_weight * spread).astype(np.float32)
+
+
 def fit(
     student: torch.nn.Module,
     optimizer: torch.optim.Optimizer,
@@ -95,16 +107,19 @@ def fit(
 ) -> float:
     """``settings.epochs`` passes over all the labelled states; the mean loss of the last."""
     x = torch.as_tensor(np.concatenate([d.observations for d in data]))
-    p = torch.as_tensor(
-        np.concatenate([soft_targets(d.scores, settings.temperature) for d in data])
-    )
+    scores = np.concatenate([d.scores for d in data])
+    p = torch.as_tensor(soft_targets(scores, settings.temperature))
+    w = None
+    if settings.critical_weight:
+        w = torch.as_tensor(state_weights(scores, settings.critical_weight))
     n, total = len(x), 0.0
     for _ in range(settings.epochs):
         order = torch.randperm(n, generator=generator)
         total = 0.0
         for i in range(0, n, settings.batch_size):
             idx = order[i : i + settings.batch_size]
-            loss = -(p[idx] * torch.log_softmax(student(x[idx]), dim=1)).sum(dim=1).mean()
+            per_state = -(p[idx] * torch.log_softmax(student(x[idx]), dim=1)).sum(dim=1)
+            loss = per_state.mean() if w is None else (w[idx] * per_state).sum() / w[idx].sum()
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()

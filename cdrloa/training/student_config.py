@@ -22,7 +22,12 @@ class DistillSettings:
     ``episodes`` in which each step is the teacher's with probability ``teacher_share[i]`` (the
     last entry repeats), else the student's greedy action. The student is fitted to soft
     targets softmax(-scores / ``temperature``) (scores in the teacher's units, about metres), so
-    near-equal actions share the target, for ``epochs`` passes over the aggregate."""
+    near-equal actions share the target, for ``epochs`` passes over the aggregate.
+
+    ``critical_weight`` k weighs each state's loss by 1 + k x min(spread, 10), the spread being
+    the teacher's worst kept score minus its best: states where the wrong action costs much
+    (beside an obstacle) count more than open water, where every action scores alike
+    (cost-sensitive imitation, as AggreVaTe weighs by cost-to-go; Ross and Bagnell 2014)."""
 
     iterations: int = 12
     first_episodes: int = 600
@@ -35,6 +40,7 @@ class DistillSettings:
     lanes: int = 16
     teacher: str = "privileged_mpc"
     teacher_settings: dict[str, Any] = field(default_factory=dict)  # PrivilegedMPC keywords
+    critical_weight: float = 0.0
 
     def __post_init__(self) -> None:
         # 0 iterations: no DAgger stage, for fine-tuning a given policy ([finetune].start_from)
@@ -50,6 +56,11 @@ class DistillSettings:
         _set(self, "teacher_share", shares)
         _set(self, "temperature", checks.positive("distill.temperature", self.temperature))
         _set(self, "lr", checks.positive("distill.lr", self.lr))
+        _set(
+            self,
+            "critical_weight",
+            checks.non_negative("distill.critical_weight", self.critical_weight),
+        )
         if self.teacher not in TEACHERS:
             raise ValueError(f"distill.teacher = {self.teacher!r} must be one of {TEACHERS}")
         if not isinstance(self.teacher_settings, dict):
@@ -133,8 +144,8 @@ def settings_from(cls, table: dict[str, Any], name: str):
 
 def as_table(settings) -> dict[str, Any]:
     """The settings as their TOML table (tuples as lists), every default written out but an
-    unset ``start_from`` or ``privileged_value`` (so run folders written before they existed
-    still resume)."""
+    unset ``start_from``, ``privileged_value`` or ``critical_weight`` (so run folders written
+    before they existed still resume)."""
     return {
         k: list(v) if isinstance(v, tuple) else v
         for k, v in dataclasses.asdict(settings).items()
@@ -142,7 +153,7 @@ def as_table(settings) -> dict[str, Any]:
     }
 
 
-_OMITTED_WHEN_UNSET = ("start_from", "privileged_value")
+_OMITTED_WHEN_UNSET = ("start_from", "privileged_value", "critical_weight")
 
 
 def _set(obj, name: str, value) -> None:
