@@ -31,10 +31,11 @@ from cdrloa.world.geometry import sonar_ranges, wrap_angle
 from cdrloa.world.sets import parse_scenarios
 
 
-def collision_step(env, policy, scenario) -> tuple[float, float, float, float]:
+def collision_step(env, policy, scenario) -> tuple[float, float, float, float, float] | None:
     """(bearing of the struck obstacle [deg], surge u, sway v, yaw rate r) at the first
     collision, and what the sonar read on that obstacle alone one step before (``sonar_range``:
-    no beam on it)."""
+    no beam on it). None when the replay ends without a collision (it did not repeat the
+    report's episode)."""
     unwrapped = env.unwrapped
     obs, _ = env.reset(seed=0, options={"scenario": scenario})
     obstacles = scenario.obstacle_array()
@@ -43,6 +44,8 @@ def collision_step(env, policy, scenario) -> tuple[float, float, float, float]:
         obs, _, terminated, truncated, info = env.step(policy(obs))
         if info["collided"] or terminated or truncated:
             break
+    if not info["collided"]:
+        return None
     x, y, psi, u, v, r = unwrapped.plant.state
     gaps = np.hypot(obstacles[:, 0] - x, obstacles[:, 1] - y) - 2 * obstacles[:, 2]
     struck = obstacles[int(np.argmin(gaps))]
@@ -73,12 +76,18 @@ def main() -> None:
     )
     env = gym.make(cdrloa.ENV_ID, **{**env_settings, **fixed})
     policy = OnnxPolicy(args.policy)
-    hits = [
+    replays = [
         collision_step(env, policy, scenarios[r["scenario"]])
         for r in rows
         if r["collision"] == "True"
     ]
     env.close()
+    hits = [h for h in replays if h is not None]
+    if len(hits) < len(replays):
+        print(
+            f"{len(replays) - len(hits)} of the report's collisions did not repeat in the replay: "
+            "are the report's policy, scenarios, disturbance and delay these?"
+        )
     if not hits:
         print(f"no collisions in {len(rows)} episodes")
         return
