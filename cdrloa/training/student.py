@@ -239,7 +239,8 @@ class _StudentRun:
             return self._network(1, dueling=False)
         frames, features = self.obs_shape
         told = (frames, features + len(finetune.PRIVILEGED))
-        return self._network(1, False, told, finetune.privileged_scale(self.scale))
+        scale = finetune.privileged_scale(self.scale)
+        return self._network(1, dueling=False, shape=told, scale=scale)
 
     def _network(
         self, outputs: int, dueling: bool | None = None, shape=None, scale=None
