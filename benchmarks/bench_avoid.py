@@ -239,14 +239,28 @@ def footprint(export_dir: Path, build: Path) -> tuple[list[str], dict]:
 
 def training_line(run: Path) -> str:
     summary = json.loads((run / "summary.json").read_text())
+    config = load_config(run / "config.toml")
     kept = summary["selected_evaluation"]
+    stages = _stage(summary)
+    if summary.get("start_from"):  # a fine-tuning run: say what it started from
+        start = json.loads((ROOT / Path(summary["start_from"]).parent / "summary.json").read_text())
+        stages = f"{_stage(start)}, then from its kept policy {stages}"
+    symmetric = " (port-starboard symmetric)" if config.agent.get("mirror_symmetric") else ""
     return (
-        f"Policy: `policies/avoid` (`cdrloa train --preset avoid`, seed {summary['seed']}): "
-        f"{summary['episodes_trained']} training episodes ({summary['dagger_iterations']} "
-        f"DAgger iterations, then {summary['ppo_updates']} PPO updates); one network, kept "
-        f"from the {kept['stage']} stage's round {kept['round']} (episode {kept['episode']}) by "
-        f"its success over the 100 validation layouts under every training-evaluation "
-        f"condition; cost in `policies/avoid/README.md`."
+        f"Policy: `{run.relative_to(ROOT) if run.is_relative_to(ROOT) else run}`, seed "
+        f"{summary['seed']}: {stages}; one network{symmetric}, kept from round {kept['round']} "
+        f"(episode {kept['episode']}) of its last stage by its success over "
+        f"{len(config.eval_seeds)} validation layouts under every training-evaluation "
+        "condition; commands and cost in `policies/avoid/README.md`."
+    )
+
+
+def _stage(summary: dict) -> str:
+    dagger = summary["dagger_iterations"]
+    return (
+        f"{summary['episodes_trained']} training episodes ("
+        + (f"{dagger} DAgger iterations, then " if dagger else "")
+        + f"{summary['ppo_updates']} PPO updates)"
     )
 
 

@@ -58,6 +58,11 @@ def main() -> int:
     parser.add_argument("--layouts", type=int, default=1000)
     parser.add_argument("--first-seed", type=int, default=1_000_001_000)
     parser.add_argument("--lanes", type=int, default=50)
+    parser.add_argument(
+        "--symmetrise",
+        action="store_true",
+        help="fly each policy as the port-starboard symmetric network of its weights",
+    )
     args = parser.parse_args()
     if args.first_seed < 10**9:
         return refuse("--first-seed must be >= 10**9 (the validation stream)")
@@ -71,6 +76,8 @@ def main() -> int:
     seeds = list(range(args.first_seed, args.first_seed + args.layouts))
     for run_dir, run in zip(args.runs, runs, strict=True):
         net = run.agent.q_net.eval()
+        if args.symmetrise and not net.symmetric:
+            net = net.with_mirror(run.agent.mirror)
         for scenario, delay, gain in CONDITIONS:
             lanes = EnvLanes(condition_env(run.config.env, scenario, delay, gain), args.lanes)
             try:

@@ -391,6 +391,33 @@ def test_mirror_augment_without_a_mirror_map_or_with_one_of_another_size_is_refu
         small_config(mirror_augment=1)
 
 
+def test_a_mirror_symmetric_agent_trains_saves_and_loads_a_symmetric_network(tmp_path):
+    env = ChainEnv()
+    env.observation_mirror = CHAIN_MIRROR
+    agent = DQN.from_env(env, small_config(mirror_symmetric=True))
+    run(agent, env, 3)
+    assert agent.num_updates > 0 and agent.q_net.symmetric and agent.target_net.symmetric
+    obs = np.random.default_rng(0).normal(size=(16, 4, 9)).astype(np.float32)
+    q = torch_q(agent.q_net, obs)
+    mirrored = torch_q(agent.q_net, CHAIN_MIRROR.observations(obs))
+    np.testing.assert_array_equal(mirrored, q[:, list(CHAIN_MIRROR.action_order)])
+    for loaded in (
+        DQN.load(agent.save(tmp_path / "policy.pt")),
+        DQN.load_checkpoint(agent.save_checkpoint(tmp_path / "ckpt.pt")),
+    ):
+        assert loaded.q_net.symmetric and loaded.config.mirror_symmetric
+        np.testing.assert_array_equal(torch_q(loaded.q_net, obs), q)
+    with pytest.raises(ValueError, match=r"mirror_symmetric = True needs the observation's mirr"):
+        DQN.from_env(ChainEnv(), small_config(mirror_symmetric=True))
+    with pytest.raises(ValueError, match=r"DQNConfig.mirror_symmetric has invalid value 1"):
+        small_config(mirror_symmetric=1)
+
+
+def torch_q(net, obs: np.ndarray) -> np.ndarray:
+    with torch.inference_mode():
+        return net(torch.as_tensor(obs)).numpy()
+
+
 @pytest.mark.parametrize(
     "bad", [dict(lr_end=0.0), dict(lr_end=-1e-4), dict(lr_end=math.inf), dict(lr_decay_steps=0)]
 )

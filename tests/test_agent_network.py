@@ -84,3 +84,36 @@ def test_onnx_export_carries_normalisation(tmp_path):
     (q,) = ort.InferenceSession(str(path)).run(None, {"obs": x})
     with torch.no_grad():
         np.testing.assert_allclose(q, net(torch.from_numpy(x)).numpy(), rtol=1e-5, atol=1e-5)
+
+
+def _mirror():
+    from cdrloa.env.mirror import ObservationMirror
+
+    # 5 features: 0 kept, 1 flips its sign, 2 <-> 4 swap, 3 kept; actions 0 <-> 1, 2 <-> 3
+    return ObservationMirror((0, 1, 4, 3, 2), (1.0, -1.0, 1.0, 1.0, 1.0), (1, 0, 3, 2))
+
+
+def test_a_mirror_symmetric_network_maps_a_mirrored_situation_onto_mirrored_actions():
+    mirror = _mirror()
+    torch.manual_seed(0)
+    net = QNetwork((3, 5), 4, obs_scale=np.arange(1, 6), mirror=mirror).eval()
+    x = torch.randn(8, 3, 5) * 3
+    x_mirrored = torch.as_tensor(mirror.observations(x.numpy()))
+    q, q_mirrored = net(x), net(x_mirrored)
+    assert torch.equal(q_mirrored, q[:, list(mirror.action_order)])
+    # it is the plain network's mean over the situation and its mirror image, mapped back
+    plain = net.without_mirror()
+    expected = 0.5 * (plain(x) + plain(x_mirrored)[:, list(mirror.action_order)])
+    torch.testing.assert_close(q, expected)
+    assert net.symmetric and not plain.symmetric
+    torch.testing.assert_close(plain.with_mirror(mirror)(x), q, rtol=0, atol=0)
+    assert not torch.allclose(plain(x), q)
+    # same weights as a plain network: each loads the other's state dict
+    assert net.state_dict().keys() == QNetwork((3, 5), 4).state_dict().keys()
+
+
+def test_a_mirror_that_does_not_fit_the_network_is_refused():
+    with pytest.raises(ValueError, match="the mirror maps 5 features and 4 actions"):
+        QNetwork((3, 6), 4, mirror=_mirror())
+    with pytest.raises(ValueError, match="the mirror maps 5 features"):
+        QNetwork((15,), 4, mirror=_mirror())

@@ -37,6 +37,10 @@ def write(tmp_path, text: str):
             "[agent]\nmirror_augment = true\n",
             r"agent\.mirror_augment = true .* needs env\.obs_mode = 'relative', not 'paper'",
         ),
+        (
+            "[agent]\nmirror_symmetric = true\n",
+            r"agent\.mirror_symmetric = true .* needs env\.obs_mode = 'relative', not 'paper'",
+        ),
     ],
 )
 def test_bad_config_files_name_the_file_and_the_field(tmp_path, text, match):

@@ -97,6 +97,11 @@ def test_a_resolved_config_writes_every_setting_out():
     assert data["selection_seeds"] == [] and data["start_noise"] == [0.0, 0.0]
     assert data["curriculum_episodes"] == 0 and data["verification_starts"] == 0
     assert "shaping_gamma" not in data["env"] and data["agent"]["mirror_augment"] is False
+    # written only when set, so the configs (and digests) of runs from before it stay the same
+    assert "mirror_symmetric" not in data["agent"]
+    for name in ("generalise", "avoid"):
+        symmetric = preset(name).replace(agent={**preset(name).agent, "mirror_symmetric": True})
+        assert tomllib.loads(to_toml(resolved(symmetric)))["agent"]["mirror_symmetric"] is True
     assert tomllib.loads(to_toml(resolved(preset("paper"))))["selection_seeds"] == list(range(20))
 
 

@@ -504,3 +504,31 @@ def test_kit_footprint_reports_flash_ram_stack_and_instructions(exported, images
         assert 10_000 < stats.min <= stats.median <= stats.max < 2_000_000
         assert stats.estimate_ms(168e6) == pytest.approx(stats.median / 168e3)
         assert run.as_dict()["instructions"]["median"] == stats.median
+
+
+SHIPPED = REPO / "policies" / "avoid"
+KIT_FLASH, KIT_STACK = 128 * 1024, 12 * 1024  # the budget the shipped policy must fit
+
+
+@needs_cross
+def test_the_shipped_policy_fits_the_kit_as_it_ships_and_flies_as_onnxruntime_on_the_target(
+    tmp_path,
+):
+    """policies/avoid exported: network + runtime within the flash budget, its worst call chain
+    within the stack budget and the image's default stack, and on the target the actions of the
+    Python pipeline + onnxruntime over closed-loop episodes (calm, delayed and disturbed)."""
+    result = export(SHIPPED, tmp_path / "export", fmu_versions=())
+    kit = result.kit
+    assert kit["measured"], kit.get("reason")
+    assert kit["policy_flash"] <= KIT_FLASH and kit["policy_stack"] <= KIT_STACK
+    assert kit["stack_reserved"] == 16384 and kit["program_stack"] <= kit["stack_reserved"]
+    settings = load_config(SHIPPED / "config.toml").env
+    env = gym.make(cdrloa.ENV_ID, **{**settings, "actuation_delay": [0.0, 0.6]})
+    try:
+        rec = record_episodes(env, OnnxPolicy(result.onnx_path), range(2026, 2034))
+    finally:
+        env.close()
+    with PilTarget(build_image(result.out_dir / "c", tmp_path / "pil")) as target:
+        replays = replay_episodes(target, rec.sensors, lanes=LANES)
+    assert target.exit_code == 0
+    assert rec.steps >= 150 and _differences(replays, rec) == []

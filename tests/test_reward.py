@@ -55,3 +55,17 @@ def test_weight_overrides_and_validation():
     with pytest.raises(ValueError, match="end_speed_floor"):
         make_reward("basic", end_speed_floor=0.0)
     assert make_reward("end_enhancement", end_speed_floor=0.5).terms(0, 0, 1, 0, 0)["end"] == 2.0
+
+
+def test_proximity_costs_every_step_close_to_an_obstacle():
+    """Unlike the potential-based clearance term, proximity does not telescope: holding 0.75 m
+    from a disc for three steps costs three times one step, at p = 1 - 0.75 / 1.5 = 0.5."""
+    reward = make_reward("goal", {"proximity": -0.5})
+    assert reward.term_names[-1] == "proximity"
+    hold = reward.terms(2.0, False, False, 1.0, 0.0, clearance=0.75, previous=(2.0, 0.75))
+    assert hold["proximity"] == 0.5 and hold["clearance"] == 0.0
+    assert 3 * reward.weights["proximity"] * hold["proximity"] == -0.75
+    clear = reward.terms(2.0, False, False, 1.0, 0.0, clearance=3.0, previous=(2.0, 3.0))
+    assert clear["proximity"] == 0.0
+    unweighted = make_reward("goal").terms(2.0, False, False, 1.0, 0.0, previous=(2.0, 2.0))
+    assert "proximity" not in unweighted

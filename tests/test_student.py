@@ -175,6 +175,28 @@ def test_a_privileged_value_network_is_told_the_conditions_and_the_policy_is_not
     assert "privileged_value" not in (out / "config.toml").read_text()  # unset: not written
 
 
+def test_a_mirror_symmetric_student_continues_a_plain_policy_and_stays_symmetric(
+    smoke_run, tmp_path
+):
+    """[agent] mirror_symmetric: the plain start's weights, symmetrised from the first update;
+    the kept policy loads symmetric, so its export and validation take the symmetric network."""
+    import numpy as np
+    import torch
+
+    out, _ = smoke_run
+    run = tmp_path / "symmetric"
+    config = _continued(out / "policy.pt")
+    config = config.replace(agent={**config.agent, "mirror_symmetric": True})
+    train(config, run, progress=False)
+    agent = load_run(run).agent
+    assert agent.q_net.symmetric and "mirror_symmetric = true" in (run / "config.toml").read_text()
+    obs = np.random.default_rng(0).normal(size=(32, 4, 40)).astype(np.float32)
+    with torch.inference_mode():
+        q = agent.q_net(torch.as_tensor(obs)).numpy()
+        q_mirror = agent.q_net(torch.as_tensor(agent.mirror.observations(obs))).numpy()
+    np.testing.assert_array_equal(q_mirror[:, list(agent.mirror.action_order)], q)
+
+
 FIELDS_PER_CONDITION = [f"{m}_c{c}" for c in range(4) for m in ("success", "collided")]
 
 

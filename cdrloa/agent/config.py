@@ -75,6 +75,9 @@ class DQNConfig:
     # image (cdrloa.env.mirror): twice the situations from the same experience. Needs the
     # observation's mirror map (relative observations); False: the paper's plain replay
     mirror_augment: bool = False
+    # the network is port-starboard symmetric by construction (QNetwork's mirror): needs the
+    # same mirror map as mirror_augment
+    mirror_symmetric: bool = False
     seed: int = 0
     torch_deterministic: bool = True
 
@@ -120,6 +123,7 @@ class DQNConfig:
             "priority_beta_steps": lambda: self.priority_beta_steps >= 1,
             "hidden": lambda: self.hidden >= 1,
             "mirror_augment": lambda: isinstance(self.mirror_augment, bool),
+            "mirror_symmetric": lambda: isinstance(self.mirror_symmetric, bool),
             "policy_average": lambda: (
                 self.policy_average is None or (0.0 < self.policy_average <= 1.0)
             ),

@@ -130,24 +130,17 @@ class DQN:
         # Fork the torch RNG so building an agent neither depends on nor disturbs global state.
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
+            layers = dict(
+                conv_channels=cfg.conv_channels,
+                kernel_sizes=cfg.kernel_sizes,
+                hidden=cfg.hidden,
+                dueling=cfg.dueling,
+                mirror=mirror if cfg.mirror_symmetric else None,
+            )
             self.q_net = QNetwork(
-                self.obs_shape,
-                self.n_actions,
-                obs_scale=obs_scale,
-                obs_offset=obs_offset,
-                conv_channels=cfg.conv_channels,
-                kernel_sizes=cfg.kernel_sizes,
-                hidden=cfg.hidden,
-                dueling=cfg.dueling,
+                self.obs_shape, self.n_actions, obs_scale=obs_scale, obs_offset=obs_offset, **layers
             )
-            self.target_net = QNetwork(
-                self.obs_shape,
-                self.n_actions,
-                conv_channels=cfg.conv_channels,
-                kernel_sizes=cfg.kernel_sizes,
-                hidden=cfg.hidden,
-                dueling=cfg.dueling,
-            )
+            self.target_net = QNetwork(self.obs_shape, self.n_actions, **layers)
         self.target_net.load_state_dict(self.q_net.state_dict())  # theta- = theta (line 5)
         self.target_net.requires_grad_(False)
         # the policy: the online network, or the moving average of its weights
@@ -192,11 +185,12 @@ class DQN:
                 f"observations have {self.obs_shape[-1]} per frame and there are "
                 f"{self.n_actions} actions"
             )
-        if cfg.mirror_augment and mirror is None:
-            raise ValueError(
-                "DQNConfig.mirror_augment = True needs the observation's mirror map (mirror=, or "
-                "an env with observation_mirror: obs_mode = 'relative')"
-            )
+        for name in ("mirror_augment", "mirror_symmetric"):
+            if getattr(cfg, name) and mirror is None:
+                raise ValueError(
+                    f"DQNConfig.{name} = True needs the observation's mirror map (mirror=, or "
+                    "an env with observation_mirror: obs_mode = 'relative')"
+                )
         # Act path: one preallocated input tensor sharing memory with a numpy array.
         self._act_np = np.zeros((1, *self.obs_shape), dtype=np.float32)
         self._act_t = torch.from_numpy(self._act_np)

@@ -24,12 +24,20 @@ Other observation shapes: a 2-D observation ``(T, F)`` uses the same layout; any
 flattened to ``(1, N)`` (one "frame" of ``N`` features). Kernel sizes are clipped to the remaining
 length, so short stacks (``T = 1``) degrade to pointwise (dense) layers instead of failing.
 
+Given the observation's port-starboard ``mirror`` (``cdrloa.env.mirror``), the network is
+symmetric by construction: its Q-values are the mean of those of the observation and of its
+mirror image mapped back, ``(Q(x) + P Q(M x)) / 2``, so a situation and its mirror always get
+mirrored actions. ``M`` and ``P`` are constant signed permutation matrices (MatMul nodes in the
+graph, not parameters); the weights are the plain network's, so such a network loads the
+weights of a plain one and the other way round.
+
 The forward pass has no data-dependent control flow, so ``torch.onnx.export`` traces it as is and
 the exported graph carries the normalisation.
 """
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from math import prod
 
@@ -86,6 +94,7 @@ class QNetwork(nn.Module):
         kernel_sizes: Sequence[int] = (2, 2),
         hidden: int = 128,
         dueling: bool = True,
+        mirror=None,
     ) -> None:
         super().__init__()
         self.obs_shape = tuple(int(d) for d in obs_shape)
@@ -129,8 +138,56 @@ class QNetwork(nn.Module):
             self.advantage = nn.Linear(hidden, self.n_actions)
         else:
             self.q = nn.Linear(hidden, self.n_actions)
+        self.mirror = mirror  # an ObservationMirror, or None: not symmetrised
+        if mirror is not None:
+            self._register_mirror(mirror)
+
+    @property
+    def symmetric(self) -> bool:
+        return self.mirror is not None
+
+    def with_mirror(self, mirror) -> QNetwork:
+        """The same weights, symmetrised with ``mirror``."""
+        symmetric = copy.deepcopy(self)
+        symmetric.mirror = mirror
+        symmetric._register_mirror(mirror)
+        return symmetric
+
+    def without_mirror(self) -> QNetwork:
+        """The same weights, not symmetrised: what a runtime evaluates at the observation and
+        at its mirror image to compute this network (the C runtime does)."""
+        plain = copy.deepcopy(self)
+        plain.mirror = None
+        return plain
+
+    def _register_mirror(self, mirror) -> None:
+        if len(self.obs_shape) != 2 or (mirror.n_features, mirror.n_actions) != (
+            self.features,
+            self.n_actions,
+        ):
+            raise ValueError(
+                f"the mirror maps {mirror.n_features} features and {mirror.n_actions} actions; "
+                f"the network reads frames of shape {self.obs_shape} and has {self.n_actions} "
+                "actions"
+            )
+        features = torch.zeros(self.features, self.features)
+        for j, (i, sign) in enumerate(zip(mirror.feature_order, mirror.feature_signs, strict=True)):
+            features[i, j] = sign  # (x @ M)[..., j] = sign_j * x[..., i]
+        actions = torch.zeros(self.n_actions, self.n_actions)
+        for a, b in enumerate(mirror.action_order):
+            actions[b, a] = 1.0  # (q @ P)[:, a] = q[:, b]
+        # not persistent: derived from the mirror map, so state dicts stay those of a plain net
+        self.register_buffer("mirror_features", features, persistent=False)
+        self.register_buffer("mirror_actions", actions, persistent=False)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        q = self._q_values(obs)
+        if not self.symmetric:
+            return q
+        mirrored = obs.reshape(-1, self.frames, self.features) @ self.mirror_features
+        return 0.5 * (q + self._q_values(mirrored) @ self.mirror_actions)
+
+    def _q_values(self, obs: torch.Tensor) -> torch.Tensor:
         x = (obs - self.obs_offset) / self.obs_scale
         x = x.reshape(-1, self.frames, self.features)  # (B, T, F)
         h = self.trunk(self.fusion(x))

@@ -30,6 +30,12 @@ the goal and at a collision):
 - ``clearance`` = ``p(s) - gamma_s * p(s')``, the same shaping with the proximity
   ``p = max(0, 1 - clearance / PROXIMITY_RANGE)`` (clearance to the nearest collision disc), so
   closing in on an obstacle costs before the collision does. Weight +2.
+
+Not in any preset, added by ``reward_weights``:
+
+- ``proximity`` = ``p(s')`` itself, every step. Not potential-based, so unlike ``clearance`` it
+  changes which policy is best: passing close to an obstacle costs for as long as it lasts,
+  not only on the way in. A negative weight buys margin at the price of detours.
 """
 
 from __future__ import annotations
@@ -42,7 +48,7 @@ from ..util import checks
 
 PAPER_TERMS = ("distance", "obstacles", "end", "drift")
 # reported only by rewards that weight them
-SHAPING_TERMS = ("goal", "time", "progress", "clearance")
+SHAPING_TERMS = ("goal", "time", "progress", "clearance", "proximity")
 PROXIMITY_RANGE = 1.5  # m of clearance within which the clearance term sees an obstacle
 TERMS = (*PAPER_TERMS, *SHAPING_TERMS)
 PRESETS: dict[str, dict[str, float]] = {
@@ -89,6 +95,8 @@ class Reward:
             terms["goal"] = 1.0 if in_goal else 0.0
         if "time" in self.weights:
             terms["time"] = 1.0
+        if "proximity" in self.weights:
+            terms["proximity"] = proximity(clearance)
         shaped = {"progress": distance, "clearance": proximity(clearance)}
         for name, after in shaped.items():
             if name in self.weights:

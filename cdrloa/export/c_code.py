@@ -64,8 +64,11 @@ def network_symbol(onnx_sha256: str) -> str:
 
 
 def generate_c(
-    onnx_path: Path, out_dir: Path, metadata: PolicyMetadata, onnx_sha256: str
+    onnx_path: Path, out_dir: Path, metadata: PolicyMetadata, onnx_sha256: str, mirror=None
 ) -> GeneratedC:
+    """The C of the network in ``onnx_path``, for the policy whose ``policy.onnx`` hashes to
+    ``onnx_sha256``. ``mirror`` (an ``ObservationMirror``): the runtime symmetrises that
+    network, as ``QNetwork`` does with its mirror."""
     out_dir.mkdir(parents=True, exist_ok=True)
     symbol = network_symbol(onnx_sha256)
     network_c = out_dir / f"{symbol}.c"
@@ -84,7 +87,8 @@ def generate_c(
     )
     for name in RUNTIME_FILES:
         shutil.copyfile(RUNTIME_DIR / name, out_dir / name)
-    write_text_atomic(out_dir / CONFIG_HEADER, config_header(metadata, symbol, onnx_sha256))
+    header = config_header(metadata, symbol, onnx_sha256, mirror)
+    write_text_atomic(out_dir / CONFIG_HEADER, header)
     verify = _generator(
         ["verify", str(onnx_path), *GENERATOR_FLAGS, "--input-dim", "obs:0=1"],
         "verify",
@@ -138,7 +142,7 @@ def instantiation_token(onnx_sha256: str) -> str:
     return f"{{{h[0:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:32]}}}"
 
 
-def config_header(m: PolicyMetadata, symbol: str, onnx_sha256: str) -> str:
+def config_header(m: PolicyMetadata, symbol: str, onnx_sha256: str, mirror=None) -> str:
     """``cdrloa_policy_config.h``: one exported policy's constants for the C runtime."""
     mode = "CDRLOA_POLICY_MODE_PAPER" if m.obs_mode == "paper" else "CDRLOA_POLICY_MODE_RELATIVE"
     actions = ", ".join(f"{{{_c_double(a)}, {_c_double(b)}}}" for a, b in m.actions)
@@ -174,6 +178,7 @@ def config_header(m: PolicyMetadata, symbol: str, onnx_sha256: str) -> str:
         f'#define CDRLOA_POLICY_CONFIG_SHA256 "{m.config_sha256}"',
         f'#define CDRLOA_POLICY_ONNX_SHA256 "{onnx_sha256}"',
         f'#define CDRLOA_POLICY_TOKEN "{instantiation_token(onnx_sha256)}"',
+        *_mirror_lines(mirror),
         "",
         "/* X(name, unit or NULL, description) for each sensor input, in order */",
         "#define CDRLOA_POLICY_SENSOR_LIST(X) \\",
@@ -183,3 +188,19 @@ def config_header(m: PolicyMetadata, symbol: str, onnx_sha256: str) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _mirror_lines(mirror) -> list[str]:
+    if mirror is None:
+        return ["#define CDRLOA_POLICY_MIRROR 0"]
+    return [
+        "/* the network is evaluated at the frames and at their port-starboard mirror image:",
+        "   mirrored[j] = MIRROR_SIGNS[j] * frame[MIRROR_FEATURES[j]], and action a of the",
+        "   mirror image is action MIRROR_ACTIONS[a] */",
+        "#define CDRLOA_POLICY_MIRROR 1",
+        f"#define CDRLOA_POLICY_MIRROR_FEATURES {{{', '.join(map(str, mirror.feature_order))}}}",
+        "#define CDRLOA_POLICY_MIRROR_SIGNS {"
+        + ", ".join(f"{s:.1f}f" for s in mirror.feature_signs)
+        + "}",
+        f"#define CDRLOA_POLICY_MIRROR_ACTIONS {{{', '.join(map(str, mirror.action_order))}}}",
+    ]

@@ -53,6 +53,7 @@ MANIFEST = "export.json"
 README = "README.md"  # what the folder holds, the embedded figures
 ONNX_NAME = "policy.onnx"
 C_DIR = "c"
+NETWORK_ONNX = ".network.onnx"  # a symmetric policy's network without the mirror, for the C
 STAGING_PREFIX = ".export-"
 # what an export writes, whichever of it this one writes: removed from OUT when not rewritten
 OWNED = (
@@ -155,7 +156,7 @@ def _generate(
     result = ExportResult(stage, onnx_path, metadata, members=tuple(runs), sanitize=sanitize)
     result.self_check_max_rel = _self_check(net, onnx_path, metadata)
     if c_code:
-        result.c = generate_c(onnx_path, stage / C_DIR, metadata, _sha256(onnx_path))
+        result.c = _generate_c(net, onnx_path, stage, metadata)
         if not result.c.verify_ok:
             report = (result.c.directory / "verify.txt").read_text(errors="replace").split("\n")
             last = next((line.strip() for line in reversed(report) if line.strip()), "")
@@ -173,6 +174,24 @@ def _generate(
         result.kit = kit_figures(result.c.directory, metadata)
     _write_readme(result)
     return result
+
+
+def _generate_c(net, onnx_path: Path, stage: Path, metadata: PolicyMetadata) -> GeneratedC:
+    """``stage/c/``. A mirror-symmetric policy's C is its network without the mirror, which the
+    runtime evaluates at the observation and at its mirror image: the graph of the symmetric
+    network keeps both passes' temporaries at once, four times the kit's stack."""
+    sha256 = _sha256(onnx_path)
+    members = net.members if isinstance(net, QMeanEnsemble) else [net]
+    mirrors = {getattr(member, "mirror", None) for member in members}
+    if len(mirrors) != 1 or None in mirrors:  # plain, or symmetric and plain members mixed
+        return generate_c(onnx_path, stage / C_DIR, metadata, sha256)
+    plain = [member.without_mirror() for member in members]
+    inner = QMeanEnsemble(plain) if isinstance(net, QMeanEnsemble) else plain[0]
+    network_onnx = export_onnx(inner, metadata, stage / NETWORK_ONNX)
+    try:
+        return generate_c(network_onnx, stage / C_DIR, metadata, sha256, mirror=mirrors.pop())
+    finally:
+        network_onnx.unlink()
 
 
 def _old_manifest_files(out: Path) -> set[str]:

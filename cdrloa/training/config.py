@@ -58,7 +58,9 @@ DQN_ONLY = (
     "selection_target",
     "extra_episodes",
 )
-NETWORK_KEYS = ("conv_channels", "kernel_sizes", "hidden", "dueling")
+NETWORK_KEYS = ("conv_channels", "kernel_sizes", "hidden", "dueling", "mirror_symmetric")
+# written to config.toml only when set, so runs from before the setting keep their digest
+_NETWORK_OMITTED_WHEN_UNSET = ("mirror_symmetric",)
 MAX_SEED = 2**63
 
 # Engineered defaults (see README "Training"): rewards scaled so one step is O(0.5), a shorter
@@ -166,11 +168,12 @@ class TrainConfig:
                 f"curriculum_episodes = {c} grows random layouts; it needs env.scenario = "
                 f"'random', not {self.env.get('scenario', 'paper')!r}"
             )
-        if self.agent.get("mirror_augment") and self.env.get("obs_mode", "paper") != "relative":
-            raise ConfigError(
-                "agent.mirror_augment = true mirrors relative observations; it needs "
-                f"env.obs_mode = 'relative', not {self.env.get('obs_mode', 'paper')!r}"
-            )
+        for key in ("mirror_augment", "mirror_symmetric"):
+            if self.agent.get(key) and self.env.get("obs_mode", "paper") != "relative":
+                raise ConfigError(
+                    f"agent.{key} = true mirrors relative observations; it needs "
+                    f"env.obs_mode = 'relative', not {self.env.get('obs_mode', 'paper')!r}"
+                )
         x = self.extra_episodes
         if isinstance(x, bool) or not isinstance(x, int) or x < 0:
             raise ConfigError(f"extra_episodes = {x!r} must be an integer >= 0")
@@ -364,9 +367,12 @@ def resolved(config: TrainConfig) -> TrainConfig:
     if agent["max_grad_norm"] is None:
         agent["max_grad_norm"] = math.inf  # "no clipping" in a form TOML can hold
     agent = {k: list(v) if isinstance(v, tuple) else v for k, v in agent.items()}
+    for key in _NETWORK_OMITTED_WHEN_UNSET:
+        if not agent[key]:
+            del agent[key]
     if config.method != "distill":
         return config.replace(env=env, agent=agent)
-    agent = {k: agent[k] for k in NETWORK_KEYS}
+    agent = {k: agent[k] for k in NETWORK_KEYS if k in agent}
     from .student_config import as_table
 
     distill, finetune = as_table(config.distill_settings()), as_table(config.finetune_settings())

@@ -179,6 +179,7 @@ class _StudentRun:
         self.teachers = distill.make_teachers(self.lanes, self.distill)
         env = self.lanes.envs[0].unwrapped
         self.obs_shape, self.scale = env.observation_space.shape, env.observation_scale
+        self.mirror = getattr(env, "observation_mirror", None)
         self.n_actions = int(env.action_space.n)
         self.student = self._network(self.n_actions)
         self.value = self._value_network()
@@ -256,6 +257,8 @@ class _StudentRun:
                 kernel_sizes=agent.kernel_sizes,
                 hidden=agent.hidden,
                 dueling=agent.dueling if dueling is None else dueling,
+                # the policy is symmetric; the value network has one output, nothing to mirror
+                mirror=self.mirror if agent.mirror_symmetric and outputs > 1 else None,
             )
 
     def _eval_episodes(self) -> int:

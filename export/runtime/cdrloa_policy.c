@@ -57,12 +57,40 @@ void cdrloa_policy_reset(cdrloa_policy_state *state) {
     state->action = -1;
 }
 
+#if CDRLOA_POLICY_MIRROR
+static const int mirror_features[CDRLOA_POLICY_FEATURES] = CDRLOA_POLICY_MIRROR_FEATURES;
+static const float mirror_signs[CDRLOA_POLICY_FEATURES] = CDRLOA_POLICY_MIRROR_SIGNS;
+static const int mirror_actions[CDRLOA_POLICY_ACTIONS] = CDRLOA_POLICY_MIRROR_ACTIONS;
+
+/* A port-starboard symmetric policy: the mean of the network's Q-values at the frames and at
+ * their mirror image mapped back, in the float operations of the exported graph (its mirror
+ * is a signed permutation, so the products are exact). One network call at a time keeps the
+ * stack at one network's temporaries. */
+static void symmetrise(const float batch[1][CDRLOA_POLICY_FRAMES][CDRLOA_POLICY_FEATURES],
+                       float q[1][CDRLOA_POLICY_ACTIONS]) {
+    float mirrored[1][CDRLOA_POLICY_FRAMES][CDRLOA_POLICY_FEATURES];
+    float q_mirrored[1][CDRLOA_POLICY_ACTIONS];
+    for (int t = 0; t < CDRLOA_POLICY_FRAMES; t++) {
+        for (int j = 0; j < CDRLOA_POLICY_FEATURES; j++) {
+            mirrored[0][t][j] = mirror_signs[j] * batch[0][t][mirror_features[j]];
+        }
+    }
+    CDRLOA_POLICY_NETWORK(mirrored, q_mirrored);
+    for (int a = 0; a < CDRLOA_POLICY_ACTIONS; a++) {
+        q[0][a] = 0.5f * (q[0][a] + q_mirrored[0][mirror_actions[a]]);
+    }
+}
+#endif
+
 int cdrloa_policy_evaluate(const float *obs, float *q_values) {
     /* the network takes a batch of one; a copy (a few hundred bytes) keeps the types exact */
     float batch[1][CDRLOA_POLICY_FRAMES][CDRLOA_POLICY_FEATURES];
     float q[1][CDRLOA_POLICY_ACTIONS];
     memcpy(batch[0], obs, sizeof batch[0]);
     CDRLOA_POLICY_NETWORK(batch, q);
+#if CDRLOA_POLICY_MIRROR
+    symmetrise((const float(*)[CDRLOA_POLICY_FRAMES][CDRLOA_POLICY_FEATURES])batch, q);
+#endif
     int best = 0;
     for (int a = 0; a < CDRLOA_POLICY_ACTIONS; a++) {
         q_values[a] = q[0][a];
