@@ -24,6 +24,7 @@ choosing; the committed table names the seed it used.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 import time
@@ -243,8 +244,13 @@ def training_line(run: Path) -> str:
     kept = summary["selected_evaluation"]
     stages = _stage(summary)
     if summary.get("start_from"):  # a fine-tuning run: say what it started from
-        start = json.loads((ROOT / Path(summary["start_from"]).parent / "summary.json").read_text())
-        stages = f"{_stage(start)}, then from its kept policy {stages}"
+        policy = ROOT / summary["start_from"]
+        start = policy.parent / "summary.json"
+        same = policy.is_file() and _sha256(policy) == summary.get("start_from_sha256")
+        if same and start.is_file():
+            stages = f"{_stage(json.loads(start.read_text()))}, then from its kept policy {stages}"
+        else:
+            stages = f"from a policy of SHA-256 {summary.get('start_from_sha256')}, {stages}"
     symmetric = " (port-starboard symmetric)" if config.agent.get("mirror_symmetric") else ""
     return (
         f"Policy: `{run.relative_to(ROOT) if run.is_relative_to(ROOT) else run}`, seed "
@@ -253,6 +259,10 @@ def training_line(run: Path) -> str:
         f"{len(config.eval_seeds)} validation layouts under every training-evaluation "
         "condition; commands and cost in `policies/avoid/README.md`."
     )
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _stage(summary: dict) -> str:

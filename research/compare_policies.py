@@ -72,6 +72,13 @@ def main() -> int:
         runs = [load_run(run_dir) for run_dir in args.runs]
     except ExportError as exc:
         return refuse(str(exc))
+    if args.symmetrise:
+        for run_dir, run in zip(args.runs, runs, strict=True):
+            if run.agent.mirror is None:
+                return refuse(
+                    f"{run_dir}: --symmetrise needs the observation's mirror map, which only "
+                    f"relative observations have (this run's: {run.config.env['obs_mode']})"
+                )
     configure_torch_threads()
     seeds = list(range(args.first_seed, args.first_seed + args.layouts))
     for run_dir, run in zip(args.runs, runs, strict=True):
