@@ -95,8 +95,9 @@ def _generalise(name: str, **sonar: Any) -> TrainConfig:
     )
 
 
-# The product's policy (policies/avoid): one network that holds under actuation delay, sensor
-# latency, disturbance and cluttered layouts. Not Algorithm 1 but the teacher-student method
+# The first stage of the product's policy (policies/avoid/stage1; the second continues it as a
+# symmetric network, policies/avoid/config.toml): one network that holds under actuation delay,
+# sensor latency, disturbance and cluttered layouts. Not Algorithm 1 but the teacher-student method
 # (cdrloa.training.student): DAgger from the privileged model-predictive controller, then PPO on
 # the `goal` reward, every episode drawing its layout (certified or cluttered), its delay
 # (0-0.6 s), latency (0-0.2 s) and disturbance gain (0-1.5). Kept: the best of the evaluations
