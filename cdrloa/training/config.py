@@ -59,8 +59,6 @@ DQN_ONLY = (
     "extra_episodes",
 )
 NETWORK_KEYS = ("conv_channels", "kernel_sizes", "hidden", "dueling", "mirror_symmetric")
-# written to config.toml only when set, so runs from before the setting keep their digest
-_NETWORK_OMITTED_WHEN_UNSET = ("mirror_symmetric",)
 MAX_SEED = 2**63
 
 # Engineered defaults (see README "Training"): rewards scaled so one step is O(0.5), a shorter
@@ -362,19 +360,15 @@ def resolved(config: TrainConfig) -> TrainConfig:
     env = {k: v for k, v in ENV_DEFAULTS.items() if v is not None}
     env.update({k: v for k, v in config.env.items() if v is not None})  # None: the default
     env = {k: list(v) if isinstance(v, tuple) else v for k, v in env.items()}
-    agent = config.dqn_config().to_dict()
+    from .student_config import as_table
+
+    agent = as_table(config.dqn_config())
     agent.pop("seed")
     if agent["max_grad_norm"] is None:
         agent["max_grad_norm"] = math.inf  # "no clipping" in a form TOML can hold
-    agent = {k: list(v) if isinstance(v, tuple) else v for k, v in agent.items()}
-    for key in _NETWORK_OMITTED_WHEN_UNSET:
-        if not agent[key]:
-            del agent[key]
     if config.method != "distill":
         return config.replace(env=env, agent=agent)
     agent = {k: agent[k] for k in NETWORK_KEYS if k in agent}
-    from .student_config import as_table
-
     distill, finetune = as_table(config.distill_settings()), as_table(config.finetune_settings())
     return config.replace(env=env, agent=agent, distill=distill, finetune=finetune)
 

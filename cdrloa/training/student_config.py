@@ -143,9 +143,10 @@ def settings_from(cls, table: dict[str, Any], name: str):
 
 
 def as_table(settings) -> dict[str, Any]:
-    """The settings as their TOML table (tuples as lists), every default written out but an
-    unset ``start_from``, ``privileged_value`` or ``critical_weight`` (so run folders written
-    before they existed still resume)."""
+    """The settings (a dataclass: ``[distill]``, ``[finetune]`` or ``DQNConfig`` for
+    ``[agent]``) as their TOML table (tuples as lists), every default written out but an unset
+    ``start_from``, ``privileged_value``, ``critical_weight`` or ``mirror_symmetric`` (so run
+    folders written before they existed keep their config and still resume)."""
     return {
         k: list(v) if isinstance(v, tuple) else v
         for k, v in dataclasses.asdict(settings).items()
@@ -153,7 +154,7 @@ def as_table(settings) -> dict[str, Any]:
     }
 
 
-_OMITTED_WHEN_UNSET = ("start_from", "privileged_value", "critical_weight")
+_OMITTED_WHEN_UNSET = ("start_from", "privileged_value", "critical_weight", "mirror_symmetric")
 
 
 def _set(obj, name: str, value) -> None:
